@@ -1,0 +1,151 @@
+"""The flocking math of Tolstaya et al. (CoRL 2019), batched over any leading dimensions.
+
+Conventions (DESIGN.md): d_ij = r_i - r_j, s_ij = ||d_ij||^2, N_i = {j != i : ||d_ij|| < R}.
+
+* features x_i = [sum_{N_i} (v_i - v_j), sum_{N_i} d_ij / s_ij^2, sum_{N_i} d_ij / s_ij]
+* grad_{r_i} U(r_i, r_j) = -2 d_ij / s_ij^2 + 2 d_ij / s_ij when ||d_ij|| < rho, else 0
+* global expert u*_i = -sum_j (v_i - v_j) - sum_j grad U, over every agent j
+* local expert u+_i: the same two sums over j in N_i only
+* both saturated per axis to [-u_max, u_max]
+
+Positions and velocities are ``[..., N, 2]``. :func:`flock_terms` computes everything one env
+step needs from one set of pairs; the small public functions below are views of it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from flockrl.neighbours import Pairs, find_pairs
+
+
+class FlockTerms(NamedTuple):
+    """What one pass over the pairs gives: the observation and both experts' actions."""
+
+    features: Tensor  # [..., N, 6] x_i
+    degree: Tensor  # [..., N] |N_i|
+    link: Tensor  # per pair: 1.0 where j is in N_i (the communication graph), else 0
+    global_action: Tensor  # [..., N, 2]
+    local_action: Tensor  # [..., N, 2]
+    received: Tensor | None  # [..., N, F] sum_{j in N_i} messages_j, when messages are given
+
+
+def flock_terms(
+    pairs: Pairs,
+    velocity: Tensor,
+    radius: float,
+    rho: float,
+    u_max: float,
+    messages: Tensor | None = None,
+    link_mask: Tensor | None = None,
+) -> FlockTerms:
+    """Features, degrees and both experts from pairs found with a cut-off >= max(radius, rho).
+
+    ``messages`` (``[..., N, F]``) are what each agent sends its neighbours; their sum over N_i
+    comes back as ``received`` in the same matrix product as the velocity feature.
+    ``link_mask`` (per pair, bool) removes pairs whose messages did not arrive from N_i.
+    """
+    sq_dist = pairs.sq_dist
+    in_radius = sq_dist < radius * radius
+    if link_mask is not None:
+        in_radius = in_radius & link_mask
+    inv_sq = torch.where(in_radius | (sq_dist < rho * rho), sq_dist.reciprocal(), 0.0)
+    link = in_radius.to(velocity.dtype)
+    w4, w2 = link * inv_sq * inv_sq, link * inv_sq
+    dx, dy = pairs.dx, pairs.dy
+    columns = [w4 * dx, w4 * dy, w2 * dx, w2 * dy]
+    same_cutoff = rho == radius and link_mask is None
+    if not same_cutoff:
+        in_rho = (sq_dist < rho * rho).to(velocity.dtype)
+        grad = in_rho * (-2.0 * inv_sq * inv_sq + 2.0 * inv_sq)  # grad U = grad * d_ij
+        columns += [grad * dx, grad * dy, link * grad * dx, link * grad * dy]
+    sums = pairs.row_sums(columns)
+    sum_d4, sum_d2 = sums[..., 0:2], sums[..., 2:4]
+
+    # Degrees, neighbours' velocities and the received messages in one product with the graph.
+    node_values = [velocity.new_ones(*velocity.shape[:-1], 1), velocity]
+    if messages is not None:
+        node_values.append(messages)
+    summed = pairs.neighbour_sum(link, torch.cat(node_values, -1))
+    degree, neighbour_velocity = summed[..., 0], summed[..., 1:3]
+    received = summed[..., 3:] if messages is not None else None
+    velocity_diff = degree.unsqueeze(-1) * velocity - neighbour_velocity
+    features = torch.cat([velocity_diff, sum_d4, sum_d2], -1)
+
+    if same_cutoff:
+        grad_global = grad_local = 2.0 * sum_d2 - 2.0 * sum_d4
+    else:
+        grad_global, grad_local = sums[..., 4:6], sums[..., 6:8]
+    n_agents = velocity.shape[-2]
+    consensus = n_agents * (velocity - velocity.mean(-2, keepdim=True))  # sum_j (v_i - v_j)
+    global_action = (-consensus - grad_global).clamp(-u_max, u_max)
+    local_action = (-velocity_diff - grad_local).clamp(-u_max, u_max)
+    return FlockTerms(features, degree, link, global_action, local_action, received)
+
+
+def aggregate(received: Tensor, degree: Tensor, shift: str) -> Tensor:
+    """Apply the shift operator S_n to what each agent received (``[..., N, F]``).
+
+    ``"sum"`` is the binary adjacency; ``"mean"`` averages over the neighbours (0 when isolated).
+    """
+    if shift == "sum":
+        return received
+    return received / degree.clamp(min=1).unsqueeze(-1)
+
+
+def velocity_variance(velocity: Tensor) -> Tensor:
+    """c_n = (1/N) sum_i ||v_i - mean v||^2, ``[..., N, 2] -> [...]``."""
+    return (velocity - velocity.mean(-2, keepdim=True)).square().sum(-1).mean(-1)
+
+
+def point_mass_step(
+    position: Tensor, velocity: Tensor, acceleration: Tensor, dt: Tensor | float
+) -> tuple[Tensor, Tensor]:
+    """r <- r + v dt + u dt^2 / 2, then v <- v + u dt. ``dt`` broadcasts against ``[..., 1, 1]``."""
+    if isinstance(dt, Tensor):
+        dt = dt.reshape(*dt.shape, 1, 1)
+    return position + velocity * dt + acceleration * (0.5 * dt * dt), velocity + acceleration * dt
+
+
+def _terms(position, velocity, radius, rho, u_max, backend) -> FlockTerms:
+    rho = radius if rho is None else rho
+    pairs = find_pairs(position, max(radius, rho), backend)
+    return flock_terms(pairs, velocity, radius, rho, u_max)
+
+
+def features(position: Tensor, velocity: Tensor, radius: float, backend: str = "auto") -> Tensor:
+    """The six features x_i, ``[..., N, 6]``."""
+    return _terms(position, velocity, radius, None, float("inf"), backend).features
+
+
+def global_expert(
+    position: Tensor,
+    velocity: Tensor,
+    radius: float,
+    rho: float | None = None,
+    u_max: float = 100.0,
+    backend: str = "auto",
+) -> Tensor:
+    """The clairvoyant centralized controller u*_i, ``[..., N, 2]``. ``rho`` defaults to R."""
+    return _terms(position, velocity, radius, rho, u_max, backend).global_action
+
+
+def local_expert(
+    position: Tensor,
+    velocity: Tensor,
+    radius: float,
+    rho: float | None = None,
+    u_max: float = 100.0,
+    backend: str = "auto",
+) -> Tensor:
+    """The decentralized controller u+_i over the neighbours N_i, ``[..., N, 2]``."""
+    return _terms(position, velocity, radius, rho, u_max, backend).local_action
+
+
+def neighbour_count(position: Tensor, radius: float, backend: str = "auto") -> Tensor:
+    """|N_i| for every agent, ``[..., N]``."""
+    pairs = find_pairs(position, radius, backend)
+    return pairs.row_sums([(pairs.sq_dist < radius * radius).to(position.dtype)])[..., 0]

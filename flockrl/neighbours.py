@@ -1,0 +1,246 @@
+"""Neighbour back-ends: the ordered pairs (i, j), j != i, of agents closer than a cut-off.
+
+Two back-ends give the same answers through the same small interface:
+
+* :class:`DensePairs` keeps every pair of a flock as an ``[..., N, N]`` block. It is the fastest
+  choice for small flocks and keeps any leading batch dimensions.
+* :class:`CellListPairs` hashes agents into square cells of side ``cutoff`` and only looks at the
+  3 x 3 cells around each agent, so its time and memory grow with the number of true neighbours
+  (linearly in N at fixed density) instead of N^2.
+
+Everything downstream (features, experts, the aggregation history) is written against the
+interface: ``dx``, ``dy`` (d_ij = r_i - r_j) and ``sq_dist`` per pair, ``is_lower`` (j < i),
+``row_sums`` (sum per-pair quantities over j) and ``neighbour_sum`` (sum j's node values with
+per-pair weights).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+# The cell list's sums are sparse CSR products, which torch labels beta; they are exact sums.
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
+
+Backend = Literal["auto", "dense", "cell_list"]
+BACKENDS = ("auto", "dense", "cell_list")
+
+#: ``backend="auto"`` uses the dense back-end up to this many agents per flock (the crossover
+#: measured by ``benchmarks/bench_env.py``), the cell list above it.
+DENSE_MAX_AGENTS = 256
+
+
+class DensePairs:
+    """All pairs of each flock as ``[..., N, N]`` tensors; row i, column j."""
+
+    def __init__(self, positions: Tensor, cutoff: float):
+        self.n_agents = n = positions.shape[-2]
+        x, y = positions[..., 0], positions[..., 1]
+        self.dx = x.unsqueeze(-1) - x.unsqueeze(-2)  # d_ij = r_i - r_j, by coordinate
+        self.dy = y.unsqueeze(-1) - y.unsqueeze(-2)
+        # i == i is never a pair: an infinite distance drops it from every `s < r^2` test.
+        eye = torch.eye(n, dtype=torch.bool, device=positions.device)
+        self.sq_dist = torch.where(eye, math.inf, self.dx * self.dx + self.dy * self.dy)
+        self.cutoff = cutoff
+
+    @property
+    def is_lower(self) -> Tensor:
+        n = self.n_agents
+        return torch.ones(n, n, dtype=torch.bool, device=self.dx.device).tril(-1)
+
+    def row_sums(self, per_pair: list[Tensor]) -> Tensor:
+        """``sum_j q_ij`` for each per-pair quantity ``[..., N, N]`` -> ``[..., N, m]``."""
+        return torch.stack([q.sum(-1) for q in per_pair], -1)
+
+    def neighbour_sum(self, weights: Tensor, values: Tensor) -> Tensor:
+        """``sum_j w_ij values_j``: ``[..., N, N]`` weights, ``[..., N, F]`` values."""
+        return weights @ values
+
+    def adjacency(self, weights: Tensor) -> Tensor:
+        """The ``[..., N, N]`` matrix of a per-pair quantity (zero off the pair set)."""
+        return weights
+
+
+class CellStructure:
+    """Candidate pairs closer than ``cutoff``, found by spatial hashing, in cell order.
+
+    Leading batch dimensions are flattened: agent ``a`` of flock ``b`` is node ``b * N + a``.
+    Nodes are sorted by cell (``order[rank] = node``) so that neighbours sit close in memory;
+    ``row`` and ``col`` are the pairs' ranks, sorted by row. With ``queries`` (node indices),
+    only pairs whose first agent is a query are listed (``row`` then indexes ``queries``).
+    """
+
+    def __init__(self, flat: Tensor, n_agents: int, cutoff: float, queries: Tensor | None = None):
+        device = flat.device
+        n_nodes = flat.shape[0]
+        n_flocks = n_nodes // n_agents
+        flock = torch.arange(n_flocks, device=device).repeat_interleave(n_agents)
+        # Integer cell of every agent, shifted per flock so that the smallest is 1 (leaving room
+        # for the -1 neighbour offset), then one int64 key per cell: (flock, cx, cy).
+        cell = torch.floor(flat / cutoff).to(torch.int64)
+        cell = cell - cell.view(n_flocks, n_agents, 2).amin(1).index_select(0, flock) + 1
+        width, height = (int(e) for e in cell.amax(0) + 2)
+        if n_flocks * width * height >= 2**62:
+            raise ValueError(
+                f"flock spread of {width * cutoff:.3g} x {height * cutoff:.3g} m is too large for "
+                f"the cell list with cells of {cutoff} m; use backend='dense'"
+            )
+        key = (flock * width + cell[:, 0]) * height + cell[:, 1]
+        sorted_key, self.order = torch.sort(key)
+        self.rank = torch.empty_like(self.order)
+        self.rank[self.order] = torch.arange(n_nodes, device=device)
+        x, y = flat[:, 0].index_select(0, self.order), flat[:, 1].index_select(0, self.order)
+        if queries is None:
+            query_key, query_rank = sorted_key, None
+        else:
+            query_key, query_rank = key.index_select(0, queries), self.rank.index_select(0, queries)
+        n_queries = query_key.numel()
+
+        # For every query agent and each of the 9 surrounding cells (in increasing key order, so
+        # that columns come sorted): the run of that cell's agents in the sorted order. Then
+        # enumerate exactly those candidates, without padding.
+        offsets = torch.tensor([-1, 0, 1], device=device)
+        stencil = (offsets[:, None] * height + offsets[None, :]).reshape(-1)
+        target = query_key[:, None] + stencil[None, :]
+        start = torch.searchsorted(sorted_key, target)
+        count = torch.searchsorted(sorted_key, target, right=True) - start
+        per_query = count.sum(-1)
+        count, start = count.reshape(-1), start.reshape(-1)
+        shift = (start - (torch.cumsum(count, 0) - count)).repeat_interleave(count)
+        col = torch.arange(shift.numel(), device=device) + shift
+        row = torch.arange(n_queries, device=device).repeat_interleave(per_query)
+        row_rank = row if query_rank is None else query_rank.index_select(0, row)
+        dx = x.index_select(0, row_rank) - x.index_select(0, col)
+        dy = y.index_select(0, row_rank) - y.index_select(0, col)
+        keep = ((dx * dx + dy * dy < cutoff * cutoff) & (row_rank != col)).nonzero().squeeze(-1)
+        self.row, self.col = row.index_select(0, keep), col.index_select(0, keep)
+        self.queries, self.query_rank = queries, query_rank
+        self.n_rows = n_nodes if queries is None else n_queries
+        self.cutoff = cutoff
+        self.positions = flat.clone()
+        counts = torch.bincount(self.row, minlength=self.n_rows)
+        self.crow = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
+
+
+class NeighbourList:
+    """A Verlet list on top of the cell list: candidates within ``cutoff + skin``, reused while
+    no agent has moved more than ``skin / 2`` relative to its flock's mean displacement (so no
+    pair can have come ``skin`` closer). Results do not depend on when it was rebuilt."""
+
+    def __init__(self, cutoff: float, skin: float):
+        self.cutoff, self.skin = cutoff, skin
+        self.structure: CellStructure | None = None
+        self.rebuilds = 0
+
+    def pairs(self, positions: Tensor) -> CellListPairs:
+        flat = positions.reshape(-1, 2)
+        n = positions.shape[-2]
+        s = self.structure
+        if s is None or s.positions.shape != flat.shape or s.positions.device != flat.device or self._moved(flat, s, n):
+            s = self.structure = CellStructure(flat, n, self.cutoff + self.skin)
+            self.rebuilds += 1
+        return CellListPairs(positions, self.cutoff, structure=s)
+
+    def _moved(self, flat: Tensor, s: CellStructure, n: int) -> bool:
+        moved = (flat - s.positions).view(-1, n, 2)
+        moved = moved - moved.mean(1, keepdim=True)
+        return bool(moved.square().sum(-1).amax() > (self.skin / 2) ** 2) or not torch.isfinite(moved).all()
+
+
+class CellListPairs:
+    """Pairs from a :class:`CellStructure`, evaluated at the current positions, as an edge list.
+
+    The listed pairs are a superset of those closer than ``cutoff`` (a Verlet list adds a
+    skin); every use masks with ``sq_dist < r^2``, r <= cutoff, so the extra pairs add nothing.
+    """
+
+    def __init__(self, positions: Tensor, cutoff: float, queries: Tensor | None = None,
+                 structure: CellStructure | None = None):
+        *batch, n, _ = positions.shape
+        self.batch_shape = torch.Size(batch)
+        self.n_agents = n
+        flat = positions.reshape(-1, 2)
+        self.n_nodes = flat.shape[0]
+        if structure is None:
+            structure = CellStructure(flat, n, cutoff, queries)
+        self.structure = s = structure
+        row_rank = s.row if s.queries is None else s.query_rank.index_select(0, s.row)
+        x, y = flat[:, 0].index_select(0, s.order), flat[:, 1].index_select(0, s.order)
+        self.dx = x.index_select(0, row_rank) - x.index_select(0, s.col)
+        self.dy = y.index_select(0, row_rank) - y.index_select(0, s.col)
+        self.sq_dist = self.dx * self.dx + self.dy * self.dy
+        self.cutoff = cutoff
+
+    @property
+    def index_i(self) -> Tensor:
+        """Node index of each pair's first agent i."""
+        s = self.structure
+        return s.order.index_select(0, s.row) if s.queries is None else s.queries.index_select(0, s.row)
+
+    @property
+    def index_j(self) -> Tensor:
+        return self.structure.order.index_select(0, self.structure.col)
+
+    @property
+    def is_lower(self) -> Tensor:
+        return self.index_j < self.index_i
+
+    def _to_nodes(self, per_row: Tensor) -> Tensor:
+        """Rows in cell order -> ``[..., N, F]`` in node order."""
+        s = self.structure
+        if s.queries is not None:
+            out = per_row.new_zeros(self.n_nodes, per_row.shape[-1])
+            out[s.queries] = per_row
+        else:
+            out = per_row.index_select(0, s.rank)
+        return out.reshape(*self.batch_shape, self.n_agents, per_row.shape[-1])
+
+    def _matrix(self, values: Tensor) -> Tensor:
+        s = self.structure
+        return torch.sparse_csr_tensor(s.crow, s.col, values, (s.n_rows, self.n_nodes), check_invariants=False)
+
+    def row_sums(self, per_pair: list[Tensor]) -> Tensor:
+        """``sum_j q_ij`` for each per-pair quantity ``[E]`` -> ``[..., N, m]``."""
+        # One sparse matrix-vector product per quantity: faster than a scatter of the stack.
+        ones = per_pair[0].new_ones(self.n_nodes, 1)
+        return self._to_nodes(torch.cat([self._matrix(q) @ ones for q in per_pair], -1))
+
+    def neighbour_sum(self, weights: Tensor, values: Tensor) -> Tensor:
+        """``sum_j w_ij values_j``: ``[E]`` weights, ``[..., N, F]`` values (a sparse CSR product)."""
+        flat = values.reshape(self.n_nodes, -1).index_select(0, self.structure.order)
+        return self._to_nodes(self._matrix(weights) @ flat).reshape(*values.shape[:-1], -1)
+
+    def adjacency(self, weights: Tensor) -> Tensor:
+        """The dense ``[..., N, N]`` matrix of a per-pair quantity (N^2 memory: use sparingly)."""
+        n = self.n_agents
+        out = weights.new_zeros(self.n_nodes, n)
+        out[self.index_i, self.index_j % n] = weights
+        return out.reshape(*self.batch_shape, n, n)
+
+
+Pairs = DensePairs | CellListPairs
+
+
+def resolve_backend(backend: str, n_agents: int) -> str:
+    """The concrete back-end for ``backend`` at this flock size."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r} is not one of {BACKENDS}")
+    if backend == "auto":
+        return "dense" if n_agents <= DENSE_MAX_AGENTS else "cell_list"
+    return backend
+
+
+def find_pairs(positions: Tensor, cutoff: float, backend: str = "auto", cache: NeighbourList | None = None) -> Pairs:
+    """The pairs of agents closer than ``cutoff`` in flocks of positions ``[..., N, 2]``.
+
+    With the cell list, a :class:`NeighbourList` ``cache`` reuses candidates across steps.
+    """
+    if resolve_backend(backend, positions.shape[-2]) == "dense":
+        return DensePairs(positions, cutoff)
+    if cache is not None:
+        return cache.pairs(positions)
+    return CellListPairs(positions, cutoff)

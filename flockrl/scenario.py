@@ -1,0 +1,140 @@
+"""The scenario interface and the plugin registry.
+
+A scenario decides, and only decides:
+
+* its parameters and their defaults (a dataclass, ``Config``): at least N, R, rho, dt, u_max and
+  the episode length, which every scenario has (:class:`ScenarioConfig`), plus its own;
+* the initial state (:meth:`Scenario.initial_state`);
+* which agents obey commands (:meth:`Scenario.obeys_commands`; leaders, for instance, do not);
+* the dynamics variant: how dt is drawn (:meth:`Scenario.draw_dt`), how commands are scaled
+  (:attr:`Scenario.command_scale`, the l of ``u = l * pi(x / l)``) and clipped (``u_max``), the
+  vehicle's response (:meth:`Scenario.move`, a point mass by default) and how many steps late
+  observations arrive (:attr:`Scenario.observation_delay`).
+
+The env does everything else: neighbours, features, experts, history, cost, specs, resets.
+
+Scenarios are found through the Python entry-point group ``flockrl.scenarios`` (name -> class);
+the built-in ones in ``scenarios/`` are registered exactly that way, in flockrl's own
+``pyproject.toml``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from importlib.metadata import EntryPoint, entry_points
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor
+
+from flockrl.flocking import point_mass_step
+
+ENTRY_POINT_GROUP = "flockrl.scenarios"
+
+
+@dataclass
+class ScenarioConfig:
+    """The parameters every scenario has. A scenario's ``Config`` subclasses this."""
+
+    name: str = "random_flock"
+    n_agents: int = 100
+    radius: float = 1.0  # R: communication and sensing radius (m)
+    rho: float | None = None  # cut-off of the collision potential; None means rho = R
+    dt: float = 0.01  # sampling time T_s (s)
+    u_max: float = 100.0  # per-axis saturation of the applied command (m/s^2)
+    max_steps: int = 1000  # episode length
+
+    def __post_init__(self):
+        require(self.n_agents >= 2, "n_agents", self.n_agents, "an integer >= 2")
+        require(self.radius > 0, "radius", self.radius, "a radius > 0")
+        require(self.rho is None or self.rho > 0, "rho", self.rho, "a cut-off > 0, or None for rho = radius")
+        require(self.dt > 0, "dt", self.dt, "a time step > 0")
+        require(self.u_max > 0, "u_max", self.u_max, "a saturation > 0")
+        require(self.max_steps >= 1, "max_steps", self.max_steps, "an episode length >= 1")
+
+
+def require(ok: bool, name: str, value: Any, allowed: str) -> None:
+    """Raise the ValueError every bad parameter gets: its name, its value and what is allowed."""
+    if not ok:
+        raise ValueError(f"{name}={value!r} is not allowed: expected {allowed}")
+
+
+class Scenario:
+    """Base class of a scenario plugin; see the module docstring for what it decides."""
+
+    name: ClassVar[str]
+    Config: ClassVar[type[ScenarioConfig]] = ScenarioConfig
+    #: The policy and the experts see positions and velocities divided by l and their command
+    #: is multiplied by l: ``u = l * pi(x / l)``.
+    command_scale: ClassVar[float] = 1.0
+    #: Observations (features, graph, experts) are computed from the state this many steps ago.
+    observation_delay: ClassVar[int] = 0
+    #: Per-agent state the scenario carries besides position and velocity: name -> (trailing
+    #: shape, dtype). It lives under ("agents", name) in the env's tensordicts.
+    extra_state: ClassVar[dict[str, tuple[tuple[int, ...], torch.dtype]]] = {}
+
+    def __init__(self, config: ScenarioConfig):
+        self.config = config
+
+    def initial_state(self, n_flocks: int, generator: torch.Generator, device: torch.device) -> dict[str, Tensor]:
+        """``position`` and ``velocity`` ``[n_flocks, N, 2]`` plus any :attr:`extra_state`."""
+        raise NotImplementedError
+
+    def draw_dt(self, n_flocks: int, generator: torch.Generator, device: torch.device) -> Tensor:
+        """The length of the coming step for each flock, ``[n_flocks]``."""
+        return torch.full((n_flocks,), self.config.dt, device=device)
+
+    def obeys_commands(self, state: Any) -> Tensor | None:
+        """``[B, N]`` bool of the agents that apply their command (None: all of them)."""
+        return None
+
+    def move(self, state: Any, command: Tensor, dt: Tensor) -> dict[str, Tensor]:
+        """Advance the vehicles by ``dt`` under the (scaled, clipped) ``command``.
+
+        ``state`` holds the ("agents", ...) entries of the current step; returns the new
+        ``position``, ``velocity`` and extra state. The default is the paper's point mass.
+        """
+        position, velocity = point_mass_step(state["position"], state["velocity"], command, dt)
+        return {"position": position, "velocity": velocity}
+
+
+def _entry_points() -> dict[str, EntryPoint]:
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def available_scenarios() -> list[str]:
+    """Names of every installed scenario plugin (whether or not it imports)."""
+    return sorted(_entry_points())
+
+
+def load_scenario_class(name: str) -> type[Scenario]:
+    """The scenario class registered as ``name``, with a clear error when it cannot be had."""
+    eps = _entry_points()
+    if name not in eps:
+        raise ValueError(f"unknown scenario {name!r}; available scenarios: {', '.join(sorted(eps)) or 'none'}")
+    ep = eps[name]
+    try:
+        cls = ep.load()
+    except Exception as err:  # a broken plugin must not look like a flockrl bug
+        raise ImportError(
+            f"scenario plugin {name!r} (entry point '{ep.value}' in group {ENTRY_POINT_GROUP!r}) "
+            f"failed to import: {type(err).__name__}: {err}"
+        ) from err
+    if not (isinstance(cls, type) and issubclass(cls, Scenario)):
+        raise TypeError(f"entry point {name!r} = '{ep.value}' is not a flockrl.scenario.Scenario subclass")
+    return cls
+
+
+def make_scenario(name: str = "random_flock", **params: Any) -> Scenario:
+    """Build a scenario from its name and parameters; ``None`` values keep the defaults."""
+    cls = load_scenario_class(name)
+    fields = {f.name for f in dataclasses.fields(cls.Config)}
+    unknown = sorted(set(params) - fields)
+    if unknown:
+        raise ValueError(
+            f"scenario {name!r} has no parameter(s) {unknown}; its parameters are {sorted(fields - {'name'})}"
+        )
+    given = {k: v for k, v in params.items() if v is not None}
+    given["name"] = name
+    return cls(cls.Config(**given))

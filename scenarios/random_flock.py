@@ -1,0 +1,50 @@
+"""The paper's random flock: agents uniform on a disc, random velocities with a shared bias."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from flockrl.sampling import METHODS, sample_flock_positions
+from flockrl.scenario import Scenario, ScenarioConfig, require
+
+
+@dataclass
+class RandomFlockConfig(ScenarioConfig):
+    name: str = "random_flock"
+    v_init: float = 3.0  # each velocity component ~ U(-v_init, v_init) ...
+    v_bias: float | None = None  # ... plus one per-flock bias ~ U(-v_bias, v_bias); None = v_init
+    disc_radius: float | None = None  # None: N^(1/4), the original code's density
+    min_distance: float = 0.1  # no two agents closer than this at the start (m)
+    init_method: str = "auto"  # "flock" (exact rejection), "agent" (redraw offenders), "auto"
+    init_max_tries: int | None = None  # candidate flocks / redraw rounds before giving up
+
+    def __post_init__(self):
+        super().__post_init__()
+        require(self.n_agents >= 3, "n_agents", self.n_agents, "n_agents >= 3 for the random flock (2 neighbours each)")
+        require(self.v_init >= 0, "v_init", self.v_init, "a speed >= 0")
+        require(self.v_bias is None or self.v_bias >= 0, "v_bias", self.v_bias, "a speed >= 0, or None for v_init")
+        require(self.disc_radius is None or self.disc_radius > 0, "disc_radius", self.disc_radius, "a radius > 0")
+        require(self.init_method in METHODS, "init_method", self.init_method, f"one of {METHODS}")
+
+
+def random_velocities(n_flocks, n_agents, v_init, v_bias, generator, device):
+    """Each component U(-v_init, v_init) plus one bias per flock, each component U(-v_bias, v_bias)."""
+    spread = (2 * torch.rand(n_flocks, n_agents, 2, generator=generator, device=device) - 1) * v_init
+    bias = (2 * torch.rand(n_flocks, 1, 2, generator=generator, device=device) - 1) * v_bias
+    return spread + bias
+
+
+class RandomFlock(Scenario):
+    name = "random_flock"
+    Config = RandomFlockConfig
+
+    def initial_state(self, n_flocks, generator, device):
+        c = self.config
+        disc = c.n_agents**0.25 if c.disc_radius is None else c.disc_radius
+        position = sample_flock_positions(
+            n_flocks, c.n_agents, disc, c.radius, c.min_distance, c.init_method, generator, device, c.init_max_tries
+        )
+        v_bias = c.v_init if c.v_bias is None else c.v_bias
+        return {"position": position, "velocity": random_velocities(n_flocks, c.n_agents, c.v_init, v_bias, generator, device)}
