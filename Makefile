@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 demo: setup
-	$(BIN)/python benchmarks/expert_costs.py --episodes 4 --steps 200
+	$(BIN)/flockrl-train experiment=demo
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -36,9 +36,7 @@ def numpy_step(r, v, u, hist, dt, radius, u_max):
     adj = s < radius * radius
     inv = np.where(adj, 1.0 / s, 0.0)
     deg = adj.sum(1)
-    x = np.concatenate(
-        [deg[:, None] * v - adj @ v, (d * (inv**2)[..., None]).sum(1), (d * inv[..., None]).sum(1)], 1
-    )
+    x = np.concatenate([deg[:, None] * v - adj @ v, (d * (inv**2)[..., None]).sum(1), (d * inv[..., None]).sum(1)], 1)
     n = len(r)
     label = np.clip(-n * (v - v.mean(0)) + 2 * x[:, 2:4] - 2 * x[:, 4:6], -u_max, u_max)
     shift = adj / np.maximum(deg, 1)[:, None]
@@ -52,8 +50,12 @@ def numpy_step(r, v, u, hist, dt, radius, u_max):
 def time_numpy(env: FlockingEnv, steps: int) -> float:
     td = env.reset()
     flocks = [
-        (td["agents", "position"][b].numpy().astype(np.float32), td["agents", "velocity"][b].numpy().astype(np.float32),
-         np.zeros((env.n_agents, K, 6), np.float32), np.zeros((env.n_agents, 2), np.float32))
+        (
+            td["agents", "position"][b].numpy().astype(np.float32),
+            td["agents", "velocity"][b].numpy().astype(np.float32),
+            np.zeros((env.n_agents, K, 6), np.float32),
+            np.zeros((env.n_agents, 2), np.float32),
+        )
         for b in range(env.batch_size[0])
     ]
     start = time.perf_counter()
@@ -97,13 +99,22 @@ def main():
             runs["numpy"] = B * N * np_steps / time_numpy(env, np_steps)
             runs["dense"] = B * N * steps / time_flockrl(env, steps)
             if not args.no_compile:
-                env = FlockingEnv(num_envs=B, n_agents=N, history_length=K, max_steps=10**9, seed=0,
-                                  backend="dense", compile_dense=True)
+                env = FlockingEnv(
+                    num_envs=B,
+                    n_agents=N,
+                    history_length=K,
+                    max_steps=10**9,
+                    seed=0,
+                    backend="dense",
+                    compile_dense=True,
+                )
                 runs["compiled"] = B * N * steps / time_flockrl(env, steps)
         if N >= 1000 or B * N * N > 16 * 1000 * 1000:
             env = FlockingEnv(num_envs=B, n_agents=N, history_length=K, max_steps=10**9, seed=0, backend="cell_list")
             runs["cell list"] = B * N * steps / time_flockrl(env, steps)
-        cells = " ".join(f"{runs[k]:12,.0f}" if k in runs else f"{'-':>12}" for k in ("numpy", "dense", "compiled", "cell list"))
+        cells = " ".join(
+            f"{runs[k]:12,.0f}" if k in runs else f"{'-':>12}" for k in ("numpy", "dense", "compiled", "cell list")
+        )
         best = max(v for k, v in runs.items() if k != "numpy")
         ratio = f"{best / runs['numpy']:8.1f}x" if "numpy" in runs else "  (N x N too big for numpy)"
         print(f"{B:>3} {N:>6} {cells}   {ratio}", flush=True)
@@ -119,8 +130,10 @@ def main():
         steps = 20
         rate = N * steps / time_flockrl(env, steps)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-        print(f"  1 {N:>6} cell list {rate:,.0f} agent-steps/s, reset {reset:.2f} s, disc radius {disc:.0f} m, "
-              f"peak memory of this process {peak:.1f} GB")
+        print(
+            f"  1 {N:>6} cell list {rate:,.0f} agent-steps/s, reset {reset:.2f} s, disc radius {disc:.0f} m, "
+            f"peak memory of this process {peak:.1f} GB"
+        )
 
 
 if __name__ == "__main__":

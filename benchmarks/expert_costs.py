@@ -1,6 +1,6 @@
 """The two experts' flocking cost (paper eq. flockcost) on the same initial flocks.
 
-    python benchmarks/expert_costs.py [--episodes 20] [--steps 1000] [--n-agents 100] ...
+python benchmarks/expert_costs.py [--episodes 20] [--steps 1000] [--n-agents 100] ...
 """
 
 from __future__ import annotations
@@ -24,10 +24,20 @@ def main():
     p.add_argument("--dt", type=float, default=0.01)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
-    env = FlockingEnv(num_envs=a.episodes, n_agents=a.n_agents, radius=a.radius, v_init=a.v_init, dt=a.dt,
-                      max_steps=a.steps, history_length=1, seed=a.seed)
-    print(f"{a.episodes} episodes of {a.steps} steps, N={a.n_agents}, R={a.radius}, v_init={a.v_init}, dt={a.dt}, "
-          f"threads={torch.get_num_threads()}")
+    env = FlockingEnv(
+        num_envs=a.episodes,
+        n_agents=a.n_agents,
+        radius=a.radius,
+        v_init=a.v_init,
+        dt=a.dt,
+        max_steps=a.steps,
+        history_length=1,
+        seed=a.seed,
+    )
+    print(
+        f"{a.episodes} episodes of {a.steps} steps, N={a.n_agents}, R={a.radius}, v_init={a.v_init}, dt={a.dt}, "
+        f"threads={torch.get_num_threads()}"
+    )
     for name, policy in [("global expert", GlobalExpert()), ("local expert", LocalExpert())]:
         env.set_seed(a.seed)  # the same initial flocks for both
         start = time.perf_counter()

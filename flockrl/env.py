@@ -14,6 +14,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from flockrl.errors import BadInput
 from flockrl.flocking import aggregate, flock_terms, velocity_variance
 from flockrl.neighbours import NeighbourList, find_pairs, resolve_backend
 from flockrl.scenario import Scenario, make_scenario, require
@@ -64,14 +65,24 @@ class FlockingEnv(EnvBase):
     ):
         if isinstance(scenario, str):
             scenario = make_scenario(
-                scenario, n_agents=n_agents, radius=radius, rho=rho, dt=dt, u_max=u_max,
-                max_steps=max_steps, **scenario_params,
+                scenario,
+                n_agents=n_agents,
+                radius=radius,
+                rho=rho,
+                dt=dt,
+                u_max=u_max,
+                max_steps=max_steps,
+                **scenario_params,
             )
         elif any(v is not None for v in (n_agents, radius, rho, dt, u_max, max_steps)) or scenario_params:
-            raise ValueError("pass parameters to the Scenario object itself, not to FlockingEnv, when giving one")
+            raise BadInput("pass parameters to the Scenario object itself, not to FlockingEnv, when giving one")
         require(isinstance(num_envs, int) and num_envs >= 1, "num_envs", num_envs, "an integer >= 1")
-        require(isinstance(history_length, int) and history_length >= 1, "history_length", history_length,
-                "an integer K >= 1 (K = 1: local features only)")
+        require(
+            isinstance(history_length, int) and history_length >= 1,
+            "history_length",
+            history_length,
+            "an integer K >= 1 (K = 1: local features only)",
+        )
         require(shift in SHIFTS, "shift", shift, f"one of {SHIFTS}")
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self.scenario = scenario
@@ -167,7 +178,7 @@ class FlockingEnv(EnvBase):
         for name, value in tensors.items():
             if not torch.isfinite(value).all():
                 bad = (~torch.isfinite(value)).flatten(1).any(-1).nonzero().flatten().tolist()
-                raise ValueError(f"non-finite {what} {name!r} in flock(s) {bad[:10]}: states and actions must be finite")
+                raise BadInput(f"non-finite {what} {name!r} in flock(s) {bad[:10]}: states and actions must be finite")
 
     def _transition(self, agents: dict[str, Tensor], dt: Tensor) -> tuple[dict[str, Tensor], Tensor]:
         """One step's physics and observation as a pure function of tensors (compiled on request).
@@ -181,12 +192,20 @@ class FlockingEnv(EnvBase):
         if obeys is not None:
             command = command * obeys.unsqueeze(-1)
         state = dict(s.move(agents, command, dt))
-        finite = torch.isfinite(action).all() & torch.isfinite(state["position"]).all() & torch.isfinite(state["velocity"]).all()
+        finite = (
+            torch.isfinite(action).all()
+            & torch.isfinite(state["position"]).all()
+            & torch.isfinite(state["velocity"]).all()
+        )
         for name in s.extra_state:
             state.setdefault(name, agents[name])
         if s.observation_delay:
-            state["past_position"] = torch.cat([agents["past_position"][..., 1:, :], state["position"].unsqueeze(-2)], -2)
-            state["past_velocity"] = torch.cat([agents["past_velocity"][..., 1:, :], state["velocity"].unsqueeze(-2)], -2)
+            state["past_position"] = torch.cat(
+                [agents["past_position"][..., 1:, :], state["position"].unsqueeze(-2)], -2
+            )
+            state["past_velocity"] = torch.cat(
+                [agents["past_velocity"][..., 1:, :], state["velocity"].unsqueeze(-2)], -2
+            )
         state.update(self._observe(*self._observed_state(state), agents["history"]))
         cost = velocity_variance(state["velocity"])
         state["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
@@ -229,8 +248,10 @@ class FlockingEnv(EnvBase):
             state = self.scenario.initial_state(n_new, self.rng, self.device)
         self._check_finite("initial state", position=state["position"], velocity=state["velocity"])
         if tuple(state["position"].shape) != (n_new, N, 2):
-            raise ValueError(f"scenario {self.scenario.name!r} gave positions of shape {tuple(state['position'].shape)}, "
-                             f"expected {(n_new, N, 2)}")
+            raise BadInput(
+                f"scenario {self.scenario.name!r} gave positions of shape {tuple(state['position'].shape)}, "
+                f"expected {(n_new, N, 2)}"
+            )
         if self.scenario.observation_delay:
             d = self.scenario.observation_delay
             state["past_position"] = state["position"].unsqueeze(-2).expand(-1, -1, d, -1).clone()

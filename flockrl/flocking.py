@@ -52,16 +52,19 @@ def flock_terms(
     in_radius = sq_dist < radius * radius
     if link_mask is not None:
         in_radius = in_radius & link_mask
-    inv_sq = torch.where(in_radius | (sq_dist < rho * rho), sq_dist.reciprocal(), 0.0)
     link = in_radius.to(velocity.dtype)
-    w4, w2 = link * inv_sq * inv_sq, link * inv_sq
+    # Each weight is one `where` on its own mask: multiplying a masked weight by its mask again
+    # is what a vectorized torch.compile (inductor, CPU) got wrong here.
+    inv_sq = torch.where(in_radius, sq_dist.reciprocal(), 0.0)  # 1 / s_ij over N_i
     dx, dy = pairs.dx, pairs.dy
-    columns = [w4 * dx, w4 * dy, w2 * dx, w2 * dy]
+    w4 = inv_sq * inv_sq
+    columns = [w4 * dx, w4 * dy, inv_sq * dx, inv_sq * dy]
     same_cutoff = rho == radius and link_mask is None
     if not same_cutoff:
-        in_rho = (sq_dist < rho * rho).to(velocity.dtype)
-        grad = in_rho * (-2.0 * inv_sq * inv_sq + 2.0 * inv_sq)  # grad U = grad * d_ij
-        columns += [grad * dx, grad * dy, link * grad * dx, link * grad * dy]
+        inv_rho = torch.where(sq_dist < rho * rho, sq_dist.reciprocal(), 0.0)
+        grad = -2.0 * inv_rho * inv_rho + 2.0 * inv_rho  # grad U = grad * d_ij, within rho
+        grad_local = torch.where(in_radius, grad, 0.0)
+        columns += [grad * dx, grad * dy, grad_local * dx, grad_local * dy]
     sums = pairs.row_sums(columns)
     sum_d4, sum_d2 = sums[..., 0:2], sums[..., 2:4]
 

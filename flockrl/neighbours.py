@@ -16,12 +16,13 @@ per-pair weights).
 
 from __future__ import annotations
 
-import math
 import warnings
 from typing import Literal
 
 import torch
 from torch import Tensor
+
+from flockrl.errors import BadInput
 
 # The cell list's sums are sparse CSR products, which torch labels beta; they are exact sums.
 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
@@ -42,9 +43,11 @@ class DensePairs:
         x, y = positions[..., 0], positions[..., 1]
         self.dx = x.unsqueeze(-1) - x.unsqueeze(-2)  # d_ij = r_i - r_j, by coordinate
         self.dy = y.unsqueeze(-1) - y.unsqueeze(-2)
-        # i == i is never a pair: an infinite distance drops it from every `s < r^2` test.
+        # i == i is never a pair: the largest finite distance drops it from every `s < r^2` test
+        # (finite, because torch.compile's fast-math code must never meet an inf).
         eye = torch.eye(n, dtype=torch.bool, device=positions.device)
-        self.sq_dist = torch.where(eye, math.inf, self.dx * self.dx + self.dy * self.dy)
+        far = torch.finfo(positions.dtype).max
+        self.sq_dist = torch.where(eye, far, self.dx * self.dx + self.dy * self.dy)
         self.cutoff = cutoff
 
     @property
@@ -85,7 +88,7 @@ class CellStructure:
         cell = cell - cell.view(n_flocks, n_agents, 2).amin(1).index_select(0, flock) + 1
         width, height = (int(e) for e in cell.amax(0) + 2)
         if n_flocks * width * height >= 2**62:
-            raise ValueError(
+            raise BadInput(
                 f"flock spread of {width * cutoff:.3g} x {height * cutoff:.3g} m is too large for "
                 f"the cell list with cells of {cutoff} m; use backend='dense'"
             )
@@ -158,8 +161,9 @@ class CellListPairs:
     skin); every use masks with ``sq_dist < r^2``, r <= cutoff, so the extra pairs add nothing.
     """
 
-    def __init__(self, positions: Tensor, cutoff: float, queries: Tensor | None = None,
-                 structure: CellStructure | None = None):
+    def __init__(
+        self, positions: Tensor, cutoff: float, queries: Tensor | None = None, structure: CellStructure | None = None
+    ):
         *batch, n, _ = positions.shape
         self.batch_shape = torch.Size(batch)
         self.n_agents = n
@@ -228,7 +232,7 @@ Pairs = DensePairs | CellListPairs
 def resolve_backend(backend: str, n_agents: int) -> str:
     """The concrete back-end for ``backend`` at this flock size."""
     if backend not in BACKENDS:
-        raise ValueError(f"backend={backend!r} is not one of {BACKENDS}")
+        raise BadInput(f"backend={backend!r} is not one of {BACKENDS}")
     if backend == "auto":
         return "dense" if n_agents <= DENSE_MAX_AGENTS else "cell_list"
     return backend

@@ -23,6 +23,7 @@ import math
 import torch
 from torch import Tensor
 
+from flockrl.errors import BadInput
 from flockrl.neighbours import CellListPairs, find_pairs
 
 #: Above this flock size ``method="auto"`` redraws offending agents instead of whole flocks: at
@@ -88,7 +89,7 @@ def _whole_flocks(n_flocks, n_agents, disc_radius, radius, min_distance, generat
         acceptance = (n_accepted + 1) / (drawn + 64)
         chunk = int(min(max_chunk, budget - drawn, max(16, 1.5 * (n_flocks - n_accepted) / acceptance)))
         if drawn >= budget:
-            raise ValueError(
+            raise BadInput(
                 f"could not sample {n_flocks} initial flock(s) of n_agents={n_agents} with "
                 f"radius={radius} on a disc of radius {disc_radius:.3g} within {budget} candidate "
                 f"flocks ({n_accepted} met the rule: every agent >= 2 neighbours, none closer than "
@@ -136,7 +137,7 @@ def _agent_redraw(n_flocks, n_agents, disc_radius, radius, min_distance, generat
         degree.index_add_(0, gained, torch.ones_like(gained))
         close = new.sq_dist < min_distance * min_distance
         too_close = torch.maximum(new.index_i[close], new.index_j[close])
-    raise ValueError(
+    raise BadInput(
         f"could not place n_agents={n_agents} with radius={radius} on a disc of radius "
         f"{disc_radius:.3g} in {rounds} rounds of redrawing ({moved.numel()} agents still "
         f"break the rule: >= 2 neighbours, none closer than {min_distance} m); the flock is too "
@@ -161,9 +162,9 @@ def sample_flock_positions(
     max(200,000, 50,000 per flock)), redraw rounds for ``"agent"`` (default 1,000).
     """
     if method not in METHODS:
-        raise ValueError(f"init_method={method!r} is not one of {METHODS}")
+        raise BadInput(f"init_method={method!r} is not one of {METHODS}")
     if n_agents < 3:
-        raise ValueError(f"n_agents={n_agents}: the random flock needs n_agents >= 3 (two neighbours each)")
+        raise BadInput(f"n_agents={n_agents}: the random flock needs n_agents >= 3 (two neighbours each)")
     if method == "auto":
         method = "flock" if n_agents <= WHOLE_FLOCK_MAX_AGENTS else "agent"
     sampler = _whole_flocks if method == "flock" else _agent_redraw

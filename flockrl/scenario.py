@@ -28,6 +28,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+from flockrl.errors import BadInput, PluginError
 from flockrl.flocking import point_mass_step
 
 ENTRY_POINT_GROUP = "flockrl.scenarios"
@@ -57,7 +58,7 @@ class ScenarioConfig:
 def require(ok: bool, name: str, value: Any, allowed: str) -> None:
     """Raise the ValueError every bad parameter gets: its name, its value and what is allowed."""
     if not ok:
-        raise ValueError(f"{name}={value!r} is not allowed: expected {allowed}")
+        raise BadInput(f"{name}={value!r} is not allowed: expected {allowed}")
 
 
 class Scenario:
@@ -99,30 +100,30 @@ class Scenario:
         return {"position": position, "velocity": velocity}
 
 
-def _entry_points() -> dict[str, EntryPoint]:
+def scenario_entry_points() -> dict[str, EntryPoint]:
     return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
 
 
 def available_scenarios() -> list[str]:
     """Names of every installed scenario plugin (whether or not it imports)."""
-    return sorted(_entry_points())
+    return sorted(scenario_entry_points())
 
 
 def load_scenario_class(name: str) -> type[Scenario]:
     """The scenario class registered as ``name``, with a clear error when it cannot be had."""
-    eps = _entry_points()
+    eps = scenario_entry_points()
     if name not in eps:
-        raise ValueError(f"unknown scenario {name!r}; available scenarios: {', '.join(sorted(eps)) or 'none'}")
+        raise BadInput(f"unknown scenario {name!r}; available scenarios: {', '.join(sorted(eps)) or 'none'}")
     ep = eps[name]
     try:
         cls = ep.load()
     except Exception as err:  # a broken plugin must not look like a flockrl bug
-        raise ImportError(
+        raise PluginError(
             f"scenario plugin {name!r} (entry point '{ep.value}' in group {ENTRY_POINT_GROUP!r}) "
             f"failed to import: {type(err).__name__}: {err}"
         ) from err
     if not (isinstance(cls, type) and issubclass(cls, Scenario)):
-        raise TypeError(f"entry point {name!r} = '{ep.value}' is not a flockrl.scenario.Scenario subclass")
+        raise PluginError(f"entry point {name!r} = '{ep.value}' is not a flockrl.scenario.Scenario subclass")
     return cls
 
 
@@ -132,7 +133,7 @@ def make_scenario(name: str = "random_flock", **params: Any) -> Scenario:
     fields = {f.name for f in dataclasses.fields(cls.Config)}
     unknown = sorted(set(params) - fields)
     if unknown:
-        raise ValueError(
+        raise BadInput(
             f"scenario {name!r} has no parameter(s) {unknown}; its parameters are {sorted(fields - {'name'})}"
         )
     given = {k: v for k, v in params.items() if v is not None}

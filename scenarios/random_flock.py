@@ -13,6 +13,7 @@ from flockrl.scenario import Scenario, ScenarioConfig, require
 @dataclass
 class RandomFlockConfig(ScenarioConfig):
     name: str = "random_flock"
+    max_steps: int = 200  # the paper's text; the original code ran 1000 (experiment=reference)
     v_init: float = 3.0  # each velocity component ~ U(-v_init, v_init) ...
     v_bias: float | None = None  # ... plus one per-flock bias ~ U(-v_bias, v_bias); None = v_init
     disc_radius: float | None = None  # None: N^(1/4), the original code's density
@@ -47,4 +48,7 @@ class RandomFlock(Scenario):
             n_flocks, c.n_agents, disc, c.radius, c.min_distance, c.init_method, generator, device, c.init_max_tries
         )
         v_bias = c.v_init if c.v_bias is None else c.v_bias
-        return {"position": position, "velocity": random_velocities(n_flocks, c.n_agents, c.v_init, v_bias, generator, device)}
+        return {
+            "position": position,
+            "velocity": random_velocities(n_flocks, c.n_agents, c.v_init, v_bias, generator, device),
+        }

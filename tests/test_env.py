@@ -192,7 +192,25 @@ def test_non_finite_action_and_unsampleable_start():
     bad = FlockingEnv(n_agents=30, radius=0.2, init_method="flock", init_max_tries=2000)
     with pytest.raises(ValueError, match="could not sample"):
         bad.reset()
-    given = TensorDict({"agents": TensorDict({"position": torch.full((2, 12, 2), float("inf")),
-                                              "velocity": torch.zeros(2, 12, 2)}, [2, 12])}, [2])
+    given = TensorDict(
+        {
+            "agents": TensorDict(
+                {"position": torch.full((2, 12, 2), float("inf")), "velocity": torch.zeros(2, 12, 2)}, [2, 12]
+            )
+        },
+        [2],
+    )
     with pytest.raises(ValueError, match="non-finite initial state 'position'"):
         env.reset(given, set_state=True)
+
+
+@pytest.mark.parametrize("rho", [None, 0.8])
+def test_compiled_step_matches_eager(rho):
+    # torch.compile's vectorized CPU code once summed a masked weight wrongly here: keep a check.
+    eager = FlockingEnv(num_envs=2, n_agents=40, rho=rho, history_length=3, max_steps=30, seed=3)
+    compiled = FlockingEnv(num_envs=2, n_agents=40, rho=rho, history_length=3, max_steps=30, seed=3, compile_dense=True)
+    a = eager.rollout(30, GlobalExpert())
+    b = compiled.rollout(30, GlobalExpert())
+    for key in ["position", "velocity", "history", "expert_action", "local_expert_action"]:
+        scale = float(a["next", "agents", key].abs().max())
+        torch.testing.assert_close(b["next", "agents", key], a["next", "agents", key], rtol=1e-4, atol=1e-5 * scale)

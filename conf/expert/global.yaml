@@ -1,0 +1,5 @@
+# DAgger imitates the global expert (the paper's choice).
+defaults:
+  - /schema/expert/global@_here_
+  - _self_
+name: global

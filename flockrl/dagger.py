@@ -1,0 +1,167 @@
+"""DAgger on TorchRL, for any env: a mixture policy, the beta schedule and a data source.
+
+Nothing here knows about flocking. The mixture runs an expert and a learner (two TensorDict
+policies writing the same action key) and, for each env of the batch and each step, executes the
+expert's action with probability beta and the learner's otherwise. The data source is a TorchRL
+:class:`~torchrl.collectors.Collector` driving that mixture: each iteration yields one ordinary
+TorchRL batch of B whole episodes (one per env), with the expert's label, what the learner
+observed, and which policy acted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
+
+from flockrl.errors import BadInput
+
+EXPERT_ACTED_KEY = "expert_acted"
+
+
+@dataclass
+class BetaSchedule:
+    """beta <- max(beta * decay, minimum) at the start of every episode (the first included)."""
+
+    start: float = 1.0
+    decay: float = 0.993
+    minimum: float = 0.5
+    episodes: int = 0  # episodes started so far
+
+    def __post_init__(self):
+        for name, value in (("start", self.start), ("minimum", self.minimum)):
+            if not 0.0 <= value <= 1.0:
+                raise BadInput(f"beta {name}={value!r} is not allowed: expected a probability in [0, 1]")
+        if not 0.0 < self.decay <= 1.0:
+            raise BadInput(f"beta decay={self.decay!r} is not allowed: expected 0 < decay <= 1")
+
+    def value(self, episode: int) -> float:
+        """beta during episode ``episode`` (0-based)."""
+        return max(self.start * self.decay ** (episode + 1), self.minimum)
+
+    def next(self, n_episodes: int) -> torch.Tensor:
+        """The betas of the next ``n_episodes`` episodes, in order; advances the schedule."""
+        betas = torch.tensor([self.value(self.episodes + k) for k in range(n_episodes)])
+        self.episodes += n_episodes
+        return betas
+
+
+class MixturePolicy(TensorDictModuleBase):
+    """Per env and per step: the expert's action with probability beta, else the learner's.
+
+    Writes ``action_key`` and ``"expert_acted"`` (``[*batch, 1]`` bool); with ``label_key``, also
+    the expert's action, whichever acted. ``beta`` is a buffer of shape ``[*batch]`` (or a
+    scalar), so it travels with the weights to remote collectors.
+    """
+
+    def __init__(
+        self,
+        expert,
+        learner,
+        beta: float | torch.Tensor = 1.0,
+        action_key="action",
+        label_key=None,
+        batch_dims: int = 1,
+        seed: int = 0,
+    ):
+        super().__init__()
+        self.expert, self.learner = expert, learner
+        self.action_key, self.label_key, self.batch_dims = action_key, label_key, batch_dims
+        self.register_buffer("beta", torch.as_tensor(beta, dtype=torch.float32).clone())
+        self.rng = torch.Generator().manual_seed(seed)
+        self.in_keys = sorted(set(expert.in_keys) | set(learner.in_keys), key=str)
+        self.out_keys = [action_key, EXPERT_ACTED_KEY] + ([label_key] if label_key is not None else [])
+
+    def set_beta(self, beta: float | torch.Tensor) -> None:
+        self.beta = torch.as_tensor(beta, dtype=torch.float32, device=self.beta.device).clone()
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size[: self.batch_dims]
+        coin = torch.rand(batch, generator=self.rng).to(self.beta.device)
+        use_expert = coin < self.beta
+        expert_action = self.expert(tensordict.copy()).get(self.action_key)
+        if use_expert.all():
+            action = expert_action
+        else:
+            learner_action = self.learner(tensordict.copy()).get(self.action_key)
+            mask = use_expert.reshape(*batch, *([1] * (expert_action.ndim - len(batch))))
+            action = torch.where(mask, expert_action, learner_action)
+        tensordict.set(self.action_key, action)
+        tensordict.set(EXPERT_ACTED_KEY, use_expert.unsqueeze(-1))
+        if self.label_key is not None:
+            tensordict.set(self.label_key, expert_action)
+        return tensordict
+
+
+class DAggerCollector:
+    """A DAgger data source: each iteration, one batch ``[B, T]`` of B whole episodes.
+
+    Built on :class:`~torchrl.collectors.Collector` (any of its backends through
+    ``collector_kwargs``); beta follows ``schedule`` per episode, each of the B episodes of a
+    round getting its own. The env must end its episodes after ``episode_length`` steps.
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        expert,
+        learner,
+        *,
+        episode_length: int,
+        schedule: BetaSchedule | None = None,
+        action_key="action",
+        label_key=None,
+        seed: int = 0,
+        postproc=None,
+        **collector_kwargs,
+    ):
+        if len(env.batch_size) != 1:
+            raise BadInput(f"DAggerCollector needs an env with one batch dimension, got batch_size={env.batch_size}")
+        if episode_length < 1:
+            raise BadInput(f"episode_length={episode_length!r} is not allowed: expected >= 1 steps")
+        self.num_envs = env.batch_size[0]
+        self.episode_length = episode_length
+        self.schedule = schedule or BetaSchedule()
+        self.mixture = MixturePolicy(expert, learner, torch.ones(self.num_envs), action_key, label_key, seed=seed)
+        self.collector = Collector(
+            env,
+            self.mixture,
+            frames_per_batch=self.num_envs * episode_length,
+            total_frames=-1,
+            postproc=postproc,
+            auto_register_policy_transforms=False,
+            **collector_kwargs,
+        )
+        self._iterator = None
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        return self
+
+    def __next__(self) -> TensorDictBase:
+        betas = self.schedule.next(self.num_envs)
+        self.mixture.set_beta(betas)
+        self.collector.update_policy_weights_()
+        if self._iterator is None:
+            self._iterator = iter(self.collector)
+        batch = next(self._iterator)
+        batch.set("beta", betas.reshape(-1, 1, 1).expand(*batch.batch_size, 1).to(batch.device))
+        return batch
+
+    def shutdown(self) -> None:
+        self.collector.shutdown()
+
+    @property
+    def episodes(self) -> int:
+        return self.schedule.episodes
+
+
+def rounds_for(episodes: int, num_envs: int) -> int:
+    """DAgger rounds that cover ``episodes`` episodes with ``num_envs`` per round."""
+    return math.ceil(episodes / num_envs)

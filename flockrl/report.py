@@ -1,0 +1,137 @@
+"""flockrl-report: a multirun directory -> a markdown and CSV table and the paper-style figure.
+
+    flockrl-report outputs/multirun/2026-12-12_10-00-00
+    flockrl-report DIR --x scenario.v_init --title "initial velocity"
+
+Every job directory holds ``results.json`` and Hydra's ``.hydra/overrides.yaml``. The parameters
+that differ between jobs are the sweep; the figure puts one of them on the x axis (``--x``, by
+default the swept parameter other than policy.K with the most values) and draws one line per
+controller: the learned policy once per value of the other swept parameters (GNN K = 1, 2, ...)
+and each expert once (experts do not depend on the policy's parameters; jobs that share an x
+value evaluated them on the same flocks, so their means are averaged).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import yaml
+
+from flockrl.errors import BadInput
+from flockrl.plots import plt
+
+POLICY_KEYS = ("policy.",)
+
+
+def load_jobs(root: Path) -> list[dict]:
+    jobs = []
+    for result in sorted(root.rglob("results.json")):
+        overrides_file = result.parent / ".hydra" / "overrides.yaml"
+        overrides = yaml.safe_load(overrides_file.read_text()) if overrides_file.is_file() else []
+        params = {}
+        for item in overrides or []:
+            key, _, value = item.lstrip("+~").partition("=")
+            params[key] = yaml.safe_load(value) if value else value
+        jobs.append({"dir": result.parent, "params": params, "results": json.loads(result.read_text())})
+    return jobs
+
+
+def swept(jobs: list[dict]) -> list[str]:
+    keys = sorted({k for j in jobs for k in j["params"]})
+    return [k for k in keys if len({json.dumps(j["params"].get(k)) for j in jobs}) > 1]
+
+
+def _label(value) -> str:
+    return json.dumps(value) if isinstance(value, (list, dict)) else str(value)
+
+
+def table(jobs: list[dict], keys: list[str]) -> tuple[list[str], list[list[str]]]:
+    controllers = list(dict.fromkeys(c for j in jobs for c in j["results"]["controllers"]))
+    header = keys + [f"{c} cost" for c in controllers] + ["train s"]
+    rows = []
+    for j in jobs:
+        res = j["results"]["controllers"]
+        cells = [_label(j["params"].get(k, "")) for k in keys]
+        cells += [f"{res[c]['cost_mean']:.4g} ± {res[c]['cost_std']:.3g}" if c in res else "" for c in controllers]
+        cells.append(f"{j['results'].get('train_seconds', float('nan')):.0f}")
+        rows.append(cells)
+    return header, rows
+
+
+def figure(jobs: list[dict], keys: list[str], x_key: str | None, path: Path, title: str) -> Path | None:
+    numeric = [k for k in keys if all(isinstance(j["params"].get(k), (int, float)) for j in jobs)]
+    if x_key is None:
+        candidates = [k for k in numeric if not k.startswith(POLICY_KEYS)] or numeric
+        if not candidates:
+            return None
+        x_key = max(candidates, key=lambda k: len({j["params"][k] for j in jobs}))
+    lines: dict[str, dict[float, list[tuple[float, float]]]] = defaultdict(lambda: defaultdict(list))
+    others = [k for k in keys if k != x_key]
+    for j in jobs:
+        x = j["params"].get(x_key)
+        for name, r in j["results"]["controllers"].items():
+            if name.endswith("_expert"):
+                label = name.replace("_", " ")
+            else:
+                label = " ".join([name.upper()] + [f"{k.split('.')[-1]}={_label(j['params'].get(k))}" for k in others])
+            lines[label][x].append((r["cost_mean"], r["cost_std"]))
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for label, points in sorted(lines.items(), key=lambda item: (item[0].endswith("expert"), item[0])):
+        xs = sorted(points)
+        means = [sum(m for m, _ in points[x]) / len(points[x]) for x in xs]
+        stds = [sum(s for _, s in points[x]) / len(points[x]) for x in xs]
+        style = (
+            {"linestyle": "--", "color": "tab:green" if "global" in label else "tab:red"} if "expert" in label else {}
+        )
+        ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, label=label, **style)
+    ax.set(xlabel=x_key, ylabel="cost (mean over test episodes)", yscale="log", title=title or f"cost against {x_key}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def report(root: Path, x_key: str | None = None, title: str = "") -> dict:
+    jobs = load_jobs(root)
+    if not jobs:
+        raise BadInput(f"no results.json under {root}: give a flockrl-train or flockrl-eval (multi)run directory")
+    keys = swept(jobs)
+    if x_key is not None and x_key not in keys:
+        raise BadInput(f"--x {x_key!r} is not a swept parameter of {root}; swept: {keys or 'none'}")
+    header, rows = table(jobs, keys)
+    md = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    md += ["| " + " | ".join(r) + " |" for r in rows]
+    (root / "report.md").write_text("\n".join(md) + "\n")
+    with open(root / "report.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        writer.writerows(rows)
+    fig = figure(jobs, keys, x_key, root / "report.png", title)
+    print("\n".join(md))
+    print(f"\nwrote {root / 'report.md'}, {root / 'report.csv'}" + (f", {fig}" if fig else ""))
+    return {"jobs": len(jobs), "swept": keys, "figure": fig}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="flockrl-report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("directory", type=Path, help="a Hydra multirun directory (or any directory of runs)")
+    parser.add_argument("--x", dest="x_key", default=None, help="the swept parameter for the x axis")
+    parser.add_argument("--title", default="", help="the figure's title")
+    args = parser.parse_args(argv)
+    try:
+        report(args.directory, args.x_key, args.title)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"flockrl-report: error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

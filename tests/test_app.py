@@ -1,0 +1,103 @@
+"""The Hydra apps as a user runs them: flockrl-train, flockrl-eval, multirun and flockrl-report."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from flockrl.env import FlockingEnv
+from flockrl.policy import AggregationGNN
+
+BIN = Path(sys.executable).parent
+TINY = ["compile=false", "trainer.episodes=4", "collector.num_envs=2", "scenario.n_agents=20", "scenario.max_steps=20",
+        "trainer.updates_per_episode=5", "trainer.eval_every=2", "trainer.eval_episodes=2", "eval.episodes=3"]
+
+
+def run(tool, *args, ok=True):
+    proc = subprocess.run([str(BIN / tool), *args], capture_output=True, text=True, timeout=600)
+    if ok and proc.returncode != 0:
+        raise AssertionError(f"{tool} {' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train")
+    run("flockrl-train", *TINY, f"hydra.run.dir={out}")
+    return out
+
+
+def test_train_writes_checkpoint_metrics_results_and_plots(trained):
+    rows = [json.loads(line) for line in (trained / "metrics.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows] == [2, 4]
+    assert rows[0]["beta"] == pytest.approx((0.993 + 0.993**2) / 2, rel=1e-5)
+    assert all(r["loss"] > 0 and "eval_cost" in r for r in rows)
+    results = json.loads((trained / "results.json").read_text())
+    assert set(results["controllers"]) == {"gnn", "local_expert", "global_expert"}
+    assert results["eval"] == {"episodes": 3, "steps": 20, "seed": 1234}
+    assert len(results["controllers"]["gnn"]["costs"]) == 3
+    assert len(results["controllers"]["gnn"]["velocity_difference_mean"]) == 21
+    for png in ("costs.png", "curves.png", "snapshots.png"):
+        assert (trained / "plots" / png).stat().st_size > 10_000
+    ckpt = torch.load(trained / "checkpoint.pt", weights_only=True)
+    assert ckpt["policy"]["arch"] == {"K": 3, "hidden": [32, 32], "activation": "tanh"}
+    assert ckpt["config"]["scenario"]["n_agents"] == 20 and ckpt["episode"] == 4
+
+
+def test_eval_a_checkpoint_elsewhere_on_the_same_flocks(trained, tmp_path):
+    run("flockrl-eval", f"checkpoint={trained / 'checkpoint.pt'}", "compile=false", "scenario.n_agents=30",
+        "scenario.v_init=2", "eval.episodes=2", "scenario.max_steps=10", f"hydra.run.dir={tmp_path}")
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["scenario"]["n_agents"] == 30 and results["policy"]["K"] == 3
+    # An expert evaluated alone sees the very flocks it saw beside the policy.
+    alone = tmp_path / "alone"
+    run("flockrl-eval", "policy=local_expert", "eval.baselines=[]", "compile=false", "scenario.n_agents=30",
+        "scenario.v_init=2", "eval.episodes=2", "scenario.max_steps=10", f"hydra.run.dir={alone}")
+    again = json.loads((alone / "results.json").read_text())["controllers"]
+    assert list(again) == ["local_expert"]
+    assert again["local_expert"]["costs"] == results["controllers"]["local_expert"]["costs"]
+
+
+def test_resume_continues_from_the_checkpoint(trained, tmp_path):
+    run("flockrl-train", *TINY, "trainer.episodes=6", f"trainer.resume={trained / 'checkpoint.pt'}",
+        f"hydra.run.dir={tmp_path}")
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows] == [6]
+    assert rows[0]["buffer_steps"] == 6 * 20  # the buffer came back with the checkpoint
+    assert rows[0]["beta"] == pytest.approx((0.993**5 + 0.993**6) / 2, rel=1e-5)
+
+
+def test_multirun_and_report(tmp_path):
+    run("flockrl-train", "-m", "policy.K=1,2", *TINY, f"hydra.sweep.dir={tmp_path}")
+    proc = run("flockrl-report", str(tmp_path))
+    assert "| policy.K | gnn cost | local_expert cost | global_expert cost | train s |" in proc.stdout
+    csv = (tmp_path / "report.csv").read_text().splitlines()
+    assert len(csv) == 3 and csv[1].startswith("1,") and csv[2].startswith("2,")
+    assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
+def test_bad_input_gets_clear_errors(trained, tmp_path):
+    p = run("flockrl-train", "policy=foo", ok=False)
+    assert p.returncode != 0 and "Could not find 'policy/foo'" in p.stderr and "gnn" in p.stderr
+    p = run("flockrl-train", "trainer.bogus=1", ok=False)
+    assert p.returncode != 0 and "bogus" in p.stderr
+    p = run("flockrl-eval", f"checkpoint={trained / 'checkpoint.pt'}", "policy.K=4", "compile=false", ok=False)
+    assert p.returncode == 2 and "trained with policy.K=3 but policy.K=4 was asked" in p.stderr
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes((trained / "checkpoint.pt").read_bytes()[:500])
+    p = run("flockrl-eval", f"checkpoint={corrupt}", "compile=false", ok=False)
+    assert p.returncode == 2 and "is not a readable flockrl checkpoint" in p.stderr
+    p = run("flockrl-eval", "compile=false", ok=False)
+    assert p.returncode == 2 and "policy=gnn needs checkpoint=PATH" in p.stderr
+    p = run("flockrl-train", "policy=global_expert", "compile=false", ok=False)
+    assert p.returncode == 2 and "has nothing to train" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_policy_refuses_a_history_of_another_length():
+    env = FlockingEnv(n_agents=10, history_length=4, seed=0)
+    with pytest.raises(ValueError, match=r"built for K=3 but the history .* \(K=4\): build the env with history_length=3"):
+        AggregationGNN(K=3)(env.reset())
