@@ -106,6 +106,7 @@ class DAggerCollector:
     Built on :class:`~torchrl.collectors.Collector` (any of its backends through
     ``collector_kwargs``); beta follows ``schedule`` per episode, each of the B episodes of a
     round getting its own. The env must end its episodes after ``episode_length`` steps.
+    ``action_key`` defaults to the env's.
     """
 
     def __init__(
@@ -116,7 +117,7 @@ class DAggerCollector:
         *,
         episode_length: int,
         schedule: BetaSchedule | None = None,
-        action_key="action",
+        action_key=None,
         label_key=None,
         seed: int = 0,
         postproc=None,
@@ -129,6 +130,7 @@ class DAggerCollector:
         self.num_envs = env.batch_size[0]
         self.episode_length = episode_length
         self.schedule = schedule or BetaSchedule()
+        action_key = env.action_key if action_key is None else action_key
         self.mixture = MixturePolicy(expert, learner, torch.ones(self.num_envs), action_key, label_key, seed=seed)
         self.collector = Collector(
             env,
