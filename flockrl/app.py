@@ -13,6 +13,7 @@ buffer, for resuming), ``results.json`` and the plots under ``plots/``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import logging
@@ -36,7 +37,7 @@ from flockrl.evaluate import evaluate, evaluate_controller
 from flockrl.experts import GLOBAL_EXPERT_KEY, LOCAL_EXPERT_KEY, GlobalExpert, LocalExpert
 from flockrl.imitation import ImitationLearner
 from flockrl.policy import ACTION_KEY, HISTORY_KEY, AggregationGNN
-from flockrl.scenario import make_scenario
+from flockrl.scenario import Scenario, make_scenario
 
 CONFIG_PATH = "pkg://flockrl_conf"
 CHECKPOINT_FORMAT = 1
@@ -45,13 +46,15 @@ EXPERT_POLICIES = {"global_expert": GlobalExpert, "local_expert": LocalExpert}
 
 
 # ------------------------------------------------------------------------------ building
+def scenario_from(cfg: DictConfig, **overrides) -> Scenario:
+    """The configured scenario, validated (a broken plugin or a bad value fails here, first)."""
+    return make_scenario(**{**OmegaConf.to_container(cfg.scenario, resolve=True), **overrides})
+
+
 def make_env(
     cfg: DictConfig, num_envs: int, K: int, shift: str = "mean", max_steps: int | None = None, seed: int | None = None
 ) -> FlockingEnv:
-    params = OmegaConf.to_container(cfg.scenario, resolve=True)
-    if max_steps is not None:
-        params["max_steps"] = max_steps
-    scenario = make_scenario(**params)
+    scenario = scenario_from(cfg, **({} if max_steps is None else {"max_steps": max_steps}))
     return FlockingEnv(
         scenario,
         num_envs=num_envs,
@@ -142,7 +145,8 @@ def asked_policy_keys() -> set[str]:
 # ---------------------------------------------------------------------------- evaluation
 def run_evaluation(cfg: DictConfig, name: str, policy, K: int, shift: str, out: Path) -> dict:
     """Evaluate ``policy`` and the baselines on the same flocks; write results.json and plots."""
-    steps = cfg.eval.steps or cfg.scenario.max_steps
+    scenario = scenario_from(cfg)
+    steps = cfg.eval.steps or scenario.config.max_steps
     controllers = {name: (policy, K)}
     for baseline in cfg.eval.baselines:
         if baseline not in EXPERT_POLICIES:
@@ -154,7 +158,7 @@ def run_evaluation(cfg: DictConfig, name: str, policy, K: int, shift: str, out: 
         return make_env(cfg, cfg.eval.episodes, k, shift, max_steps=steps, seed=cfg.eval.seed)
 
     results = evaluate(controllers, env_for, steps, cfg.eval.seed, tuple(cfg.eval.snapshot_steps))
-    scenario = OmegaConf.to_container(cfg.scenario, resolve=True)
+    scenario = dataclasses.asdict(scenario.config)
     summary = {
         "scenario": scenario,
         "policy": {"name": name, "K": K, "shift": shift},
@@ -188,6 +192,7 @@ def print_table(summary: dict) -> None:
 # ------------------------------------------------------------------------------ training
 def train(cfg: DictConfig) -> dict:
     setup_torch(cfg)
+    scenario_from(cfg)
     out = output_dir()
     if cfg.policy.name != "gnn":
         raise BadInput(
@@ -293,6 +298,7 @@ def resume(
 
 def evaluate_app(cfg: DictConfig) -> dict:
     setup_torch(cfg)
+    scenario_from(cfg)
     out = output_dir()
     if cfg.policy.name == "gnn":
         if cfg.checkpoint is None:

@@ -1,6 +1,6 @@
 """The Hydra config schemas: one dataclass per config group option, registered in ConfigStore.
 
-Each YAML file under ``conf/<group>/`` extends its schema (``defaults: [/schema/<group>/<name>@_here_]``),
+Each YAML file under ``conf/<group>/`` extends its schema (``defaults: [/<group>_<name>_schema@_here_]``),
 so a wrong key or type fails at start with Hydra's message. Scenario configs come from the
 scenario plugins themselves: every entry point of ``flockrl.scenarios`` stores its ``Config``
 dataclass as ``scenario/<name>``.
@@ -110,7 +110,7 @@ def register_configs() -> dict[str, str]:
     cs.store(name="app_schema", node=AppConfig)
     for group, options in SCHEMAS.items():
         for name, schema in options.items():
-            cs.store(group=f"schema/{group}", name=name, node=schema)
+            cs.store(name=f"{group}_{name}_schema", node=schema)  # not a group: kept out of --help
     broken = {}
     for name, ep in sorted(scenario_entry_points().items()):
         try:

@@ -199,13 +199,10 @@ class FlockingEnv(EnvBase):
         )
         for name in s.extra_state:
             state.setdefault(name, agents[name])
-        if s.observation_delay:
-            state["past_position"] = torch.cat(
-                [agents["past_position"][..., 1:, :], state["position"].unsqueeze(-2)], -2
-            )
-            state["past_velocity"] = torch.cat(
-                [agents["past_velocity"][..., 1:, :], state["velocity"].unsqueeze(-2)], -2
-            )
+        if s.observation_delay:  # the d states before this one, oldest first: the oldest is seen
+            for key in ("position", "velocity"):
+                past = agents[f"past_{key}"]
+                state[f"past_{key}"] = torch.cat([past[..., 1:, :], agents[key].unsqueeze(-2)], -2)
         state.update(self._observe(*self._observed_state(state), agents["history"]))
         cost = velocity_variance(state["velocity"])
         state["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)

@@ -62,18 +62,23 @@ def require(ok: bool, name: str, value: Any, allowed: str) -> None:
 
 
 class Scenario:
-    """Base class of a scenario plugin; see the module docstring for what it decides."""
+    """Base class of a scenario plugin; see the module docstring for what it decides.
+
+    A plugin is one class: ``name``, ``Config`` and :meth:`initial_state`; the other hooks
+    have the paper's defaults. The three attributes below are class defaults that ``__init__``
+    may set per instance from the config (e.g. a vehicle model chosen by a parameter).
+    """
 
     name: ClassVar[str]
     Config: ClassVar[type[ScenarioConfig]] = ScenarioConfig
     #: The policy and the experts see positions and velocities divided by l and their command
     #: is multiplied by l: ``u = l * pi(x / l)``.
-    command_scale: ClassVar[float] = 1.0
+    command_scale: float = 1.0
     #: Observations (features, graph, experts) are computed from the state this many steps ago.
-    observation_delay: ClassVar[int] = 0
+    observation_delay: int = 0
     #: Per-agent state the scenario carries besides position and velocity: name -> (trailing
     #: shape, dtype). It lives under ("agents", name) in the env's tensordicts.
-    extra_state: ClassVar[dict[str, tuple[tuple[int, ...], torch.dtype]]] = {}
+    extra_state: dict[str, tuple[tuple[int, ...], torch.dtype]] = {}
 
     def __init__(self, config: ScenarioConfig):
         self.config = config
@@ -87,7 +92,10 @@ class Scenario:
         return torch.full((n_flocks,), self.config.dt, device=device)
 
     def obeys_commands(self, state: Any) -> Tensor | None:
-        """``[B, N]`` bool of the agents that apply their command (None: all of them)."""
+        """``[B, N]`` bool of the agents that apply their command (None: all of them).
+
+        ``state`` holds the ("agents", ...) entries of the current step.
+        """
         return None
 
     def move(self, state: Any, command: Tensor, dt: Tensor) -> dict[str, Tensor]:

@@ -12,8 +12,17 @@ from flockrl.env import FlockingEnv
 from flockrl.policy import AggregationGNN
 
 BIN = Path(sys.executable).parent
-TINY = ["compile=false", "trainer.episodes=4", "collector.num_envs=2", "scenario.n_agents=20", "scenario.max_steps=20",
-        "trainer.updates_per_episode=5", "trainer.eval_every=2", "trainer.eval_episodes=2", "eval.episodes=3"]
+TINY = [
+    "compile=false",
+    "trainer.episodes=4",
+    "collector.num_envs=2",
+    "scenario.n_agents=20",
+    "scenario.max_steps=20",
+    "trainer.updates_per_episode=5",
+    "trainer.eval_every=2",
+    "trainer.eval_episodes=2",
+    "eval.episodes=3",
+]
 
 
 def run(tool, *args, ok=True):
@@ -48,22 +57,61 @@ def test_train_writes_checkpoint_metrics_results_and_plots(trained):
 
 
 def test_eval_a_checkpoint_elsewhere_on_the_same_flocks(trained, tmp_path):
-    run("flockrl-eval", f"checkpoint={trained / 'checkpoint.pt'}", "compile=false", "scenario.n_agents=30",
-        "scenario.v_init=2", "eval.episodes=2", "scenario.max_steps=10", f"hydra.run.dir={tmp_path}")
+    run(
+        "flockrl-eval",
+        f"checkpoint={trained / 'checkpoint.pt'}",
+        "compile=false",
+        "scenario.n_agents=30",
+        "scenario.v_init=2",
+        "eval.episodes=2",
+        "scenario.max_steps=10",
+        f"hydra.run.dir={tmp_path}",
+    )
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["scenario"]["n_agents"] == 30 and results["policy"]["K"] == 3
     # An expert evaluated alone sees the very flocks it saw beside the policy.
     alone = tmp_path / "alone"
-    run("flockrl-eval", "policy=local_expert", "eval.baselines=[]", "compile=false", "scenario.n_agents=30",
-        "scenario.v_init=2", "eval.episodes=2", "scenario.max_steps=10", f"hydra.run.dir={alone}")
+    run(
+        "flockrl-eval",
+        "policy=local_expert",
+        "eval.baselines=[]",
+        "compile=false",
+        "scenario.n_agents=30",
+        "scenario.v_init=2",
+        "eval.episodes=2",
+        "scenario.max_steps=10",
+        f"hydra.run.dir={alone}",
+    )
     again = json.loads((alone / "results.json").read_text())["controllers"]
     assert list(again) == ["local_expert"]
     assert again["local_expert"]["costs"] == results["controllers"]["local_expert"]["costs"]
 
 
+@pytest.mark.parametrize("scenario", ["leaders", "grid_radial", "quadrotor_lite"])
+def test_transfer_to_other_scenarios(trained, tmp_path, scenario):
+    run(
+        "flockrl-eval",
+        f"checkpoint={trained / 'checkpoint.pt'}",
+        f"scenario={scenario}",
+        "scenario.n_agents=20",
+        "scenario.max_steps=10",
+        "eval.episodes=2",
+        "compile=false",
+        f"hydra.run.dir={tmp_path}",
+    )
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["scenario"]["name"] == scenario
+    assert all(r["cost_mean"] > 0 for r in results["controllers"].values())
+
+
 def test_resume_continues_from_the_checkpoint(trained, tmp_path):
-    run("flockrl-train", *TINY, "trainer.episodes=6", f"trainer.resume={trained / 'checkpoint.pt'}",
-        f"hydra.run.dir={tmp_path}")
+    run(
+        "flockrl-train",
+        *TINY,
+        "trainer.episodes=6",
+        f"trainer.resume={trained / 'checkpoint.pt'}",
+        f"hydra.run.dir={tmp_path}",
+    )
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["episode"] for r in rows] == [6]
     assert rows[0]["buffer_steps"] == 6 * 20  # the buffer came back with the checkpoint
@@ -99,5 +147,7 @@ def test_bad_input_gets_clear_errors(trained, tmp_path):
 
 def test_policy_refuses_a_history_of_another_length():
     env = FlockingEnv(n_agents=10, history_length=4, seed=0)
-    with pytest.raises(ValueError, match=r"built for K=3 but the history .* \(K=4\): build the env with history_length=3"):
+    with pytest.raises(
+        ValueError, match=r"built for K=3 but the history .* \(K=4\): build the env with history_length=3"
+    ):
         AggregationGNN(K=3)(env.reset())

@@ -1,4 +1,4 @@
 # DAgger rounds on TorchRL's Collector: B flocks per round, beta decayed per episode.
 defaults:
-  - /schema/collector/dagger@_here_
+  - /collector_dagger_schema@_here_
   - _self_

@@ -1,4 +1,4 @@
 # 20 test episodes, the same flocks for every controller.
 defaults:
-  - /schema/eval/default@_here_
+  - /eval_default_schema@_here_
   - _self_

@@ -1,5 +1,5 @@
 # DAgger imitates the global expert (the paper's choice).
 defaults:
-  - /schema/expert/global@_here_
+  - /expert_global_schema@_here_
   - _self_
 name: global

@@ -1,5 +1,5 @@
 # DAgger imitates the local expert.
 defaults:
-  - /schema/expert/local@_here_
+  - /expert_local_schema@_here_
   - _self_
 name: local

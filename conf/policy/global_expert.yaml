@@ -1,5 +1,5 @@
 # The clairvoyant centralized controller (evaluation only: there is nothing to train).
 defaults:
-  - /schema/policy/global_expert@_here_
+  - /policy_global_expert_schema@_here_
   - _self_
 name: global_expert

@@ -1,4 +1,4 @@
 # The delayed aggregation GNN (the paper's default: K = 3, two hidden layers of 32, tanh).
 defaults:
-  - /schema/policy/gnn@_here_
+  - /policy_gnn_schema@_here_
   - _self_

@@ -1,5 +1,5 @@
 # The decentralized controller over the neighbours N_i (evaluation only).
 defaults:
-  - /schema/policy/local_expert@_here_
+  - /policy_local_expert_schema@_here_
   - _self_
 name: local_expert

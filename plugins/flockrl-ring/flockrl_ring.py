@@ -1,0 +1,45 @@
+"""A ring of agents, each flying tangentially: the flock must stop rotating and agree.
+
+An example of a third-party flockrl scenario: one file with its config, registered by the
+entry point in this package's pyproject.toml. ``pip install plugins/flockrl-ring``, then
+``flockrl-train scenario=ring scenario.speed=2``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from flockrl.scenario import Scenario, ScenarioConfig, require
+
+
+@dataclass
+class RingConfig(ScenarioConfig):
+    name: str = "ring"  # must be the entry point's name
+    n_agents: int = 60
+    max_steps: int = 200
+    spacing: float = 0.8  # m between ring neighbours (< R: each agent hears its two neighbours)
+    speed: float = 2.0  # m/s, tangential
+    jitter: float = 0.2  # m/s, random per velocity component
+
+    def __post_init__(self):
+        super().__post_init__()
+        require(self.spacing > 0, "spacing", self.spacing, "a spacing > 0")
+        require(self.speed >= 0 and self.jitter >= 0, "speed", self.speed, "speeds >= 0")
+
+
+class Ring(Scenario):
+    name = "ring"
+    Config = RingConfig
+
+    def initial_state(self, n_flocks, generator, device):
+        c = self.config
+        radius = c.n_agents * c.spacing / (2 * math.pi)
+        angle = torch.arange(c.n_agents, device=device) * (2 * math.pi / c.n_agents)
+        rim = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+        tangent = torch.stack([-torch.sin(angle), torch.cos(angle)], -1)
+        position = (radius * rim).expand(n_flocks, -1, -1).clone()
+        noise = c.jitter * torch.randn(n_flocks, c.n_agents, 2, generator=generator, device=device)
+        return {"position": position, "velocity": c.speed * tangent + noise}
