@@ -2,7 +2,8 @@
 
 Each :class:`Agent` holds only its own aggregation sequence z_i. At every step it
 
-1. receives the sequences z_j(n-1) its current neighbours sent at the previous step,
+1. receives the sequences z_j(n-1) its current neighbours sent at the previous step (through a
+   :class:`~flockrl.comms.Channel`, when one is given: lost, late or never sent),
 2. shifts them one slot: y_k,i = S_n applied to the neighbours' slot k-1 (their mean or sum),
 3. observes its local features x_i from what it senses of its neighbours,
 4. sets z_i = [x_i; y_1; ...; y_K-1], acts u_i = pi(z_i), and transmits z_i.
@@ -17,6 +18,8 @@ from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
+
+from flockrl.comms import Channel, link_uniform
 
 
 class Agent:
@@ -51,6 +54,23 @@ class Agent:
         return z
 
 
+def packet_arrives(channel: Channel | None, key: int, i: int, j: int, step: int, sender_failed: bool) -> bool:
+    """Whether j's packet of ``step`` reaches i: the channel's rule for one link, one step."""
+    if channel is None:
+        return True
+    if sender_failed:
+        return False
+    c = channel.config
+    if c.loss == 0:
+        return True
+    k, ii, jj = (torch.tensor(v, dtype=torch.int64) for v in (key, i, j))
+    t = torch.tensor(step, dtype=torch.int64)
+    if c.burst_length > 1:
+        phase = int(link_uniform(k, ii, jj, torch.tensor(0)) * c.burst_length)
+        t = torch.tensor((step + phase) // c.burst_length + 2**31)
+    return float(link_uniform(k, ii, jj, t)) >= c.loss
+
+
 def run_decentralized(
     positions: Tensor,
     velocities: Tensor,
@@ -58,24 +78,44 @@ def run_decentralized(
     history_length: int,
     shift: str = "mean",
     policy: Callable[[Tensor], Tensor] | None = None,
+    channel: Channel | None = None,
+    comms_key: int = 0,
+    fails: Sequence[bool] | None = None,
 ) -> tuple[Tensor, Tensor | None]:
     """Replay one flock's trajectory ``[T, N, 2]`` through N independent agents.
 
     Returns every agent's sequence at every step, ``[T, N, K, 6]``, and, with a ``policy`` that
     maps one z_i ``[K, 6]`` to one u_i ``[2]``, the actions ``[T, N, 2]`` the agents would take.
+    With a ``channel`` (and the flock's ``comms_key`` and planned failures ``fails``), each agent
+    hears, from each neighbour, the newest packet that reached it: (position, velocity, previous
+    sequence) sent ``channel.delay`` steps ago, unless lost or its sender has failed; it counts j
+    as a neighbour when the position j reported is within R of its own.
     """
     T, N, _ = positions.shape
-    agents = [Agent(history_length, shift) for _ in range(N)]
-    sent: list[Tensor] = [torch.zeros(history_length, 6, dtype=positions.dtype) for _ in range(N)]
-    history = torch.zeros(T, N, history_length, 6, dtype=positions.dtype)
+    K = history_length
+    delay = channel.delay if channel is not None else 0
+    fail_step = channel.config.fail_step if channel is not None else 0
+    fails = [False] * N if fails is None else [bool(f) for f in fails]
+    agents = [Agent(K, shift) for _ in range(N)]
+    previous = [torch.zeros(K, 6, dtype=positions.dtype) for _ in range(N)]  # what each sent last step
+    sent: list[list[tuple[Tensor, Tensor, Tensor]]] = [[] for _ in range(N)]  # every packet, in order
+    history = torch.zeros(T, N, K, 6, dtype=positions.dtype)
     actions = torch.zeros(T, N, 2, dtype=positions.dtype) if policy is not None else None
     for n in range(T):
         r, v = positions[n], velocities[n]
+        for j in range(N):
+            sent[j].append((r[j], v[j], previous[j]))
         for i, agent in enumerate(agents):
-            near = [j for j in range(N) if j != i and float((r[i] - r[j]) @ (r[i] - r[j])) < radius**2]
-            x_i = agent.features(r[i], v[i], [(r[j], v[j]) for j in near])
-            history[n, i] = agent.update(x_i, [sent[j] for j in near])
+            neighbours, inbox = [], []
+            for j in range(N):
+                r_j, v_j, z_j = sent[j][max(0, n - delay)]
+                d = r[i] - r_j
+                failed = fails[j] and n >= fail_step
+                if j != i and float(d @ d) < radius**2 and packet_arrives(channel, comms_key, i, j, n, failed):
+                    neighbours.append((r_j, v_j))
+                    inbox.append(z_j)
+            history[n, i] = agent.update(agent.features(r[i], v[i], neighbours), inbox)
             if policy is not None:
                 actions[n, i] = policy(agent.z)
-        sent = [agent.z for agent in agents]  # transmitted after everyone has updated
+        previous = [agent.z for agent in agents]  # transmitted after everyone has updated
     return history, actions

@@ -14,8 +14,9 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from flockrl.comms import Channel, CommsConfig
 from flockrl.errors import BadInput
-from flockrl.flocking import aggregate, flock_terms, velocity_variance
+from flockrl.flocking import aggregate, flock_terms, global_expert_action, velocity_variance
 from flockrl.neighbours import NeighbourList, find_pairs, resolve_backend
 from flockrl.scenario import Scenario, make_scenario, require
 
@@ -38,6 +39,8 @@ class FlockingEnv(EnvBase):
         backend: neighbour back-end, ``"auto"``, ``"dense"`` or ``"cell_list"``.
         compile_dense: ``torch.compile`` the dense step (about 10x faster at B = 64, N = 100 on CPU,
             after a one-off compilation of ~20 s per shape). The cell list does not compile.
+        comms: the radio between neighbours (:class:`~flockrl.comms.CommsConfig`: loss, delay,
+            failures); None is the ideal channel.
         device: where the flocks live. seed: the env's own random stream.
         **scenario_params: the scenario's own parameters (``v_init``, ``v_bias``, ...).
     """
@@ -59,6 +62,7 @@ class FlockingEnv(EnvBase):
         shift: str = "mean",
         backend: str = "auto",
         compile_dense: bool = False,
+        comms: CommsConfig | None = None,
         device: str | torch.device = "cpu",
         seed: int | None = None,
         **scenario_params,
@@ -95,14 +99,15 @@ class FlockingEnv(EnvBase):
         self.backend = resolve_backend(backend, cfg.n_agents)
         cutoff = max(self.radius, self.rho) / scenario.command_scale
         self._neighbours = NeighbourList(cutoff, NEIGHBOUR_SKIN * cutoff) if self.backend == "cell_list" else None
-        self._step_inputs = ["action", "position", "velocity", "history", *scenario.extra_state]
-        if scenario.observation_delay:
-            self._step_inputs += ["past_position", "past_velocity"]
+        self.channel = None if comms is None else Channel(comms)
+        self._carried = self._carried_state()
+        self._step_inputs = ["action", "position", "velocity", "history", *self._carried]
         # Steps have one shape, [B, N]; resets of a few flocks stay eager rather than recompile.
         compiled = compile_dense and self.backend == "dense"
         self._transition_step = torch.compile(self._transition, dynamic=False) if compiled else self._transition
         self.max_steps = cfg.max_steps
         self.rng = torch.Generator(device=self.device)
+        self.comms_rng = torch.Generator(device=self.device)  # keeps the channel off the env's stream
         self._set_seed(int(torch.randint(0, 2**62, ())) if seed is None else seed)
         self._make_specs()
 
@@ -119,21 +124,18 @@ class FlockingEnv(EnvBase):
             "expert_action": Unbounded((B, N, 2), device=self.device),
             "local_expert_action": Unbounded((B, N, 2), device=self.device),
         }
-        for name, (tail, dtype) in s.extra_state.items():
+        for name, (tail, dtype) in self._carried.items():
             if dtype == torch.bool:
                 agent[name] = Categorical(2, (B, N, *tail), dtype=torch.bool, device=self.device)
             else:
                 agent[name] = Unbounded((B, N, *tail), dtype=dtype, device=self.device)
-        if s.observation_delay:
-            d = s.observation_delay
-            agent["past_position"] = Unbounded((B, N, d, 2), device=self.device)
-            agent["past_velocity"] = Unbounded((B, N, d, 2), device=self.device)
-        self.observation_spec = Composite(
-            agents=Composite(agent, shape=(B, N)),
-            step_count=Unbounded((B, 1), dtype=torch.int64, device=self.device),
-            dt=Unbounded((B, 1), device=self.device),
-            shape=(B,),
-        )
+        per_flock = {
+            "step_count": Unbounded((B, 1), dtype=torch.int64, device=self.device),
+            "dt": Unbounded((B, 1), device=self.device),
+        }
+        if self.channel is not None:
+            per_flock["comms_key"] = Unbounded((B, 1), dtype=torch.int64, device=self.device)
+        self.observation_spec = Composite(agents=Composite(agent, shape=(B, N)), **per_flock, shape=(B,))
         limit = s.config.u_max / scale
         self.action_spec = Composite(
             agents=Composite(action=Bounded(-limit, limit, (B, N, 2), device=self.device), shape=(B, N)),
@@ -145,29 +147,79 @@ class FlockingEnv(EnvBase):
         done = Categorical(2, (B, 1), dtype=torch.bool, device=self.device)
         self.full_done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(), shape=(B,))
 
+    def _carried_state(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        """Per-agent state carried from step to step besides position, velocity and history."""
+        carried = dict(self.scenario.extra_state)
+        if d := self.scenario.observation_delay:  # the d states before this one, oldest first
+            carried |= {"past_position": ((d, 2), torch.float32), "past_velocity": ((d, 2), torch.float32)}
+        if self.channel is not None:
+            carried["fails"] = ((), torch.bool)
+            if k := self.channel.delay:  # the packets in flight, oldest first
+                carried |= {"sent_position": ((k, 2), torch.float32), "sent_velocity": ((k, 2), torch.float32)}
+                if self.history_length > 1:
+                    carried["sent_history"] = ((k, (self.history_length - 1) * N_FEATURES), torch.float32)
+        return carried
+
     # ------------------------------------------------------------------------- stepping
-    def _observe(self, position: Tensor, velocity: Tensor, history: Tensor | None) -> dict[str, Tensor]:
-        """Features, history and both experts at an (observed) state, in the policy's units."""
-        scale = self.scenario.command_scale
-        if scale != 1.0:
-            position, velocity = position / scale, velocity / scale
-        radius, rho = self.radius / scale, self.rho / scale
-        pairs = find_pairs(position, max(radius, rho), self.backend, self._neighbours)
-        K = self.history_length
-        messages = None if K == 1 or history is None else history[..., : K - 1, :].flatten(-2)
-        terms = flock_terms(pairs, velocity, radius, rho, self.scenario.config.u_max / scale, messages)
+    def _observe(self, state: dict[str, Tensor], history: Tensor | None, comms: dict[str, Tensor] | None) -> dict:
+        """Features, history and both experts at the (observed) state, in the policy's units.
+
+        ``history`` is every agent's previous sequence (None at reset); ``comms`` the channel's
+        per-flock ``key`` and ``step`` and the ``failed`` agents (None: the ideal channel). Also
+        returns the packets still in flight, to be carried.
+        """
+        s = self.scenario
+        position, velocity = self._observed_state(state)
+        scale, K = s.command_scale, self.history_length
+        radius, rho, u_max = self.radius / scale, self.rho / scale, s.config.u_max / scale
+        if K == 1:
+            messages = None
+        elif history is None:
+            messages = position.new_zeros(*position.shape[:-1], (K - 1) * N_FEATURES)
+        else:
+            messages = history[..., : K - 1, :].flatten(-2)
+        pairs = find_pairs(position / scale, max(radius, rho), self.backend, self._neighbours)
+        out = {}
+        if comms is None:
+            terms = flock_terms(pairs, velocity / scale, radius, rho, u_max, messages)
+            global_action = terms.global_action
+        else:
+            global_action = global_expert_action(pairs, velocity / scale, rho, u_max)
+            packet = {"position": position, "velocity": velocity, "history": messages}
+            received = packet
+            if self.channel.delay:  # act on the oldest packet in flight, then send this one
+                received = {}
+                for key, value in packet.items():
+                    if value is None:
+                        continue
+                    queue = state[f"sent_{key}"]
+                    received[key] = queue[..., 0, :]
+                    out[f"sent_{key}"] = torch.cat([queue[..., 1:, :], value.unsqueeze(-2)], -2)
+                pairs = find_pairs(
+                    position / scale, max(radius, rho), self.backend, senders=received["position"] / scale
+                )
+            delivered = self.channel.delivered(pairs, comms["key"], comms["step"], comms["failed"])
+            terms = flock_terms(
+                pairs,
+                velocity / scale,
+                radius,
+                rho,
+                u_max,
+                received.get("history"),
+                delivered,
+                received["velocity"] / scale,
+                with_global=False,
+            )
         slots = [terms.features.unsqueeze(-2)]
         if K > 1:
-            if terms.received is None:
-                slots.append(terms.features.new_zeros(*terms.features.shape[:-1], K - 1, N_FEATURES))
-            else:
-                slots.append(aggregate(terms.received, terms.degree, self.shift).unflatten(-1, (K - 1, N_FEATURES)))
-        return {
+            slots.append(aggregate(terms.received, terms.degree, self.shift).unflatten(-1, (K - 1, N_FEATURES)))
+        out |= {
             "observation": terms.features,
             "history": torch.cat(slots, -2),
-            "expert_action": terms.global_action,
+            "expert_action": global_action,
             "local_expert_action": terms.local_action,
         }
+        return out
 
     def _observed_state(self, agents: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         if self.scenario.observation_delay:
@@ -180,15 +232,26 @@ class FlockingEnv(EnvBase):
                 bad = (~torch.isfinite(value)).flatten(1).any(-1).nonzero().flatten().tolist()
                 raise BadInput(f"non-finite {what} {name!r} in flock(s) {bad[:10]}: states and actions must be finite")
 
-    def _transition(self, agents: dict[str, Tensor], dt: Tensor) -> tuple[dict[str, Tensor], Tensor]:
+    def _comms(self, agents: dict[str, Tensor], key: Tensor, step: Tensor) -> dict[str, Tensor] | None:
+        if self.channel is None:
+            return None
+        return {"key": key, "step": step, "failed": self.channel.failed(agents["fails"], step)}
+
+    def _transition(
+        self, agents: dict[str, Tensor], dt: Tensor, key: Tensor | None, step: Tensor
+    ) -> tuple[dict[str, Tensor], Tensor]:
         """One step's physics and observation as a pure function of tensors (compiled on request).
 
-        Returns the new ("agents", ...) entries and whether the action and new state are finite.
+        ``step`` ``[B]`` counts the steps before this one. Returns the new ("agents", ...)
+        entries and whether the action and the new state are finite.
         """
         s = self.scenario
         action = agents["action"]
         command = (action * s.command_scale).clamp(-s.config.u_max, s.config.u_max)
         obeys = s.obeys_commands(agents)
+        if self.channel is not None:
+            crashed = self.channel.obeys(self.channel.failed(agents["fails"], step))
+            obeys = crashed if obeys is None else obeys if crashed is None else obeys & crashed
         if obeys is not None:
             command = command * obeys.unsqueeze(-1)
         state = dict(s.move(agents, command, dt))
@@ -197,13 +260,13 @@ class FlockingEnv(EnvBase):
             & torch.isfinite(state["position"]).all()
             & torch.isfinite(state["velocity"]).all()
         )
-        for name in s.extra_state:
+        for name in self._carried:
             state.setdefault(name, agents[name])
         if s.observation_delay:  # the d states before this one, oldest first: the oldest is seen
-            for key in ("position", "velocity"):
-                past = agents[f"past_{key}"]
-                state[f"past_{key}"] = torch.cat([past[..., 1:, :], agents[key].unsqueeze(-2)], -2)
-        state.update(self._observe(*self._observed_state(state), agents["history"]))
+            for name in ("position", "velocity"):
+                past = agents[f"past_{name}"]
+                state[f"past_{name}"] = torch.cat([past[..., 1:, :], agents[name].unsqueeze(-2)], -2)
+        state.update(self._observe(state, agents["history"], self._comms(agents, key, step + 1)))
         cost = velocity_variance(state["velocity"])
         state["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
         return state, finite
@@ -212,12 +275,14 @@ class FlockingEnv(EnvBase):
         agents = tensordict["agents"]
         inputs = {key: agents[key] for key in self._step_inputs}
         dt = self.scenario.draw_dt(self.batch_size[0], self.rng, self.device)
-        state, finite = self._transition_step(inputs, dt)
+        key = tensordict["comms_key"].squeeze(-1) if self.channel is not None else None
+        state, finite = self._transition_step(inputs, dt, key, tensordict["step_count"].squeeze(-1))
         if not finite:
             self._check_finite("action", action=inputs["action"])
             self._check_finite("state", position=state["position"], velocity=state["velocity"])
         step_count = tensordict["step_count"] + 1
         truncated = step_count >= self.max_steps
+        per_flock = {} if key is None else {"comms_key": tensordict["comms_key"]}
         return TensorDict(
             {
                 "agents": TensorDict(state, batch_size=(*self.batch_size, self.n_agents), device=self.device),
@@ -226,6 +291,7 @@ class FlockingEnv(EnvBase):
                 "done": truncated,
                 "terminated": torch.zeros_like(truncated),
                 "truncated": truncated,
+                **per_flock,
             },
             batch_size=self.batch_size,
             device=self.device,
@@ -249,19 +315,33 @@ class FlockingEnv(EnvBase):
                 f"scenario {self.scenario.name!r} gave positions of shape {tuple(state['position'].shape)}, "
                 f"expected {(n_new, N, 2)}"
             )
-        if self.scenario.observation_delay:
-            d = self.scenario.observation_delay
+        if d := self.scenario.observation_delay:
             state["past_position"] = state["position"].unsqueeze(-2).expand(-1, -1, d, -1).clone()
             state["past_velocity"] = state["velocity"].unsqueeze(-2).expand(-1, -1, d, -1).clone()
-        state.update(self._observe(*self._observed_state(state), None))
+        per_flock, comms = {}, None
+        step = torch.zeros(n_new, dtype=torch.int64, device=self.device)
+        if self.channel is not None:
+            faults = self.channel.draw_faults(n_new, N, self.comms_rng, self.device)
+            state["fails"] = faults["fails"]
+            per_flock["comms_key"] = faults["comms_key"].unsqueeze(-1)
+            comms = self._comms(state, faults["comms_key"], step)
+            if k := self.channel.delay:  # in flight before the start: the packet of step 0
+                position, velocity = self._observed_state(state)
+                state["sent_position"] = position.unsqueeze(-2).expand(-1, -1, k, -1).clone()
+                state["sent_velocity"] = velocity.unsqueeze(-2).expand(-1, -1, k, -1).clone()
+                if self.history_length > 1:
+                    zeros = position.new_zeros(n_new, N, k, (self.history_length - 1) * N_FEATURES)
+                    state["sent_history"] = zeros
+        state.update(self._observe(state, None, comms))
         new = TensorDict(
             {
                 "agents": TensorDict(state, batch_size=(n_new, N), device=self.device),
-                "step_count": torch.zeros(n_new, 1, dtype=torch.int64, device=self.device),
+                "step_count": step.unsqueeze(-1),
                 "dt": torch.zeros(n_new, 1, device=self.device),
                 "done": torch.zeros(n_new, 1, dtype=torch.bool, device=self.device),
                 "terminated": torch.zeros(n_new, 1, dtype=torch.bool, device=self.device),
                 "truncated": torch.zeros(n_new, 1, dtype=torch.bool, device=self.device),
+                **per_flock,
             },
             batch_size=(n_new,),
             device=self.device,
@@ -276,3 +356,4 @@ class FlockingEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
             self.rng.manual_seed(int(seed))
+            self.comms_rng.manual_seed(int(seed) ^ 0x5EED)

@@ -27,8 +27,7 @@ class FlockTerms(NamedTuple):
 
     features: Tensor  # [..., N, 6] x_i
     degree: Tensor  # [..., N] |N_i|
-    link: Tensor  # per pair: 1.0 where j is in N_i (the communication graph), else 0
-    global_action: Tensor  # [..., N, 2]
+    global_action: Tensor | None  # [..., N, 2]; None when not asked for
     local_action: Tensor  # [..., N, 2]
     received: Tensor | None  # [..., N, F] sum_{j in N_i} messages_j, when messages are given
 
@@ -41,35 +40,33 @@ def flock_terms(
     u_max: float,
     messages: Tensor | None = None,
     link_mask: Tensor | None = None,
+    sender_velocity: Tensor | None = None,
+    with_global: bool = True,
 ) -> FlockTerms:
     """Features, degrees and both experts from pairs found with a cut-off >= max(radius, rho).
 
     ``messages`` (``[..., N, F]``) are what each agent sends its neighbours; their sum over N_i
-    comes back as ``received`` in the same matrix product as the velocity feature.
-    ``link_mask`` (per pair, bool) removes pairs whose messages did not arrive from N_i.
+    comes back as ``received`` in the same matrix product as the velocity feature. What an agent
+    computes locally (features, local expert, received messages) can be limited to the pairs of
+    ``link_mask`` (the messages that arrived) and use ``sender_velocity`` (what the neighbours
+    reported, by default their velocities now); the global expert always sees every pair.
     """
     sq_dist = pairs.sq_dist
     in_radius = sq_dist < radius * radius
-    if link_mask is not None:
-        in_radius = in_radius & link_mask
-    link = in_radius.to(velocity.dtype)
-    # Each weight is one `where` on its own mask: multiplying a masked weight by its mask again
-    # is what a vectorized torch.compile (inductor, CPU) got wrong here.
-    inv_sq = torch.where(in_radius, sq_dist.reciprocal(), 0.0)  # 1 / s_ij over N_i
-    dx, dy = pairs.dx, pairs.dy
-    w4 = inv_sq * inv_sq
-    columns = [w4 * dx, w4 * dy, inv_sq * dx, inv_sq * dy]
-    same_cutoff = rho == radius and link_mask is None
-    if not same_cutoff:
-        inv_rho = torch.where(sq_dist < rho * rho, sq_dist.reciprocal(), 0.0)
-        grad = -2.0 * inv_rho * inv_rho + 2.0 * inv_rho  # grad U = grad * d_ij, within rho
-        grad_local = torch.where(in_radius, grad, 0.0)
-        columns += [grad * dx, grad * dy, grad_local * dx, grad_local * dy]
-    sums = pairs.row_sums(columns)
+    local = in_radius if link_mask is None else in_radius & link_mask
+    sums = potential_sums(pairs, local)
     sum_d4, sum_d2 = sums[..., 0:2], sums[..., 2:4]
+    # grad U summed over pairs within rho: 2 sum d/s - 2 sum d/s^2.
+    if rho == radius:
+        grad_local = 2.0 * sum_d2 - 2.0 * sum_d4
+    else:
+        rho_sums = potential_sums(pairs, local & (sq_dist < rho * rho))
+        grad_local = 2.0 * rho_sums[..., 2:4] - 2.0 * rho_sums[..., 0:2]
 
     # Degrees, neighbours' velocities and the received messages in one product with the graph.
-    node_values = [velocity.new_ones(*velocity.shape[:-1], 1), velocity]
+    link = local.to(velocity.dtype)
+    sent = velocity if sender_velocity is None else sender_velocity
+    node_values = [velocity.new_ones(*velocity.shape[:-1], 1), sent]
     if messages is not None:
         node_values.append(messages)
     summed = pairs.neighbour_sum(link, torch.cat(node_values, -1))
@@ -77,16 +74,33 @@ def flock_terms(
     received = summed[..., 3:] if messages is not None else None
     velocity_diff = degree.unsqueeze(-1) * velocity - neighbour_velocity
     features = torch.cat([velocity_diff, sum_d4, sum_d2], -1)
-
-    if same_cutoff:
-        grad_global = grad_local = 2.0 * sum_d2 - 2.0 * sum_d4
-    else:
-        grad_global, grad_local = sums[..., 4:6], sums[..., 6:8]
-    n_agents = velocity.shape[-2]
-    consensus = n_agents * (velocity - velocity.mean(-2, keepdim=True))  # sum_j (v_i - v_j)
-    global_action = (-consensus - grad_global).clamp(-u_max, u_max)
     local_action = (-velocity_diff - grad_local).clamp(-u_max, u_max)
-    return FlockTerms(features, degree, link, global_action, local_action, received)
+
+    global_action = None
+    if with_global:
+        shared = grad_local if rho == radius and link_mask is None else None
+        global_action = global_expert_action(pairs, velocity, rho, u_max, shared)
+    return FlockTerms(features, degree, global_action, local_action, received)
+
+
+def potential_sums(pairs: Pairs, within: Tensor) -> Tensor:
+    """[sum d/s^2, sum d/s] over the pairs ``within``, ``[..., N, 4]``."""
+    # One `where` per weight: multiplying a masked weight by its mask again is what a
+    # vectorized torch.compile (inductor, CPU) once summed wrongly here.
+    inv_sq = torch.where(within, pairs.sq_dist.reciprocal(), 0.0)
+    w4 = inv_sq * inv_sq
+    return pairs.row_sums([w4 * pairs.dx, w4 * pairs.dy, inv_sq * pairs.dx, inv_sq * pairs.dy])
+
+
+def global_expert_action(
+    pairs: Pairs, velocity: Tensor, rho: float, u_max: float, grad_sum: Tensor | None = None
+) -> Tensor:
+    """u*_i from pairs of true positions; ``grad_sum`` (sum_j grad U) when already known."""
+    if grad_sum is None:
+        g = potential_sums(pairs, pairs.sq_dist < rho * rho)
+        grad_sum = 2.0 * g[..., 2:4] - 2.0 * g[..., 0:2]
+    consensus = velocity.shape[-2] * (velocity - velocity.mean(-2, keepdim=True))  # sum_j (v_i - v_j)
+    return (-consensus - grad_sum).clamp(-u_max, u_max)
 
 
 def aggregate(received: Tensor, degree: Tensor, shift: str) -> Tensor:

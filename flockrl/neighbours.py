@@ -38,11 +38,11 @@ DENSE_MAX_AGENTS = 256
 class DensePairs:
     """All pairs of each flock as ``[..., N, N]`` tensors; row i, column j."""
 
-    def __init__(self, positions: Tensor, cutoff: float):
+    def __init__(self, positions: Tensor, cutoff: float, senders: Tensor | None = None):
         self.n_agents = n = positions.shape[-2]
-        x, y = positions[..., 0], positions[..., 1]
-        self.dx = x.unsqueeze(-1) - x.unsqueeze(-2)  # d_ij = r_i - r_j, by coordinate
-        self.dy = y.unsqueeze(-1) - y.unsqueeze(-2)
+        sent = positions if senders is None else senders  # where each j is known to be (see find_pairs)
+        self.dx = positions[..., 0].unsqueeze(-1) - sent[..., 0].unsqueeze(-2)  # d_ij = r_i - r_j
+        self.dy = positions[..., 1].unsqueeze(-1) - sent[..., 1].unsqueeze(-2)
         # i == i is never a pair: the largest finite distance drops it from every `s < r^2` test
         # (finite, because torch.compile's fast-math code must never meet an inf).
         eye = torch.eye(n, dtype=torch.bool, device=positions.device)
@@ -58,6 +58,14 @@ class DensePairs:
     def row_sums(self, per_pair: list[Tensor]) -> Tensor:
         """``sum_j q_ij`` for each per-pair quantity ``[..., N, N]`` -> ``[..., N, m]``."""
         return torch.stack([q.sum(-1) for q in per_pair], -1)
+
+    def receiver(self, per_agent: Tensor) -> Tensor:
+        """A per-agent quantity ``[..., N]`` of each pair's i (broadcastable per pair)."""
+        return per_agent.unsqueeze(-1)
+
+    def sender(self, per_agent: Tensor) -> Tensor:
+        """A per-agent quantity ``[..., N]`` of each pair's j (broadcastable per pair)."""
+        return per_agent.unsqueeze(-2)
 
     def neighbour_sum(self, weights: Tensor, values: Tensor) -> Tensor:
         """``sum_j w_ij values_j``: ``[..., N, N]`` weights, ``[..., N, F]`` values."""
@@ -162,7 +170,12 @@ class CellListPairs:
     """
 
     def __init__(
-        self, positions: Tensor, cutoff: float, queries: Tensor | None = None, structure: CellStructure | None = None
+        self,
+        positions: Tensor,
+        cutoff: float,
+        queries: Tensor | None = None,
+        structure: CellStructure | None = None,
+        senders: Tensor | None = None,
     ):
         *batch, n, _ = positions.shape
         self.batch_shape = torch.Size(batch)
@@ -173,9 +186,9 @@ class CellListPairs:
             structure = CellStructure(flat, n, cutoff, queries)
         self.structure = s = structure
         row_rank = s.row if s.queries is None else s.query_rank.index_select(0, s.row)
-        x, y = flat[:, 0].index_select(0, s.order), flat[:, 1].index_select(0, s.order)
-        self.dx = x.index_select(0, row_rank) - x.index_select(0, s.col)
-        self.dy = y.index_select(0, row_rank) - y.index_select(0, s.col)
+        sent = flat if senders is None else senders.reshape(-1, 2)
+        self.dx = _ranked(flat[:, 0], s).index_select(0, row_rank) - _ranked(sent[:, 0], s).index_select(0, s.col)
+        self.dy = _ranked(flat[:, 1], s).index_select(0, row_rank) - _ranked(sent[:, 1], s).index_select(0, s.col)
         self.sq_dist = self.dx * self.dx + self.dy * self.dy
         self.cutoff = cutoff
 
@@ -192,6 +205,16 @@ class CellListPairs:
     @property
     def is_lower(self) -> Tensor:
         return self.index_j < self.index_i
+
+    def receiver(self, per_agent: Tensor) -> Tensor:
+        """A per-agent quantity ``[..., N]`` of each pair's i, ``[E]``."""
+        s = self.structure
+        row_rank = s.row if s.queries is None else s.query_rank.index_select(0, s.row)
+        return _ranked(per_agent.reshape(-1), s).index_select(0, row_rank)
+
+    def sender(self, per_agent: Tensor) -> Tensor:
+        """A per-agent quantity ``[..., N]`` of each pair's j, ``[E]``."""
+        return _ranked(per_agent.reshape(-1), self.structure).index_select(0, self.structure.col)
 
     def _to_nodes(self, per_row: Tensor) -> Tensor:
         """Rows in cell order -> ``[..., N, F]`` in node order."""
@@ -226,6 +249,11 @@ class CellListPairs:
         return out.reshape(*self.batch_shape, n, n)
 
 
+def _ranked(per_node: Tensor, structure: CellStructure) -> Tensor:
+    """A flat per-node quantity in the structure's cell order."""
+    return per_node.index_select(0, structure.order)
+
+
 Pairs = DensePairs | CellListPairs
 
 
@@ -238,13 +266,25 @@ def resolve_backend(backend: str, n_agents: int) -> str:
     return backend
 
 
-def find_pairs(positions: Tensor, cutoff: float, backend: str = "auto", cache: NeighbourList | None = None) -> Pairs:
+def find_pairs(
+    positions: Tensor,
+    cutoff: float,
+    backend: str = "auto",
+    cache: NeighbourList | None = None,
+    senders: Tensor | None = None,
+) -> Pairs:
     """The pairs of agents closer than ``cutoff`` in flocks of positions ``[..., N, 2]``.
 
     With the cell list, a :class:`NeighbourList` ``cache`` reuses candidates across steps.
+    With ``senders``, d_ij = r_i - s_j: where each agent i believes j is (stale positions,
+    with a delayed radio); the pairs then cover ``|r_i - s_j| < cutoff``.
     """
     if resolve_backend(backend, positions.shape[-2]) == "dense":
-        return DensePairs(positions, cutoff)
+        return DensePairs(positions, cutoff, senders)
+    if senders is not None:
+        shift = float((senders - positions).norm(dim=-1).amax()) if positions.numel() else 0.0
+        structure = CellStructure(positions.reshape(-1, 2), positions.shape[-2], cutoff + shift)
+        return CellListPairs(positions, cutoff, structure=structure, senders=senders)
     if cache is not None:
         return cache.pairs(positions)
     return CellListPairs(positions, cutoff)
