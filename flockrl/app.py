@@ -6,13 +6,17 @@
     flockrl-eval checkpoint=outputs/runs/.../checkpoint.pt scenario=leaders scenario.v_init=2
     flockrl-eval policy=local_expert scenario.radius=2
 
+    flockrl-train collector=offline archive=outputs/runs/.../archive.mcap   # from archived data alone
+
 Every run writes into its Hydra directory: ``metrics.jsonl`` (one line per DAgger round),
 ``checkpoint.pt`` (policy weights, resolved config, trainer state) and ``buffer.pt`` (the replay
-buffer, for resuming), ``results.json`` and the plots under ``plots/``.
+buffer, for resuming), ``results.json``, the plots under ``plots/`` and ``archive.mcap`` (every
+collected step, see :mod:`flockrl.archive`; ``record.enabled=false`` turns it off).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -20,15 +24,20 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from flockrl import plots
+from flockrl.archive import ArchiveWriter, iter_episodes
+from flockrl.archive.reader import archive_files
 from flockrl.config import register_configs
 from flockrl.dagger import EXPERT_ACTED_KEY, BetaSchedule, DAggerCollector
 from flockrl.env import FlockingEnv
@@ -142,9 +151,41 @@ def asked_policy_keys() -> set[str]:
     return {o.split("=", 1)[0].lstrip("+~").split(".", 1)[1] for o in overrides if o.lstrip("+~").startswith("policy.")}
 
 
+# ----------------------------------------------------------------------------- recording
+@contextlib.contextmanager
+def recording(cfg: DictConfig, out: Path, K: int):
+    """The run's archive (None with ``record.enabled=false``), completed however the run ends."""
+    if not cfg.record.enabled:
+        yield None
+        return
+    path = Path(cfg.record.path) if cfg.record.path else out / "archive.mcap"
+    scenario = scenario_from(cfg).config
+    metadata = {
+        "scenario": scenario.name,
+        "seed": cfg.seed,
+        "n_agents": scenario.n_agents,
+        "history_length": K,
+        "dt": scenario.dt,
+        "radius": scenario.radius,
+        "expert": cfg.expert.name,
+        "policy": cfg.policy.name,
+    }
+    config = OmegaConf.to_yaml(cfg, resolve=True)
+    with ArchiveWriter(
+        path, metadata=metadata, config_yaml=config, topics=cfg.record.topics, every=cfg.record.every
+    ) as archive:
+        yield archive
+    print(f"archive: {path}")
+
+
 # ---------------------------------------------------------------------------- evaluation
-def run_evaluation(cfg: DictConfig, name: str, policy, K: int, shift: str, out: Path) -> dict:
-    """Evaluate ``policy`` and the baselines on the same flocks; write results.json and plots."""
+def run_evaluation(
+    cfg: DictConfig, name: str, policy, K: int, shift: str, out: Path, archive: ArchiveWriter | None = None
+) -> dict:
+    """Evaluate ``policy`` and the baselines on the same flocks; write results.json and plots.
+
+    With an ``archive``, every test episode of every controller is recorded (source ``eval/<name>``).
+    """
     scenario = scenario_from(cfg)
     steps = cfg.eval.steps or scenario.config.max_steps
     controllers = {name: (policy, K)}
@@ -157,7 +198,10 @@ def run_evaluation(cfg: DictConfig, name: str, policy, K: int, shift: str, out: 
     def env_for(k: int) -> FlockingEnv:
         return make_env(cfg, cfg.eval.episodes, k, shift, max_steps=steps, seed=cfg.eval.seed)
 
-    results = evaluate(controllers, env_for, steps, cfg.eval.seed, tuple(cfg.eval.snapshot_steps))
+    record = None
+    if archive is not None:
+        record = functools.partial(evaluation_recorder, archive, cfg, scenario, controllers, shift, steps)
+    results = evaluate(controllers, env_for, steps, cfg.eval.seed, tuple(cfg.eval.snapshot_steps), record)
     scenario = dataclasses.asdict(scenario.config)
     summary = {
         "scenario": scenario,
@@ -175,6 +219,20 @@ def run_evaluation(cfg: DictConfig, name: str, policy, K: int, shift: str, out: 
         plots.plot_snapshots(results, [name, "local_expert"], pdir / "snapshots.png")
     print_table(summary)
     return summary
+
+
+def evaluation_recorder(archive: ArchiveWriter, cfg: DictConfig, scenario: Scenario, controllers, shift, steps, name):
+    """The recorder of controller ``name``'s test episodes."""
+    return archive.recorder(
+        scenario,
+        source=f"eval/{name}",
+        policy=name,
+        label_key=EXPERTS[cfg.expert.name][1],
+        history_length=controllers[name][1],
+        shift=shift,
+        episode_steps=steps,
+        expert_acts=name in EXPERT_POLICIES,
+    )
 
 
 def print_table(summary: dict) -> None:
@@ -199,16 +257,8 @@ def train(cfg: DictConfig) -> dict:
             f"policy={cfg.policy.name} has nothing to train: use policy=gnn, or flockrl-eval "
             f"policy={cfg.policy.name} to evaluate it"
         )
-    B, episodes = cfg.collector.num_envs, cfg.trainer.episodes
-    if B < 1 or episodes < 1 or episodes % B:
-        raise BadInput(f"trainer.episodes={episodes} must be a positive multiple of collector.num_envs={B}")
     policy = build_gnn(cfg.policy).to(cfg.device)
     expert_cls, label_key = EXPERTS[cfg.expert.name]
-    env = make_env(cfg, B, policy.K, cfg.policy.shift)
-    schedule = BetaSchedule(cfg.collector.beta_start, cfg.collector.beta_decay, cfg.collector.beta_min)
-    collector = DAggerCollector(
-        env, expert_cls(), policy, episode_length=env.max_steps, schedule=schedule, action_key=ACTION_KEY, seed=cfg.seed
-    )
     learner = ImitationLearner(
         policy,
         obs_key=HISTORY_KEY,
@@ -220,34 +270,132 @@ def train(cfg: DictConfig) -> dict:
         device=cfg.device,
         seed=cfg.seed,
     )
+    quick_env = make_env(cfg, cfg.trainer.eval_episodes, policy.K, cfg.policy.shift, seed=cfg.eval.seed)
+    offline = offline_source(cfg, policy.K, label_key) if cfg.collector.name == "offline" else None
+    with recording(cfg, out, policy.K) as archive:
+        source = offline or dagger_source(cfg, policy, learner, expert_cls(), label_key, archive)
+        train_seconds = fit(cfg, policy, learner, quick_env, source, out)
+        source.close()
+        print(f"trained in {train_seconds:.1f} s; checkpoint: {out / 'checkpoint.pt'}")
+        summary = run_evaluation(cfg, "gnn", policy, policy.K, cfg.policy.shift, out, archive)
+    summary["train_seconds"] = train_seconds
+    (out / "results.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+@dataclass
+class DataSource:
+    """What ``fit`` trains from: rounds of ``(episodes so far, batch [B, T], collection seconds)``."""
+
+    rounds: Iterator[tuple[int, TensorDictBase, float]]
+    total: int | None = None  # the episodes it will give, where known
+    state: Callable[[], dict] = dict  # what a checkpoint keeps of it
+    close: Callable[[], None] = lambda: None
+
+
+def dagger_source(cfg: DictConfig, policy, learner, expert, label_key, archive: ArchiveWriter | None) -> DataSource:
+    """DAgger rounds (resumed with ``trainer.resume``); with an archive, each round is recorded."""
+    B, episodes = cfg.collector.num_envs, cfg.trainer.episodes
+    if B < 1 or episodes < 1 or episodes % B:
+        raise BadInput(f"trainer.episodes={episodes} must be a positive multiple of collector.num_envs={B}")
+    env = make_env(cfg, B, policy.K, cfg.policy.shift)
+    schedule = BetaSchedule(cfg.collector.beta_start, cfg.collector.beta_decay, cfg.collector.beta_min)
+    recorder = None
+    if archive is not None:
+        recorder = archive.recorder(
+            env.scenario,
+            source="dagger",
+            policy=f"mixture:{cfg.expert.name}_expert+gnn",
+            label_key=label_key,
+            history_length=policy.K,
+            shift=cfg.policy.shift,
+            episode_steps=env.max_steps,
+            beta=lambda: collector.mixture.beta,  # the postproc runs before the collector adds "beta"
+        )
+    collector = DAggerCollector(
+        env,
+        expert,
+        policy,
+        episode_length=env.max_steps,
+        schedule=schedule,
+        action_key=ACTION_KEY,
+        seed=cfg.seed,
+        postproc=recorder,
+    )
     if cfg.trainer.resume:
         resume(cfg, cfg.trainer.resume, policy, learner, collector)
-    quick_env = make_env(cfg, cfg.trainer.eval_episodes, policy.K, cfg.policy.shift, seed=cfg.eval.seed)
 
-    def checkpoint():
-        save_checkpoint(
-            out / "checkpoint.pt",
-            policy,
-            cfg,
-            episode=collector.episodes,
-            trainer=learner.state_dict(),
-            mixture_rng=collector.mixture.rng.get_state(),
-            env_rng=env.rng.get_state(),
-        )
-        torch.save(learner.buffer.state_dict(), out / "buffer.pt")
-
-    eval_cost = math.nan
-    start = time.perf_counter()
-    bar = tqdm(total=episodes, initial=collector.episodes, desc="DAgger", unit="ep", dynamic_ncols=True)
-    with open(out / "metrics.jsonl", "a") as log:
+    def rounds():
         while collector.episodes < episodes:
             t0 = time.perf_counter()
             batch = next(collector)  # B whole episodes under the mixture
+            yield collector.episodes, batch, time.perf_counter() - t0
+
+    def state():
+        return {"mixture_rng": collector.mixture.rng.get_state(), "env_rng": env.rng.get_state()}
+
+    return DataSource(rounds(), episodes, state, collector.shutdown)
+
+
+def offline_source(cfg: DictConfig, K: int, label_key) -> DataSource:
+    """The archive's episodes, one per round, ``collector.epochs`` times over."""
+    if cfg.archive is None:
+        raise BadInput("collector=offline needs archive=PATH: an archive.mcap (or a folder of them) a run recorded")
+    if cfg.trainer.resume:
+        raise BadInput("trainer.resume continues a DAgger run; collector=offline starts from the archive alone")
+    if cfg.collector.epochs < 1:
+        raise BadInput(f"collector.epochs={cfg.collector.epochs} is not allowed: expected >= 1 passes over the archive")
+    archive_files(cfg.archive)  # fails now, not at the first round, if there is nothing there
+    sources = None if cfg.collector.sources is None else list(cfg.collector.sources)
+
+    def rounds():
+        done = 0
+        for _ in range(cfg.collector.epochs):
+            t0 = time.perf_counter()
+            for episode in iter_episodes(cfg.archive, source=sources):
+                check_archived(episode, cfg.archive, K, label_key)
+                done += 1
+                yield done, episode.unsqueeze(0), time.perf_counter() - t0
+                t0 = time.perf_counter()
+        if done == 0:
+            raise BadInput(f"archive={cfg.archive!r} holds no complete episode from collector.sources={sources}")
+
+    return DataSource(rounds())
+
+
+def check_archived(episode, path: str, K: int, label_key) -> None:
+    """An archived episode must carry the history and the label the learner is set up for."""
+    if label_key not in episode.keys(True):
+        held = [k for k in episode["agents"].keys() if k.endswith("expert_action")]
+        raise BadInput(
+            f"archive={path!r} holds labels {held}, not {label_key[-1]!r}: choose the expert the archive was "
+            f"recorded with (expert=global for 'expert_action', expert=local for 'local_expert_action')"
+        )
+    held_k = episode["agents", "history"].shape[-2]
+    if held_k != K:
+        raise BadInput(f"archive={path!r} holds histories of K={held_k} but policy.K={K}: use policy.K={held_k}")
+
+
+def fit(cfg: DictConfig, policy, learner: ImitationLearner, quick_env, source: DataSource, out: Path) -> float:
+    """The training loop: each round's batch into the buffer, updates, log, quick evaluations,
+    checkpoints; returns the training seconds."""
+    eval_cost = math.nan
+    start = time.perf_counter()
+    episode = saved_at = None
+
+    def checkpoint(episode: int):
+        save_checkpoint(
+            out / "checkpoint.pt", policy, cfg, episode=episode, trainer=learner.state_dict(), **source.state()
+        )
+        torch.save(learner.buffer.state_dict(), out / "buffer.pt")
+
+    bar = tqdm(total=source.total, desc="training", unit="ep", dynamic_ncols=True)
+    with open(out / "metrics.jsonl", "a") as log:
+        for episode, batch, collect_s in source.rounds:
+            B = batch.batch_size[0]
             learner.add(batch)
             t1 = time.perf_counter()
             loss = learner.update(cfg.trainer.updates_per_episode * B)
-            t2 = time.perf_counter()
-            episode = collector.episodes
             row = {
                 "episode": episode,
                 "beta": float(batch["beta"][:, 0].mean()),
@@ -255,34 +403,36 @@ def train(cfg: DictConfig) -> dict:
                 "expert_fraction": float(batch[EXPERT_ACTED_KEY].float().mean()),
                 "train_cost": float(-batch["next", "agents", "reward"][..., 0, 0].sum(-1).mean()),
                 "buffer_steps": len(learner.buffer),
-                "collect_s": t1 - t0,
-                "update_s": t2 - t1,
+                "collect_s": collect_s,
+                "update_s": time.perf_counter() - t1,
             }
-            if episode % cfg.trainer.eval_every < B or episode == episodes:
+            last = episode == source.total
+            if episode % cfg.trainer.eval_every < B or last:
                 quick = evaluate_controller(quick_env, policy, quick_env.max_steps, cfg.eval.seed, snapshot_steps=())
                 eval_cost = row["eval_cost"] = float(quick.costs.mean())
                 row["eval_s"] = quick.seconds
             row["elapsed_s"] = time.perf_counter() - start
             log.write(json.dumps(row) + "\n")
             log.flush()
-            bar.update(B)
+            bar.n = episode
             bar.set_postfix(beta=f"{row['beta']:.3f}", loss=f"{loss:.3g}", eval_cost=f"{eval_cost:.4g}")
-            if episode % cfg.trainer.checkpoint_every < B or episode == episodes:
-                checkpoint()
+            if episode % cfg.trainer.checkpoint_every < B or last:
+                checkpoint(episode)
+                saved_at = episode
     bar.close()
-    collector.shutdown()
-    train_seconds = time.perf_counter() - start
-    print(f"trained {episodes} episodes in {train_seconds:.1f} s; checkpoint: {out / 'checkpoint.pt'}")
-    summary = run_evaluation(cfg, "gnn", policy, policy.K, cfg.policy.shift, out)
-    summary["train_seconds"] = train_seconds
-    (out / "results.json").write_text(json.dumps(summary, indent=1))
-    return summary
+    if saved_at != episode:  # the last round fell between checkpoints
+        checkpoint(episode)
+    return time.perf_counter() - start
 
 
 def resume(
     cfg: DictConfig, path: str, policy: AggregationGNN, learner: ImitationLearner, collector: DAggerCollector
 ) -> None:
     data = load_checkpoint(path)
+    if "mixture_rng" not in data:
+        raise BadInput(
+            f"trainer.resume={path!r} was trained offline (collector=offline): it has no DAgger run to continue"
+        )
     check_architecture(data["policy"]["arch"], cfg.policy, path, {"K", "hidden", "activation"})
     policy.load_state_dict(policy_from_checkpoint(data, path).state_dict())
     learner.load_state_dict(data["trainer"])
@@ -309,8 +459,11 @@ def evaluate_app(cfg: DictConfig) -> dict:
         data = load_checkpoint(cfg.checkpoint)
         check_architecture(data["policy"]["arch"], cfg.policy, cfg.checkpoint, asked_policy_keys())
         policy = policy_from_checkpoint(data, cfg.checkpoint).to(cfg.device)
-        return run_evaluation(cfg, "gnn", policy, policy.K, data["policy"]["shift"], out)
-    return run_evaluation(cfg, cfg.policy.name, EXPERT_POLICIES[cfg.policy.name](), 1, "mean", out)
+        name, K, shift = "gnn", policy.K, data["policy"]["shift"]
+    else:
+        name, policy, K, shift = cfg.policy.name, EXPERT_POLICIES[cfg.policy.name](), 1, "mean"
+    with recording(cfg, out, K) as archive:
+        return run_evaluation(cfg, name, policy, K, shift, out, archive)
 
 
 def _exit_on_bad_input(task):

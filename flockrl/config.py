@@ -51,6 +51,30 @@ class DAggerConfig:
 
 
 @dataclass
+class OfflineConfig:
+    """Training from an archive alone (``collector=offline archive=PATH``), nothing simulated.
+
+    The archived episodes are replayed in recorded order through the trainer's FIFO buffer,
+    each followed by ``trainer.updates_per_episode`` updates, as DAgger would have done with
+    them; ``trainer.episodes`` does not apply.
+    """
+
+    name: str = "offline"
+    epochs: int = 1  # passes over the archive
+    sources: list[str] | None = field(default_factory=lambda: ["dagger"])  # which collections; None: all
+
+
+@dataclass
+class RecordConfig:
+    """The MCAP archive flockrl-train and flockrl-eval write as they collect (see flockrl.archive)."""
+
+    enabled: bool = True
+    every: int = 1  # record every n-th episode
+    topics: str = "all"  # "all" (training data and the Foxglove view) or "training" (training data only)
+    path: str | None = None  # None: <run dir>/archive.mcap
+
+
+@dataclass
 class TrainerConfig:
     episodes: int = 400  # training episodes (a multiple of collector.num_envs)
     lr: float = 5e-5
@@ -83,7 +107,9 @@ class AppConfig:
     collector: Any = MISSING
     trainer: TrainerConfig = MISSING
     eval: EvalConfig = MISSING
+    record: RecordConfig = field(default_factory=RecordConfig)
     checkpoint: str | None = None  # flockrl-eval: the trained policy to evaluate
+    archive: str | None = None  # collector=offline: the archive (an .mcap file or a folder) to train from
     seed: int = 0
     device: str = "cpu"
     threads: int | None = None  # torch.set_num_threads; None leaves torch's default
@@ -94,7 +120,7 @@ class AppConfig:
 SCHEMAS = {
     "policy": {"gnn": GNNPolicyConfig, "global_expert": ExpertPolicyConfig, "local_expert": ExpertPolicyConfig},
     "expert": {"global": ExpertConfig, "local": ExpertConfig},
-    "collector": {"dagger": DAggerConfig},
+    "collector": {"dagger": DAggerConfig, "offline": OfflineConfig},
     "trainer": {"default": TrainerConfig},
     "eval": {"default": EvalConfig},
 }
