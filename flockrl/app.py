@@ -172,7 +172,12 @@ def recording(cfg: DictConfig, out: Path, K: int):
     }
     config = OmegaConf.to_yaml(cfg, resolve=True)
     with ArchiveWriter(
-        path, metadata=metadata, config_yaml=config, topics=cfg.record.topics, every=cfg.record.every
+        path,
+        metadata=metadata,
+        config_yaml=config,
+        topics=cfg.record.topics,
+        every=cfg.record.every,
+        view_hz=cfg.record.view_hz,
     ) as archive:
         yield archive
     print(f"archive: {path}")

@@ -71,6 +71,7 @@ class RecordConfig:
     enabled: bool = True
     every: int = 1  # record every n-th episode
     topics: str = "all"  # "all" (training data and the Foxglove view) or "training" (training data only)
+    view_hz: float = 50.0  # the Foxglove view's agents and lines at most this often in simulated time; 0: every step
     path: str | None = None  # None: <run dir>/archive.mcap
 
 

@@ -165,13 +165,14 @@ def test_a_generic_reader_decodes_every_message_from_the_file_alone(archive):
                 assert [f.name for f in value.fields] == ["x", "y", "speed"] and value.point_stride == 12
                 assert len(value.data) == 12 * 10
             if channel.topic == schemas.SCENE_TOPIC:
-                assert [e.id for e in value.entities] == ["velocities", "links"]
-                assert len(value.entities[0].lines[0].points) == 20
+                assert [e.id for e in value.entities] == ["flock"]
+                assert len(value.entities[0].lines[0].points) == len(value.entities[0].lines[0].colors) == 20
     steps = 3 * 2 * 8
+    shown = steps // 2  # at dt = 10 ms, the 50 Hz view shows every other step
     assert decoded == {
         schemas.TRAINING_TOPIC: steps,
-        schemas.AGENTS_TOPIC: steps,
-        schemas.SCENE_TOPIC: steps,
+        schemas.AGENTS_TOPIC: shown,
+        schemas.SCENE_TOPIC: shown,
         schemas.METRICS_TOPIC: steps,
         schemas.EPISODES_TOPIC: 6,
     }
@@ -191,12 +192,13 @@ def test_links_and_velocities_in_the_scene(archive):
         _, _, _, scene = next(reader.iter_decoded_messages([schemas.SCENE_TOPIC]))
     position = batches[0][0, 0]["agents", "position"]
     velocity = batches[0][0, 0]["agents", "velocity"]
-    tips = [(p.x, p.y) for p in scene.entities[0].lines[0].points[1::2]]
-    torch.testing.assert_close(
-        torch.tensor(tips, dtype=torch.float32), position + schemas.VELOCITY_LINE_SECONDS * velocity
-    )
-    links = scene.entities[1].lines[0]
-    pairs = set(zip(links.indices[0::2], links.indices[1::2]))
+    line = scene.entities[0].lines[0]
+    points = torch.tensor([(p.x, p.y) for p in line.points], dtype=torch.float32)
+    assert torch.equal(points[0::2], position)
+    torch.testing.assert_close(points[1::2], position + schemas.VELOCITY_LINE_SECONDS * velocity)
+    indices = list(line.indices)
+    assert indices[:20] == list(range(20))  # the velocity segments (2i, 2i + 1)
+    pairs = {(i // 2, j // 2) for i, j in zip(indices[20::2], indices[21::2])}
     close = torch.cdist(position, position) < 1.0
     expected = {(i, j) for i, j in close.triu(1).nonzero().tolist()}
     assert pairs == expected and len(pairs) > 0
@@ -367,6 +369,9 @@ def test_thinning_and_training_topics_only(tmp_path):
         assert torch.equal(td[key], expected[key]), key
     (info,) = archive_info(path)
     assert set(info.topics) == set(schemas.TRAINING_TOPICS) and info.episodes == 3 and info.state == "complete"
+    every_step = tmp_path / "every_step.mcap"
+    record_rollouts(every_step, rounds=1, view_hz=0)
+    assert archive_info(every_step)[0].topics[schemas.AGENTS_TOPIC] == 2 * 8
     with pytest.raises(BadInput, match="record.every=0"):
         ArchiveWriter(tmp_path / "x.mcap", every=0)
     with pytest.raises(BadInput, match="record.topics='view'"):

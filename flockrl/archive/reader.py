@@ -99,7 +99,9 @@ class ScanReport:
     def state(self) -> str:
         if self.complete:
             return "complete"
-        return f"damaged: {self.damage}" if self.data_end else f"cut short: {self.damage}"
+        if self.data_end:
+            return f"all data read, summary unreadable: {self.damage}"
+        return f"read up to damage or a cut: {self.damage}"
 
 
 def _check_chunk(chunk: Chunk) -> None:
@@ -128,11 +130,11 @@ def scan(path: Path, report: ScanReport) -> Iterator[tuple[str, Message]]:
         reader = StreamReader(stream, emit_chunks=True, validate_crcs=True, record_size_limit=report.size)
         channels: dict[int, Channel] = {}
         chunk_schemas: dict[int, Schema] = {}
-        records = reader.records
         try:
-            for record in records:
-                if report.data_end:  # the summary repeats what the data section said
-                    report.statistics = record if isinstance(record, Statistics) else report.statistics
+            for record in reader.records:
+                if report.data_end:  # the summary only repeats what the data section said, and counts it
+                    if isinstance(record, Statistics):
+                        report.statistics = record
                     continue
                 if isinstance(record, Chunk):
                     _check_chunk(record)
@@ -163,8 +165,6 @@ def scan(path: Path, report: ScanReport) -> Iterator[tuple[str, Message]]:
             if stream.position <= 8 and not channels:
                 raise CorruptArchive(f"{path} is not an MCAP archive ({_describe(err)})") from None
             report.damage = _describe(err)
-        if not report.complete and report.damage is None:
-            report.damage = SUMMARY_MISSING
 
 
 # --------------------------------------------------------------------------- episodes
@@ -218,7 +218,9 @@ def _floats(messages, name: str, shape: tuple[int, ...]) -> torch.Tensor:
 
 
 def _extra(messages, name: str, dtype: str, n_agents: int) -> torch.Tensor:
-    tensors = [next(t for t in m.extra if t.name == name) for m in messages]
+    tensors = [next((t for t in m.extra if t.name == name), None) for m in messages]
+    if None in tensors:
+        raise ValueError(f"a step lacks the extra agent state {name!r} its episode record lists")
     shape = tuple(np.frombuffer(tensors[0].shape, "<i4").tolist())
     if dtype == "float32":
         return _floats(tensors, "float32", (n_agents, *shape))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.Point3_pb2 import Point3
@@ -175,43 +176,33 @@ def _varint(value: int) -> bytes:
     return bytes(out)
 
 
-# A repeated Point3 field, encoded for all points at once: per point, the field's tag, the length
-# 18, then x and y as doubles with their tags (z = 0 is proto3's default and is left out).
-_POINT3 = np.dtype([("tag", "u1"), ("length", "u1"), ("x_tag", "u1"), ("x", "<f8"), ("y_tag", "u1"), ("y", "<f8")])
-_POINTS_TAG = _tag(LinePrimitive.DESCRIPTOR.fields_by_name["points"].number, 2)
-_INDICES_TAG = _varint(_tag(LinePrimitive.DESCRIPTOR.fields_by_name["indices"].number, 2))
-_X_TAG = _tag(Point3.DESCRIPTOR.fields_by_name["x"].number, 1)
-_Y_TAG = _tag(Point3.DESCRIPTOR.fields_by_name["y"].number, 1)
+def _repeated_doubles(field: int, message, values: np.ndarray) -> bytes:
+    """A repeated field of ``message`` (Point3, Color: doubles only) for ``values`` ``[M, k]``, as wire bytes.
 
-
-def _points_field(xy: np.ndarray) -> bytes:
-    """``LinePrimitive.points`` for ``[M, 2]`` points, as wire bytes."""
-    out = np.empty(len(xy), _POINT3)
-    out["tag"], out["length"], out["x_tag"], out["y_tag"] = _POINTS_TAG, 18, _X_TAG, _Y_TAG
-    out["x"], out["y"] = xy[:, 0], xy[:, 1]
+    Encoded for all M elements at once: per element, the field's tag, its length, then each of the
+    message's first k fields as its tag and a double; fields left out (Point3's z) are proto3's 0.
+    """
+    fields = message.DESCRIPTOR.fields[: values.shape[1]]
+    layout = [("tag", "u1"), ("length", "u1")]
+    for f in fields:
+        layout += [(f"{f.name}_tag", "u1"), (f.name, "<f8")]
+    out = np.empty(len(values), np.dtype(layout))
+    out["tag"], out["length"] = _tag(field, 2), 9 * len(fields)
+    for k, f in enumerate(fields):
+        out[f"{f.name}_tag"], out[f.name] = _tag(f.number, 1), values[:, k]
     return out.tobytes()
 
 
-def _indices_field(indices: np.ndarray) -> bytes:
-    data = indices.astype("<u4").tobytes()
-    return _INDICES_TAG + _varint(len(data)) + data
-
-
 def _embedded(field: int, payload: bytes) -> bytes:
-    """A length-delimited field: how a message nests another one on the wire."""
+    """A length-delimited field: how a message nests another one (or packs numbers) on the wire."""
     return _varint(_tag(field, 2)) + _varint(len(payload)) + payload
-
-
-def _line_list(xy: np.ndarray, rgba: tuple[float, ...], thickness: float, indices: np.ndarray | None) -> bytes:
-    """A LINE_LIST ``foxglove.LinePrimitive``, serialized: its header by protobuf, its points by numpy."""
-    line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=thickness, scale_invariant=True)
-    line.pose.orientation.w = 1.0
-    line.color.r, line.color.g, line.color.b, line.color.a = rgba
-    return line.SerializeToString() + _points_field(xy) + (b"" if indices is None else _indices_field(indices))
 
 
 #: Velocity lines show where each agent would be after this many seconds at its velocity.
 VELOCITY_LINE_SECONDS = 0.2
+#: Vertex colours: the agent's end of a line grey, the velocity's tip blue (links stay grey).
+_AGENT_END, _TIP = (0.6, 0.6, 0.6, 0.6), (0.1, 0.4, 0.9, 1.0)
+_LINE_FIELDS = LinePrimitive.DESCRIPTOR.fields_by_name
 _LINES = SceneEntity.DESCRIPTOR.fields_by_name["lines"].number
 _ENTITIES = SceneUpdate.DESCRIPTOR.fields_by_name["entities"].number
 
@@ -219,19 +210,25 @@ _ENTITIES = SceneUpdate.DESCRIPTOR.fields_by_name["entities"].number
 def scene_update(timestamp_ns: int, position: np.ndarray, velocity: np.ndarray, links: np.ndarray) -> bytes:
     """Velocities and communication links (``links``: ``[L, 2]`` agent pairs) as a ``foxglove.SceneUpdate``.
 
-    Fields may follow one another in any order on the wire, so each entity is its protobuf
-    header followed by its lines, and the update is its entities, concatenated.
+    One LINE_LIST over the points r_0, tip_0, r_1, tip_1, ...: segments (2i, 2i + 1) are the
+    velocities, segments (2i, 2j) the links, so the agents' points are stored once. The header
+    fields come from protobuf, the points, colours and indices from numpy: fields may follow one
+    another in any order on the wire, so the parts are simply concatenated.
     """
-    tips = np.stack([position, position + VELOCITY_LINE_SECONDS * velocity], 1).reshape(-1, 2)
-    update = b""
-    for entity_id, line in (
-        ("velocities", _line_list(tips, (0.1, 0.4, 0.9, 1.0), 2.0, None)),
-        ("links", _line_list(position, (0.5, 0.5, 0.5, 0.5), 1.0, links.reshape(-1))),
-    ):
-        entity = SceneEntity(frame_id=FRAME_ID, id=entity_id)
-        entity.timestamp.FromNanoseconds(timestamp_ns)
-        update += _embedded(_ENTITIES, entity.SerializeToString() + _embedded(_LINES, line))
-    return update
+    points = np.stack([position, position + VELOCITY_LINE_SECONDS * velocity], 1).reshape(-1, 2)
+    colors = np.tile(np.array([_AGENT_END, _TIP]), (len(position), 1))
+    indices = np.concatenate([np.arange(len(points)), 2 * links.reshape(-1)]).astype("<u4")
+    line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=1.5, scale_invariant=True)
+    line.pose.orientation.w = 1.0
+    line_bytes = (
+        line.SerializeToString()
+        + _repeated_doubles(_LINE_FIELDS["points"].number, Point3, points)
+        + _repeated_doubles(_LINE_FIELDS["colors"].number, Color, colors)
+        + _embedded(_LINE_FIELDS["indices"].number, indices.tobytes())
+    )
+    entity = SceneEntity(frame_id=FRAME_ID, id="flock")
+    entity.timestamp.FromNanoseconds(timestamp_ns)
+    return _embedded(_ENTITIES, entity.SerializeToString() + _embedded(_LINES, line_bytes))
 
 
 FOXGLOVE_MESSAGES = {AGENTS_TOPIC: PointCloud, SCENE_TOPIC: SceneUpdate}

@@ -20,9 +20,10 @@ episodes one after another at simulated speed, even those collected side by side
 from __future__ import annotations
 
 import json
+import subprocess
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -43,7 +44,18 @@ from flockrl.scenario import Scenario
 TOPIC_SETS = {"all": schemas.TRAINING_TOPICS + schemas.VIEW_TOPICS, "training": schemas.TRAINING_TOPICS}
 #: Chunks close at this size (and at every episode's end): bounds what the writer holds in memory.
 CHUNK_SIZE = 4 * 2**20
+VIEW_HZ = 50.0
 EXTRA_DTYPES = {torch.float32: "float32", torch.int32: "int32", torch.bool: "bool"}
+
+
+def code_commit() -> str | None:
+    """The git commit of flockrl's own checkout (``-dirty`` with local changes), where it is one."""
+    try:
+        git = ["git", "-C", str(Path(__file__).parent), "describe", "--always", "--dirty"]
+        out = subprocess.run(git, capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else None
 
 
 def code_version() -> str:
@@ -76,6 +88,9 @@ class ArchiveWriter:
         topics: ``"all"`` (training data and the Foxglove view) or ``"training"`` (training data
             and episode records only).
         every: record every ``every``-th episode only (episodes are numbered whether recorded or not).
+        view_hz: the agents and the scene are shown at most this often in simulated time (every
+            step where dt is longer; 0: every step): a screen shows no more, and at dt = 10 ms it
+            halves what the view costs. The metrics are written every step.
     """
 
     def __init__(
@@ -86,6 +101,7 @@ class ArchiveWriter:
         config_yaml: str | None = None,
         topics: str = "all",
         every: int = 1,
+        view_hz: float = VIEW_HZ,
         chunk_size: int = CHUNK_SIZE,
     ):
         if topics not in TOPIC_SETS:
@@ -94,7 +110,9 @@ class ArchiveWriter:
             raise BadInput(f"record.every={every!r} is not allowed: expected an integer >= 1 (1 records every episode)")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.every = every
+        if view_hz < 0:
+            raise BadInput(f"record.view_hz={view_hz!r} is not allowed: expected a rate >= 0 (0: every step)")
+        self.every, self.view_hz = every, view_hz
         self.views = topics == "all"
         self._file = open(self.path, "wb")
         # No attachment index without an attachment: pymcap-cli doctor flags an empty group's offset.
@@ -112,8 +130,9 @@ class ArchiveWriter:
         self._episodes = 0
         self._channels = self._register(TOPIC_SETS[topics])
         created = datetime.fromtimestamp(self.start_ns / 1e9, timezone.utc).isoformat(timespec="seconds")
+        commit = code_commit()
         header = {
-            "code_version": code_version(),
+            "code_version": code_version() + (f"+{commit}" if commit else ""),
             "created": created,
             **{k: str(v) for k, v in (metadata or {}).items()},
         }
@@ -194,7 +213,7 @@ class _Columns:
     beta: np.ndarray
     expert_acted: np.ndarray
     tensors: dict[str, np.ndarray]  # position, velocity, action, label, history, reward
-    extra: dict[str, np.ndarray] = field(default_factory=dict)
+    extra: dict[str, np.ndarray]  # the scenario's extra agent state
 
 
 class Recorder:
@@ -237,6 +256,8 @@ class Recorder:
         self.expert_acts, self.beta = expert_acts, beta
         self.episode_steps = episode_steps
         self.tick_ns = round(scenario.config.dt * 1e9)
+        rate = writer.view_hz * scenario.config.dt
+        self.view_every = max(1, round(1 / rate)) if rate > 0 else 1  # steps between shown steps
         for name, (_, dtype) in scenario.extra_state.items():
             if dtype not in EXTRA_DTYPES:
                 raise BadInput(
@@ -335,7 +356,8 @@ class Recorder:
         info = self.episode_info
         rows = {name: array[env, start:stop] for name, array in c.tensors.items()}
         extra = {name: array[env, start:stop] for name, array in c.extra.items()}
-        views = self._views(rows) if self.writer.views else None
+        steps = c.step[env, start:stop]
+        views = self._views(rows, steps) if self.writer.views else None
         for t in range(stop - start):
             s = start + t
             step = int(c.step[env, s])
@@ -351,30 +373,33 @@ class Recorder:
                 done=bool(c.done[env, s]),
                 terminated=bool(c.terminated[env, s]),
                 truncated=bool(c.truncated[env, s]),
-                extra=[_tensor(name, info["extra"][name], array[t]) for name, array in extra.items()],
+                extra=[_extra_tensor(name, info["extra"][name], array[t]) for name, array in extra.items()],
                 **{name: array[t].tobytes() for name, array in rows.items()},
             )
             self.writer._write(schemas.TRAINING_TOPIC, log_time, message.SerializeToString(), step)
             if views is not None:
                 self._write_view(log_time, episode.number, step, t, rows, views, message)
         episode.steps += stop - start
-        episode.cost += float(-rows["reward"][:, 0].astype(np.float64).sum())
+        episode.cost += float(-rows["reward"][:, 0].astype(np.float64).sum())  # the flock shares its reward
 
-    def _views(self, rows: dict[str, np.ndarray]) -> dict[str, np.ndarray | list]:
-        """What the Foxglove topics show, for all the steps of a piece at once."""
+    def _views(self, rows: dict[str, np.ndarray], steps: np.ndarray) -> dict:
+        """What the Foxglove topics show, for all the steps of a piece at once (links: shown steps only)."""
         velocity = rows["velocity"]
+        shown = np.flatnonzero(steps % self.view_every == 0)
+        links = communication_links(rows["position"][shown], self.scenario.config.radius)
         return {
-            "links": communication_links(rows["position"], self.scenario.config.radius),
+            "links": dict(zip(shown.tolist(), links)),
             "mean_speed": np.sqrt((velocity * velocity).sum(-1)).mean(-1),
             "mean_command": np.sqrt((rows["action"] ** 2).sum(-1)).mean(-1),
         }
 
     def _write_view(self, log_time: int, episode: int, step: int, t: int, rows, views, message) -> None:
-        """Step ``t`` of a piece on the Foxglove topics: agents, velocity lines and links, metrics."""
-        position, velocity = rows["position"][t], rows["velocity"][t]
-        self.writer._write(schemas.AGENTS_TOPIC, log_time, schemas.point_cloud(log_time, position, velocity))
-        scene = schemas.scene_update(log_time, position, velocity, views["links"][t])
-        self.writer._write(schemas.SCENE_TOPIC, log_time, scene)
+        """Step ``t`` of a piece on the Foxglove topics: metrics, and if shown, agents, velocities and links."""
+        if t in views["links"]:
+            position, velocity = rows["position"][t], rows["velocity"][t]
+            self.writer._write(schemas.AGENTS_TOPIC, log_time, schemas.point_cloud(log_time, position, velocity))
+            scene = schemas.scene_update(log_time, position, velocity, views["links"][t])
+            self.writer._write(schemas.SCENE_TOPIC, log_time, scene)
         metrics = {
             "episode": episode,
             "step": step,
@@ -399,14 +424,10 @@ class Recorder:
         self.writer._end_episode(self._log_time(episode, last), record)
 
 
-def _tensor(name: str, dtype: str, array: np.ndarray):
-    shape = list(array.shape[1:])
-    if dtype == "float32":
-        return schemas.WireTensor(
-            name=name, dtype=dtype, shape=np.asarray(shape, "<i4").tobytes(), float32=array.tobytes()
-        )
-    data = array.astype("<i4").tobytes()
-    return schemas.WireTensor(name=name, dtype=dtype, shape=np.asarray(shape, "<i4").tobytes(), int32=data)
+def _extra_tensor(name: str, dtype: str, array: np.ndarray):
+    """One step's extra agent state ``[N, *shape]`` as a wire ``Tensor`` (bool and int32 as sfixed32)."""
+    data = {"float32": array.tobytes()} if dtype == "float32" else {"int32": array.astype("<i4").tobytes()}
+    return schemas.WireTensor(name=name, dtype=dtype, shape=np.asarray(array.shape[1:], "<i4").tobytes(), **data)
 
 
 def communication_links(position: np.ndarray, radius: float) -> list[np.ndarray]:
