@@ -315,7 +315,6 @@ def dagger_source(cfg: DictConfig, policy, learner, expert, label_key, archive: 
             history_length=policy.K,
             shift=cfg.policy.shift,
             episode_steps=env.max_steps,
-            beta=lambda: collector.mixture.beta,  # the postproc runs before the collector adds "beta"
         )
     collector = DAggerCollector(
         env,

@@ -23,6 +23,7 @@ from torchrl.envs import EnvBase
 from flockrl.errors import BadInput
 
 EXPERT_ACTED_KEY = "expert_acted"
+BETA_KEY = "beta"
 
 
 @dataclass
@@ -55,8 +56,8 @@ class BetaSchedule:
 class MixturePolicy(TensorDictModuleBase):
     """Per env and per step: the expert's action with probability beta, else the learner's.
 
-    Writes ``action_key`` and ``"expert_acted"`` (``[*batch, 1]`` bool); with ``label_key``, also
-    the expert's action, whichever acted. ``beta`` is a buffer of shape ``[*batch]`` (or a
+    Writes ``action_key``, ``"expert_acted"`` (``[*batch, 1]`` bool) and ``"beta"`` (``[*batch, 1]``);
+    with ``label_key``, also the expert's action, whichever acted. ``beta`` is a buffer of shape ``[*batch]`` (or a
     scalar), so it travels with the weights to remote collectors.
     """
 
@@ -76,7 +77,7 @@ class MixturePolicy(TensorDictModuleBase):
         self.register_buffer("beta", torch.as_tensor(beta, dtype=torch.float32).clone())
         self.rng = torch.Generator().manual_seed(seed)
         self.in_keys = sorted(set(expert.in_keys) | set(learner.in_keys), key=str)
-        self.out_keys = [action_key, EXPERT_ACTED_KEY] + ([label_key] if label_key is not None else [])
+        self.out_keys = [action_key, EXPERT_ACTED_KEY, BETA_KEY] + ([label_key] if label_key is not None else [])
 
     def set_beta(self, beta: float | torch.Tensor) -> None:
         self.beta = torch.as_tensor(beta, dtype=torch.float32, device=self.beta.device).clone()
@@ -95,6 +96,7 @@ class MixturePolicy(TensorDictModuleBase):
             action = torch.where(mask, expert_action, learner_action)
         tensordict.set(self.action_key, action)
         tensordict.set(EXPERT_ACTED_KEY, use_expert.unsqueeze(-1))
+        tensordict.set(BETA_KEY, self.beta.expand(batch).unsqueeze(-1).clone())
         if self.label_key is not None:
             tensordict.set(self.label_key, expert_action)
         return tensordict
@@ -152,9 +154,7 @@ class DAggerCollector:
         self.collector.update_policy_weights_()
         if self._iterator is None:
             self._iterator = iter(self.collector)
-        batch = next(self._iterator)
-        batch.set("beta", betas.reshape(-1, 1, 1).expand(*batch.batch_size, 1).to(batch.device))
-        return batch
+        return next(self._iterator)
 
     def shutdown(self) -> None:
         self.collector.shutdown()

@@ -276,7 +276,8 @@ class FlockingEnv(EnvBase):
         inputs = {key: agents[key] for key in self._step_inputs}
         dt = self.scenario.draw_dt(self.batch_size[0], self.rng, self.device)
         key = tensordict["comms_key"].squeeze(-1) if self.channel is not None else None
-        state, finite = self._transition_step(inputs, dt, key, tensordict["step_count"].squeeze(-1))
+        with torch.no_grad():  # one grad mode: a compiled step would recompile on the other
+            state, finite = self._transition_step(inputs, dt, key, tensordict["step_count"].squeeze(-1))
         if not finite:
             self._check_finite("action", action=inputs["action"])
             self._check_finite("state", position=state["position"], velocity=state["velocity"])

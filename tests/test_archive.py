@@ -113,7 +113,7 @@ def test_dagger_rounds_round_trip_bit_exact(tmp_path):
     env = FlockingEnv("leaders", num_envs=2, n_agents=12, max_steps=10, history_length=3, seed=4)
     path = tmp_path / "dagger.mcap"
     with ArchiveWriter(path, config_yaml="seed: 4\n") as writer:
-        record = recorder(writer, env, source="dagger", expert_acts=None, beta=lambda: collector.mixture.beta)
+        record = recorder(writer, env, source="dagger", expert_acts=None)
         collector = DAggerCollector(env, GlobalExpert(), AggregationGNN(K=3), episode_length=10, postproc=record)
         batches = [next(collector).clone() for _ in range(3)]
         collector.shutdown()

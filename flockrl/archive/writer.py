@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import subprocess
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from importlib.metadata import PackageNotFoundError, version
@@ -232,8 +232,8 @@ class Recorder:
         history_length, shift: the history's K and shift operator (stored with each episode).
         episode_steps: the episode length (the timeline's window per episode).
         expert_acts: where the batch has no ``"expert_acted"``: whether the expert acted.
-        beta: where the batch has no ``"beta"``: a callable giving the current ``[B]`` betas
-            (DAgger's postproc runs before the collector adds them); else 1 if the expert acts, 0 if not.
+        The batch's ``"beta"`` is recorded where it has one (DAgger's mixture writes it per step);
+        otherwise 1 where the expert acts, 0 where not.
     """
 
     def __init__(
@@ -248,12 +248,11 @@ class Recorder:
         shift: str,
         episode_steps: int,
         expert_acts: bool | None = None,
-        beta: Callable[[], torch.Tensor] | None = None,
     ):
         self.writer = writer
         self.scenario = scenario
         self.label_key = label_key
-        self.expert_acts, self.beta = expert_acts, beta
+        self.expert_acts = expert_acts
         self.episode_steps = episode_steps
         self.tick_ns = round(scenario.config.dt * 1e9)
         rate = writer.view_hz * scenario.config.dt
@@ -306,8 +305,6 @@ class Recorder:
             )
         if "beta" in batch.keys():
             beta = batch["beta"].reshape(B, T).cpu().numpy()
-        elif self.beta is not None:
-            beta = np.broadcast_to(self.beta().reshape(B, 1).cpu().numpy(), (B, T))
         else:
             beta = expert_acted.astype(np.float32)
         tensors = {
