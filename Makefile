@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all bench clean
+.PHONY: setup demo lint test test-all bench clean
 
 setup: $(STAMP)
 
@@ -18,7 +18,11 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/flockrl-train experiment=demo
 
-test: setup
+lint: setup
+	$(BIN)/ruff check flockrl scenarios plugins tests benchmarks
+	$(BIN)/ruff format --check flockrl scenarios plugins tests benchmarks
+
+test: setup lint
 	$(BIN)/python -m pytest -q
 
 test-all: setup

@@ -5,6 +5,7 @@ defaults:
   - scenario: random_flock
   - policy: gnn
   - expert: global
+  - comms: ideal
   - collector: dagger
   - trainer: default
   - eval: default

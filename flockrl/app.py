@@ -22,6 +22,8 @@ import functools
 import json
 import logging
 import math
+import multiprocessing
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -38,6 +40,7 @@ from tqdm.auto import tqdm
 from flockrl import plots
 from flockrl.archive import ArchiveWriter, iter_episodes
 from flockrl.archive.reader import archive_files
+from flockrl.comms import CommsConfig, bytes_per_packet
 from flockrl.config import register_configs
 from flockrl.dagger import EXPERT_ACTED_KEY, BetaSchedule, DAggerCollector
 from flockrl.env import FlockingEnv
@@ -60,20 +63,37 @@ def scenario_from(cfg: DictConfig, **overrides) -> Scenario:
     return make_scenario(**{**OmegaConf.to_container(cfg.scenario, resolve=True), **overrides})
 
 
+def comms_from(cfg: DictConfig) -> CommsConfig | None:
+    """The configured radio; None when it has no fault (exactly the ideal channel, and cheaper)."""
+    comms = CommsConfig(**OmegaConf.to_container(cfg.comms, resolve=True))
+    faulty = comms.loss > 0 or comms.delay > 0 or comms.failed_agents > 0
+    return comms if faulty else None
+
+
 def make_env(
-    cfg: DictConfig, num_envs: int, K: int, shift: str = "mean", max_steps: int | None = None, seed: int | None = None
+    cfg: DictConfig,
+    num_envs: int,
+    K: int,
+    shift: str = "mean",
+    seed: int | None = None,
+    **scenario_overrides,
 ) -> FlockingEnv:
-    scenario = scenario_from(cfg, **({} if max_steps is None else {"max_steps": max_steps}))
     return FlockingEnv(
-        scenario,
+        scenario_from(cfg, **scenario_overrides),
         num_envs=num_envs,
         history_length=K,
         shift=shift,
         backend=cfg.backend,
         compile_dense=cfg.compile,
+        comms=comms_from(cfg),
         device=cfg.device,
         seed=cfg.seed if seed is None else seed,
     )
+
+
+def worker_env(cfg: DictConfig, num_envs: int, K: int, shift: str, worker: int) -> FlockingEnv:
+    """The env of one remote collector worker (picklable through functools.partial)."""
+    return make_env(cfg, num_envs, K, shift, seed=cfg.seed + 1000 * (worker + 1))
 
 
 def build_gnn(policy_cfg) -> AggregationGNN:
@@ -86,8 +106,13 @@ def output_dir() -> Path:
 
 def setup_torch(cfg: DictConfig) -> None:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
+    threads = cfg.threads
+    if threads is None:  # jobs run side by side under a parallel launcher: share the cores
+        jobs = OmegaConf.select(HydraConfig.get(), "launcher.n_jobs", default=None)
+        if jobs:
+            threads = max(1, (os.cpu_count() or 1) // (jobs if jobs > 0 else os.cpu_count() or 1))
+    if threads is not None:
+        torch.set_num_threads(threads)
     torch.manual_seed(cfg.seed)
 
 
@@ -145,6 +170,29 @@ def check_architecture(arch: dict, policy_cfg, path, asked: set[str]) -> None:
             )
 
 
+def resolve_checkpoint(path: str, policy_cfg, asked: set[str]) -> Path:
+    """``checkpoint`` is a file, or a directory of runs: then the one trained with the asked
+    policy keys (``policy.K=3``, say) is used, and any other choice is an error that lists them."""
+    path = Path(path)
+    if not path.is_dir():
+        return path
+    found = sorted(path.rglob("checkpoint.pt"))
+    archs = {f: load_checkpoint(f)["policy"]["arch"] for f in found}
+
+    def matches(arch: dict) -> bool:
+        return all((list(policy_cfg[k]) if k == "hidden" else policy_cfg[k]) == arch[k] for k in asked & set(arch))
+
+    chosen = [f for f, arch in archs.items() if matches(arch)]
+    if len(chosen) != 1:
+        listing = "; ".join(f"{f.parent.relative_to(path)}: {archs[f]}" for f in found) or "none"
+        want = ", ".join(f"policy.{k}={policy_cfg[k]}" for k in sorted(asked)) or "no policy key"
+        raise BadInput(
+            f"checkpoint={str(path)!r} is a directory with {len(chosen)} checkpoints matching {want} "
+            f"(it holds: {listing}): ask the policy keys that pick one run, or give a checkpoint.pt"
+        )
+    return chosen[0]
+
+
 def asked_policy_keys() -> set[str]:
     """The policy.* keys given on the command line (or by an experiment preset)."""
     overrides = HydraConfig.get().overrides.task
@@ -191,7 +239,8 @@ def run_evaluation(
 
     With an ``archive``, every test episode of every controller is recorded (source ``eval/<name>``).
     """
-    scenario = scenario_from(cfg)
+    test_scenario = OmegaConf.to_container(cfg.eval.scenario, resolve=True) if cfg.eval.scenario else {}
+    scenario = scenario_from(cfg, **test_scenario)
     steps = cfg.eval.steps or scenario.config.max_steps
     controllers = {name: (policy, K)}
     for baseline in cfg.eval.baselines:
@@ -201,7 +250,7 @@ def run_evaluation(
             controllers[baseline] = (EXPERT_POLICIES[baseline](), 1)
 
     def env_for(k: int) -> FlockingEnv:
-        return make_env(cfg, cfg.eval.episodes, k, shift, max_steps=steps, seed=cfg.eval.seed)
+        return make_env(cfg, cfg.eval.episodes, k, shift, seed=cfg.eval.seed, **{**test_scenario, "max_steps": steps})
 
     record = None
     if archive is not None:
@@ -212,6 +261,8 @@ def run_evaluation(
         "scenario": scenario,
         "policy": {"name": name, "K": K, "shift": shift},
         "eval": {"episodes": cfg.eval.episodes, "steps": steps, "seed": cfg.eval.seed},
+        "comms": OmegaConf.to_container(cfg.comms, resolve=True),
+        "bytes_per_packet": bytes_per_packet(K),
         "controllers": {n: r.summary() for n, r in results.items()},
     }
     (out / "results.json").write_text(json.dumps(summary, indent=1))
@@ -300,10 +351,20 @@ class DataSource:
 
 def dagger_source(cfg: DictConfig, policy, learner, expert, label_key, archive: ArchiveWriter | None) -> DataSource:
     """DAgger rounds (resumed with ``trainer.resume``); with an archive, each round is recorded."""
-    B, episodes = cfg.collector.num_envs, cfg.trainer.episodes
-    if B < 1 or episodes < 1 or episodes % B:
-        raise BadInput(f"trainer.episodes={episodes} must be a positive multiple of collector.num_envs={B}")
-    env = make_env(cfg, B, policy.K, cfg.policy.shift)
+    c, episodes = cfg.collector, cfg.trainer.episodes
+    remote = c.backend != "direct"
+    per_round = c.num_envs * (c.num_workers if remote else 1)
+    if c.num_envs < 1 or episodes < 1 or episodes % per_round:
+        raise BadInput(
+            f"trainer.episodes={episodes} must be a positive multiple of the episodes per round, "
+            f"{per_round} (collector.num_envs={c.num_envs}"
+            + (f" x collector.num_workers={c.num_workers})" if remote else ")")
+        )
+    if remote and cfg.trainer.resume:
+        raise BadInput(f"trainer.resume continues a run of collector.backend=direct, not {c.backend}")
+    if c.backend == "process":  # TorchRL's process collectors need spawned workers (joblib, CUDA)
+        multiprocessing.set_start_method("spawn", force=True)
+    env = make_env(cfg, c.num_envs, policy.K, cfg.policy.shift)
     schedule = BetaSchedule(cfg.collector.beta_start, cfg.collector.beta_decay, cfg.collector.beta_min)
     recorder = None
     if archive is not None:
@@ -317,7 +378,7 @@ def dagger_source(cfg: DictConfig, policy, learner, expert, label_key, archive: 
             episode_steps=env.max_steps,
         )
     collector = DAggerCollector(
-        env,
+        functools.partial(worker_env, cfg, c.num_envs, policy.K, cfg.policy.shift) if remote else env,
         expert,
         policy,
         episode_length=env.max_steps,
@@ -325,6 +386,9 @@ def dagger_source(cfg: DictConfig, policy, learner, expert, label_key, archive: 
         action_key=ACTION_KEY,
         seed=cfg.seed,
         postproc=recorder,
+        backend=c.backend,
+        num_workers=c.num_workers,
+        backend_options=ray_options(cfg) if c.backend == "ray" else None,
     )
     if cfg.trainer.resume:
         resume(cfg, cfg.trainer.resume, policy, learner, collector)
@@ -336,9 +400,17 @@ def dagger_source(cfg: DictConfig, policy, learner, expert, label_key, archive: 
             yield collector.episodes, batch, time.perf_counter() - t0
 
     def state():
-        return {"mixture_rng": collector.mixture.rng.get_state(), "env_rng": env.rng.get_state()}
+        return {} if remote else {"mixture_rng": collector.mixture.rng.get_state(), "env_rng": env.rng.get_state()}
 
     return DataSource(rounds(), episodes, state, collector.shutdown)
+
+
+def ray_options(cfg: DictConfig) -> dict:
+    """Ray for the collector: a local instance sized to the workers unless one is running."""
+    return {
+        "ray_init_config": {"num_cpus": max(cfg.collector.num_workers, 1), "include_dashboard": False},
+        "remote_configs": {"num_cpus": 1, "num_gpus": 0, "memory": 2 * 1024**3},
+    }
 
 
 def offline_source(cfg: DictConfig, K: int, label_key) -> DataSource:
@@ -460,9 +532,11 @@ def evaluate_app(cfg: DictConfig) -> dict:
                 "policy=gnn needs checkpoint=PATH (a checkpoint.pt written by flockrl-train), "
                 "or evaluate an expert with policy=global_expert or policy=local_expert"
             )
-        data = load_checkpoint(cfg.checkpoint)
-        check_architecture(data["policy"]["arch"], cfg.policy, cfg.checkpoint, asked_policy_keys())
-        policy = policy_from_checkpoint(data, cfg.checkpoint).to(cfg.device)
+        asked = asked_policy_keys()
+        path = resolve_checkpoint(cfg.checkpoint, cfg.policy, asked)
+        data = load_checkpoint(path)
+        check_architecture(data["policy"]["arch"], cfg.policy, path, asked)
+        policy = policy_from_checkpoint(data, path).to(cfg.device)
         name, K, shift = "gnn", policy.K, data["policy"]["shift"]
     else:
         name, policy, K, shift = cfg.policy.name, EXPERT_POLICIES[cfg.policy.name](), 1, "mean"

@@ -16,6 +16,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from flockrl.comms import CommsConfig
 from flockrl.errors import BadInput
 from flockrl.scenario import load_scenario_class, scenario_entry_points
 
@@ -48,6 +49,8 @@ class DAggerConfig:
     beta_start: float = 1.0
     beta_decay: float = 0.993  # beta <- max(beta * decay, beta_min) per episode
     beta_min: float = 0.5
+    backend: str = "direct"  # "direct" (this process), "process" or "ray": TorchRL's collectors
+    num_workers: int = 2  # collector workers for backend process or ray, each with num_envs flocks
 
 
 @dataclass
@@ -96,6 +99,7 @@ class EvalConfig:
     baselines: list[str] = field(default_factory=lambda: ["local_expert", "global_expert"])  # run beside the policy
     snapshot_steps: list[int] = field(default_factory=lambda: [0, 300])
     plots: bool = True
+    scenario: dict[str, Any] = field(default_factory=dict)  # changed for the test only: +eval.scenario.v_init=1
 
 
 @dataclass
@@ -105,6 +109,7 @@ class AppConfig:
     scenario: Any = MISSING
     policy: Any = MISSING  # train: the learner; eval: the controller under test
     expert: Any = MISSING
+    comms: CommsConfig = MISSING
     collector: Any = MISSING
     trainer: TrainerConfig = MISSING
     eval: EvalConfig = MISSING
@@ -124,6 +129,7 @@ SCHEMAS = {
     "collector": {"dagger": DAggerConfig, "offline": OfflineConfig},
     "trainer": {"default": TrainerConfig},
     "eval": {"default": EvalConfig},
+    "comms": {name: CommsConfig for name in ("ideal", "lossy", "bursty", "delayed", "failures", "crash")},
 }
 
 

@@ -10,18 +10,22 @@ observed, and which policy acted.
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Iterator
+import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from flockrl.errors import BadInput
 
+COLLECTOR_BACKENDS = ("direct", "process", "ray")
 EXPERT_ACTED_KEY = "expert_acted"
 BETA_KEY = "beta"
 
@@ -105,15 +109,20 @@ class MixturePolicy(TensorDictModuleBase):
 class DAggerCollector:
     """A DAgger data source: each iteration, one batch ``[B, T]`` of B whole episodes.
 
-    Built on :class:`~torchrl.collectors.Collector` (any of its backends through
-    ``collector_kwargs``); beta follows ``schedule`` per episode, each of the B episodes of a
-    round getting its own. The env must end its episodes after ``episode_length`` steps.
-    ``action_key`` defaults to the env's.
+    Built on :class:`~torchrl.collectors.Collector`; beta follows ``schedule`` per episode, each
+    of the B episodes of a round getting its own. The env must end its episodes after
+    ``episode_length`` steps. ``action_key`` defaults to the env's; ``postproc`` sees every batch.
+
+    ``backend="direct"`` steps ``env`` (an env) in this process. ``backend="process"`` or
+    ``"ray"`` runs ``num_workers`` copies through TorchRL's multi-process or Ray collector: then
+    ``env`` is a picklable ``env_fn(worker) -> EnvBase``, each worker has its own mixture (its own
+    coin flips) and a round is ``num_workers * B`` episodes; the learner's weights and the betas
+    are sent to the workers before every round (worker w's flock b flies with the b-th beta).
     """
 
     def __init__(
         self,
-        env: EnvBase,
+        env: EnvBase | Callable[[int], EnvBase],
         expert,
         learner,
         *,
@@ -123,38 +132,80 @@ class DAggerCollector:
         label_key=None,
         seed: int = 0,
         postproc=None,
-        **collector_kwargs,
+        backend: str = "direct",
+        num_workers: int = 1,
+        backend_options: dict | None = None,
     ):
-        if len(env.batch_size) != 1:
-            raise BadInput(f"DAggerCollector needs an env with one batch dimension, got batch_size={env.batch_size}")
+        if backend not in COLLECTOR_BACKENDS:
+            raise BadInput(f"collector backend={backend!r} is not one of {COLLECTOR_BACKENDS}")
+        remote = backend != "direct"
+        if remote and num_workers < 1:
+            raise BadInput(f"num_workers={num_workers!r} is not allowed: expected >= 1 collector workers")
+        probe = env(0) if remote else env
+        if len(probe.batch_size) != 1:
+            raise BadInput(f"DAggerCollector needs an env with one batch dimension, got batch_size={probe.batch_size}")
         if episode_length < 1:
             raise BadInput(f"episode_length={episode_length!r} is not allowed: expected >= 1 steps")
-        self.num_envs = env.batch_size[0]
+        self.num_envs = probe.batch_size[0]
+        self.remote = remote
+        self.num_workers = num_workers if remote else 1
         self.episode_length = episode_length
         self.schedule = schedule or BetaSchedule()
-        action_key = env.action_key if action_key is None else action_key
-        self.mixture = MixturePolicy(expert, learner, torch.ones(self.num_envs), action_key, label_key, seed=seed)
-        self.collector = Collector(
-            env,
-            self.mixture,
-            frames_per_batch=self.num_envs * episode_length,
-            total_frames=-1,
-            postproc=postproc,
-            auto_register_policy_transforms=False,
-            **collector_kwargs,
-        )
+        self.postproc = postproc
+        action_key = probe.action_key if action_key is None else action_key
+        mixture = functools.partial(MixturePolicy, expert, learner, torch.ones(self.num_envs), action_key, label_key)
+        self.mixture = mixture(seed=seed)
+        frames = self.num_workers * self.num_envs * episode_length
+        if not remote:
+            self.collector = Collector(
+                env, self.mixture, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False
+            )
+        else:
+            workers = range(self.num_workers)
+            if backend == "ray":
+                options = {"collector_kwargs": {"auto_register_policy_transforms": False}, **(backend_options or {})}
+            else:  # worker processes read the mixture's weights and betas from shared memory
+                scheme = SharedMemWeightSyncScheme(strategy="tensordict")
+                scheme.init_on_sender(
+                    model_id="policy",
+                    weights=TensorDict.from_module(self.mixture),
+                    devices=[torch.device("cpu")] * self.num_workers,
+                    num_workers=self.num_workers,
+                )
+                options = {
+                    "auto_register_policy_transforms": False,
+                    "weight_sync_schemes": {"policy": scheme},
+                    **(backend_options or {}),
+                }
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=".*is not an nn.Module.*")
+                self.collector = Collector(
+                    [functools.partial(env, w) for w in workers],
+                    policy_factory=[functools.partial(mixture, seed=seed + 1 + w) for w in workers],
+                    backend=backend,
+                    num_collectors=self.num_workers,
+                    sync=True,
+                    frames_per_batch=frames,
+                    total_frames=2**62,  # endless; remote collectors need a bound
+                    backend_options=options,
+                )
         self._iterator = None
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         return self
 
     def __next__(self) -> TensorDictBase:
-        betas = self.schedule.next(self.num_envs)
-        self.mixture.set_beta(betas)
-        self.collector.update_policy_weights_()
+        betas = self.schedule.next(self.num_workers * self.num_envs)
+        self.mixture.set_beta(betas[: self.num_envs])
+        if self.remote:  # the direct collector steps this very mixture
+            self.collector.update_policy_weights_(TensorDict.from_module(self.mixture))
         if self._iterator is None:
             self._iterator = iter(self.collector)
-        return next(self._iterator)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*iteration started before weight synchronization.*")
+            batch = next(self._iterator)
+        batch = batch.reshape(-1, self.episode_length)  # workers' flocks side by side
+        return batch if self.postproc is None else self.postproc(batch)
 
     def shutdown(self) -> None:
         self.collector.shutdown()

@@ -104,6 +104,10 @@ class FlockingEnv(EnvBase):
         self._step_inputs = ["action", "position", "velocity", "history", *self._carried]
         # Steps have one shape, [B, N]; resets of a few flocks stay eager rather than recompile.
         compiled = compile_dense and self.backend == "dense"
+        if compiled:
+            # One graph per (B, N, K): a sweep builds a few envs per job (training, quick and full
+            # evaluation), more than dynamo's default of 8 graphs per function before it gives up.
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         self._transition_step = torch.compile(self._transition, dynamic=False) if compiled else self._transition
         self.max_steps = cfg.max_steps
         self.rng = torch.Generator(device=self.device)

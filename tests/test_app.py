@@ -104,6 +104,32 @@ def test_transfer_to_other_scenarios(trained, tmp_path, scenario):
     assert all(r["cost_mean"] > 0 for r in results["controllers"].values())
 
 
+def test_eval_under_a_faulty_channel_and_a_test_only_scenario_change(trained, tmp_path):
+    args = [
+        f"checkpoint={trained / 'checkpoint.pt'}",
+        "compile=false",
+        "scenario.n_agents=20",
+        "eval.episodes=2",
+        "scenario.max_steps=15",
+        "record.enabled=false",
+    ]
+    run("flockrl-eval", *args, f"hydra.run.dir={tmp_path / 'ideal'}")
+    run(
+        "flockrl-eval",
+        *args,
+        "comms=lossy",
+        "comms.loss=0.5",
+        "+eval.scenario.v_init=1.0",
+        f"hydra.run.dir={tmp_path / 'lossy'}",
+    )
+    ideal = json.loads((tmp_path / "ideal" / "results.json").read_text())
+    lossy = json.loads((tmp_path / "lossy" / "results.json").read_text())
+    assert lossy["comms"]["loss"] == 0.5 and lossy["scenario"]["v_init"] == 1.0 and ideal["scenario"]["v_init"] == 3.0
+    assert lossy["bytes_per_packet"] == 64  # K = 3: position, velocity and two slots of six features
+    for name in ("gnn", "local_expert"):
+        assert lossy["controllers"][name]["costs"] != ideal["controllers"][name]["costs"]
+
+
 def test_resume_continues_from_the_checkpoint(trained, tmp_path):
     run(
         "flockrl-train",
@@ -125,6 +151,27 @@ def test_multirun_and_report(tmp_path):
     csv = (tmp_path / "report.csv").read_text().splitlines()
     assert len(csv) == 3 and csv[1].startswith("1,") and csv[2].startswith("2,")
     assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
+def test_checkpoint_directory_picks_the_run_with_the_asked_k(tmp_path):
+    sweep = tmp_path / "sweep"
+    run("flockrl-train", "-m", "policy.K=1,2", *TINY, "record.enabled=false", f"hydra.sweep.dir={sweep}")
+    out = tmp_path / "eval"
+    run(
+        "flockrl-eval",
+        f"checkpoint={sweep}",
+        "policy.K=2",
+        "compile=false",
+        "scenario.n_agents=20",
+        "eval.episodes=2",
+        "scenario.max_steps=10",
+        "record.enabled=false",
+        f"hydra.run.dir={out}",
+    )
+    assert json.loads((out / "results.json").read_text())["policy"]["K"] == 2
+    p = run("flockrl-eval", f"checkpoint={sweep}", "compile=false", ok=False)
+    assert p.returncode == 2 and "is a directory with 2 checkpoints matching no policy key" in p.stderr
+    assert "'K': 1" in p.stderr and "'K': 2" in p.stderr
 
 
 def test_bad_input_gets_clear_errors(trained, tmp_path):

@@ -7,7 +7,7 @@ from flockrl.comms import Channel, CommsConfig, bytes_per_packet, link_uniform
 from flockrl.decentralized import run_decentralized
 from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
-from flockrl.experts import GlobalExpert, LocalExpert
+from flockrl.experts import LocalExpert
 from flockrl.flocking import features
 from flockrl.neighbours import CellListPairs, DensePairs
 from flockrl.sampling import uniform_disc
@@ -26,16 +26,23 @@ def trajectory(roll):
 
 @pytest.mark.parametrize(
     "comms",
-    [CommsConfig(), CommsConfig(name="lossy", loss=0.0), CommsConfig(name="delayed", delay=0),
-     CommsConfig(name="failures", failed_agents=0, failure="crash"), CommsConfig(loss=0.0, burst_length=5)],
+    [
+        CommsConfig(),
+        CommsConfig(name="lossy", loss=0.0),
+        CommsConfig(name="delayed", delay=0),
+        CommsConfig(name="failures", failed_agents=0, failure="crash"),
+        CommsConfig(loss=0.0, burst_length=5),
+    ],
 )
 def test_zero_faults_are_bit_identical_to_the_ideal_channel(comms):
     _, ideal = rollout(None)
     _, same = rollout(comms)
-    keys = [("agents", k) for k in ("position", "velocity", "observation", "history", "expert_action",
-                                    "local_expert_action", "reward")]
+    keys = [
+        ("agents", k)
+        for k in ("position", "velocity", "observation", "history", "expert_action", "local_expert_action", "reward")
+    ]
     for key in keys:
-        assert torch.equal(same["next", *key], ideal["next", *key]), key
+        assert torch.equal(same[("next", *key)], ideal[("next", *key)]), key
 
 
 def test_loss_rate_matches_p_and_is_independent():
@@ -142,8 +149,15 @@ def test_history_equals_decentralized_agents_over_a_faulty_channel(backend):
     states = trajectory(roll)[0]
     key = int(roll[0, 0]["comms_key"])
     fails = roll[0, 0]["agents", "fails"].tolist()
-    reference, _ = run_decentralized(states["agents", "position"].double(), states["agents", "velocity"].double(),
-                                     1.0, 3, channel=env.channel, comms_key=key, fails=fails)
+    reference, _ = run_decentralized(
+        states["agents", "position"].double(),
+        states["agents", "velocity"].double(),
+        1.0,
+        3,
+        channel=env.channel,
+        comms_key=key,
+        fails=fails,
+    )
     got = states["agents", "history"].double()
     torch.testing.assert_close(got, reference, rtol=1e-4, atol=1e-4 * float(reference.abs().max()))
     # The local expert hears the same packets: it is the fixed linear map of the features.
@@ -164,8 +178,12 @@ def test_bytes_per_packet():
 
 
 def test_bad_channel_parameters():
-    for kwargs, match in [({"loss": 1.5}, "comms.loss=1.5"), ({"delay": -1}, "comms.delay=-1"),
-                          ({"failure": "explode"}, "comms.failure='explode'"), ({"burst_length": 0}, "burst_length=0")]:
+    for kwargs, match in [
+        ({"loss": 1.5}, "comms.loss=1.5"),
+        ({"delay": -1}, "comms.delay=-1"),
+        ({"failure": "explode"}, "comms.failure='explode'"),
+        ({"burst_length": 0}, "burst_length=0"),
+    ]:
         with pytest.raises(BadInput, match=match):
             CommsConfig(**kwargs)
     with pytest.raises(BadInput, match="failed_agents=30 is more than the flock's n_agents=24"):

@@ -1,0 +1,6 @@
+# Packets arrive `delay` steps late.
+defaults:
+  - /comms_delayed_schema@_here_
+  - _self_
+name: delayed
+delay: 1

@@ -1,0 +1,7 @@
+# `failed_agents` agents per flock fall silent from `fail_step` on: no packets, but they keep flying.
+defaults:
+  - /comms_failures_schema@_here_
+  - _self_
+name: failures
+failed_agents: 5
+failure: silent
