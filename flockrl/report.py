@@ -58,7 +58,8 @@ def table(jobs: list[dict], keys: list[str]) -> tuple[list[str], list[list[str]]
         res = j["results"]["controllers"]
         cells = [_label(j["params"].get(k, "")) for k in keys]
         cells += [f"{res[c]['cost_mean']:.4g} ± {res[c]['cost_std']:.3g}" if c in res else "" for c in controllers]
-        cells.append(f"{j['results'].get('train_seconds', float('nan')):.0f}")
+        seconds = j["results"].get("train_seconds")
+        cells.append("-" if seconds is None else f"{seconds:.0f}")
         rows.append(cells)
     return header, rows
 
@@ -66,14 +67,17 @@ def table(jobs: list[dict], keys: list[str]) -> tuple[list[str], list[list[str]]
 def figure(jobs: list[dict], keys: list[str], x_key: str | None, path: Path, title: str) -> Path | None:
     numeric = [k for k in keys if all(isinstance(j["params"].get(k), (int, float)) for j in jobs)]
     if x_key is None:
-        candidates = [k for k in numeric if not k.startswith(POLICY_KEYS)] or numeric
+        candidates = [k for k in numeric if not k.startswith(POLICY_KEYS)] or numeric or keys
         if not candidates:
             return None
-        x_key = max(candidates, key=lambda k: len({j["params"][k] for j in jobs}))
+        x_key = max(candidates, key=lambda k: len({_label(j["params"].get(k)) for j in jobs}))
+    # A numeric parameter is its own axis; any other (hidden=[32, 32], ...) is a category.
+    categories = None if x_key in numeric else list(dict.fromkeys(_label(j["params"].get(x_key)) for j in jobs))
     lines: dict[str, dict[float, list[tuple[float, float]]]] = defaultdict(lambda: defaultdict(list))
     others = [k for k in keys if k != x_key]
     for j in jobs:
         x = j["params"].get(x_key)
+        x = x if categories is None else categories.index(_label(x))
         for name, r in j["results"]["controllers"].items():
             if name.endswith("_expert"):
                 label = name.replace("_", " ")
@@ -89,6 +93,8 @@ def figure(jobs: list[dict], keys: list[str], x_key: str | None, path: Path, tit
             {"linestyle": "--", "color": "tab:green" if "global" in label else "tab:red"} if "expert" in label else {}
         )
         ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, label=label, **style)
+    if categories is not None:
+        ax.set_xticks(range(len(categories)), categories, rotation=20)
     ax.set(xlabel=x_key, ylabel="cost (mean over test episodes)", yscale="log", title=title or f"cost against {x_key}")
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -1,0 +1,136 @@
+"""flockrl-reproduce: every paper experiment, in order, with its wall time, report and figure.
+
+    flockrl-reproduce                         # everything (hours on 2 cores), jobs side by side
+    flockrl-reproduce velocity radius         # some experiments
+    flockrl-reproduce --report-only           # redo the reports and the summary from finished runs
+
+Each experiment is one Hydra multirun of a preset in ``conf/experiment/`` (the command is printed
+and recorded); its runs land in ``outputs/experiments/<name>/``, its report (``report.md``,
+``report.csv``, ``report.png``) beside them, and ``outputs/experiments/summary.md`` gathers every
+table, figure, command and wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from flockrl.report import report
+
+ROOT = Path("outputs/experiments")
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    app: str  # flockrl-train or flockrl-eval
+    x: str  # the swept parameter on the figure's x axis
+    title: str
+
+
+EXPERIMENTS = [
+    Experiment("baseline", "flockrl-train", "policy.K", "Baseline: random flock, N = 100, R = 1, v_init = 3"),
+    Experiment("velocity", "flockrl-train", "scenario.v_init", "Fig. 3a: cost against the initial velocity"),
+    Experiment("radius", "flockrl-train", "scenario.radius", "Fig. 3b: cost against the communication radius"),
+    Experiment("agents", "flockrl-train", "scenario.n_agents", "Fig. 3c: cost against the flock size"),
+    Experiment("network", "flockrl-train", "policy.hidden", "Fig. 3d: cost against the network (K = 3)"),
+    Experiment("transfer_leaders", "flockrl-eval", "scenario.v_init", "Fig. 4a: transfer to two leaders"),
+    Experiment("transfer_grid", "flockrl-eval", "scenario.n_agents", "Fig. 4b: transfer to the radial grid"),
+    Experiment(
+        "quadrotor",
+        "flockrl-train",
+        "policy.K",
+        "Fig. 5: trained on the point mass or the quadrotor, tested on the quadrotor",
+    ),
+    Experiment("comms_loss", "flockrl-eval", "comms.loss", "Message loss (trained on the ideal channel)"),
+    Experiment("comms_delay", "flockrl-eval", "comms.delay", "Message delay (trained on the ideal channel)"),
+    Experiment("lossy_trained", "flockrl-train", "policy.K", "K = 1..4 trained under 30% message loss"),
+]
+VARIANTS = {  # the comms sweeps again, on the models trained under loss
+    "comms_loss_lossy_trained": ("comms_loss", "Message loss (trained under 30% loss)"),
+    "comms_delay_lossy_trained": ("comms_delay", "Message delay (trained under 30% loss)"),
+}
+
+
+def command(name: str, launcher: str | None) -> list[str]:
+    """The multirun of experiment ``name``, run by ``launcher`` (a hydra/launcher preset)."""
+    launch = [f"hydra/launcher={launcher}"] if launcher else []
+    if name in VARIANTS:
+        preset = VARIANTS[name][0]
+        return [
+            "flockrl-eval",
+            "-m",
+            f"experiment={preset}",
+            *launch,
+            f"checkpoint={ROOT / 'lossy_trained'}",
+            f"hydra.sweep.dir={ROOT / name}",
+        ]
+    exp = next(e for e in EXPERIMENTS if e.name == name)
+    return [exp.app, "-m", f"experiment={name}", *launch]
+
+
+def run(command: list[str], log: Path) -> float:
+    print("$", " ".join(command), flush=True)
+    start = time.perf_counter()
+    with open(log, "w") as out:
+        proc = subprocess.run(
+            [str(Path(sys.executable).parent / command[0]), *command[1:]], stdout=out, stderr=subprocess.STDOUT
+        )
+    if proc.returncode:
+        raise SystemExit(f"flockrl-reproduce: {' '.join(command)} failed (exit {proc.returncode}); see {log}")
+    return time.perf_counter() - start
+
+
+def main(argv: list[str] | None = None) -> None:
+    names = [e.name for e in EXPERIMENTS] + list(VARIANTS)
+    parser = argparse.ArgumentParser(
+        prog="flockrl-reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("experiments", nargs="*", metavar="NAME", help=f"which (default all): {', '.join(names)}")
+    parser.add_argument("--launcher", default="parallel", help="hydra/launcher preset ('' for one job at a time)")
+    parser.add_argument("--report-only", action="store_true", help="only redo the reports and the summary")
+    args = parser.parse_args(argv)
+    unknown = sorted(set(args.experiments) - set(names))
+    if unknown:
+        parser.error(f"unknown experiment(s) {unknown}; choose from {names}")
+    chosen = args.experiments or names
+    ROOT.mkdir(parents=True, exist_ok=True)
+    timings_file = ROOT / "timings.json"
+    timings = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
+    by_name = {e.name: e for e in EXPERIMENTS}
+    for name in chosen:
+        if args.report_only:
+            continue
+        argv_ = command(name, args.launcher)
+        seconds = run(argv_, ROOT / f"{name}.log")
+        timings[name] = {"command": " ".join(argv_), "seconds": seconds}
+        timings_file.write_text(json.dumps(timings, indent=1))
+    summary = ["# flockrl: the paper's experiments", ""]
+    for name in names:
+        directory = ROOT / name
+        if not directory.is_dir():
+            continue
+        exp = by_name.get(name) or by_name[VARIANTS[name][0]]
+        title = VARIANTS[name][1] if name in VARIANTS else exp.title
+        report(directory, exp.x, title)
+        t = timings.get(name, {})
+        summary += [
+            f"## {title}",
+            "",
+            f"`{t.get('command', '?')}`: {t.get('seconds', float('nan')) / 60:.1f} min",
+            "",
+            (directory / "report.md").read_text(),
+            f"![{name}]({name}/report.png)",
+            "",
+        ]
+    (ROOT / "summary.md").write_text("\n".join(summary))
+    print(f"wrote {ROOT / 'summary.md'}")
+
+
+if __name__ == "__main__":
+    main()
