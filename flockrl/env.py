@@ -190,15 +190,8 @@ class FlockingEnv(EnvBase):
         else:
             global_action = global_expert_action(pairs, velocity / scale, rho, u_max)
             packet = {"position": position, "velocity": velocity, "history": messages}
-            received = packet
-            if self.channel.delay:  # act on the oldest packet in flight, then send this one
-                received = {}
-                for key, value in packet.items():
-                    if value is None:
-                        continue
-                    queue = state[f"sent_{key}"]
-                    received[key] = queue[..., 0, :]
-                    out[f"sent_{key}"] = torch.cat([queue[..., 1:, :], value.unsqueeze(-2)], -2)
+            received = self._in_flight(state, packet, out) if self.channel.delay else packet
+            if self.channel.delay:  # neighbours are where their packets say they were
                 pairs = find_pairs(
                     position / scale, max(radius, rho), self.backend, senders=received["position"] / scale
                 )
@@ -225,6 +218,17 @@ class FlockingEnv(EnvBase):
         }
         return out
 
+    @staticmethod
+    def _in_flight(state: dict[str, Tensor], packet: dict[str, Tensor | None], out: dict) -> dict[str, Tensor]:
+        """With a delayed channel: the oldest packets in flight arrive, this step's join the queue."""
+        received = {}
+        for key, value in packet.items():
+            if value is not None:
+                queue = state[f"sent_{key}"]
+                received[key] = queue[..., 0, :]
+                out[f"sent_{key}"] = torch.cat([queue[..., 1:, :], value.unsqueeze(-2)], -2)
+        return received
+
     def _observed_state(self, agents: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         if self.scenario.observation_delay:
             return agents["past_position"][..., 0, :], agents["past_velocity"][..., 0, :]
@@ -235,6 +239,9 @@ class FlockingEnv(EnvBase):
             if not torch.isfinite(value).all():
                 bad = (~torch.isfinite(value)).flatten(1).any(-1).nonzero().flatten().tolist()
                 raise BadInput(f"non-finite {what} {name!r} in flock(s) {bad[:10]}: states and actions must be finite")
+
+    def _radio_obeys(self, agents: dict[str, Tensor], step: Tensor) -> Tensor | None:
+        return None if self.channel is None else self.channel.obeys(self.channel.failed(agents["fails"], step))
 
     def _comms(self, agents: dict[str, Tensor], key: Tensor, step: Tensor) -> dict[str, Tensor] | None:
         if self.channel is None:
@@ -252,12 +259,9 @@ class FlockingEnv(EnvBase):
         s = self.scenario
         action = agents["action"]
         command = (action * s.command_scale).clamp(-s.config.u_max, s.config.u_max)
-        obeys = s.obeys_commands(agents)
-        if self.channel is not None:
-            crashed = self.channel.obeys(self.channel.failed(agents["fails"], step))
-            obeys = crashed if obeys is None else obeys if crashed is None else obeys & crashed
-        if obeys is not None:
-            command = command * obeys.unsqueeze(-1)
+        for obeys in (s.obeys_commands(agents), self._radio_obeys(agents, step)):
+            if obeys is not None:  # leaders, crashed agents: their commands do nothing
+                command = command * obeys.unsqueeze(-1)
         state = dict(s.move(agents, command, dt))
         finite = (
             torch.isfinite(action).all()
