@@ -1,17 +1,14 @@
 """The Hydra apps as a user runs them: flockrl-train, flockrl-eval, multirun and flockrl-report."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
 from flockrl.env import FlockingEnv
 from flockrl.policy import AggregationGNN
+from tests.cli import run
 
-BIN = Path(sys.executable).parent
 TINY = [
     "compile=false",
     "trainer.episodes=4",
@@ -23,13 +20,6 @@ TINY = [
     "trainer.eval_episodes=2",
     "eval.episodes=3",
 ]
-
-
-def run(tool, *args, ok=True):
-    proc = subprocess.run([str(BIN / tool), *args], capture_output=True, text=True, timeout=600)
-    if ok and proc.returncode != 0:
-        raise AssertionError(f"{tool} {' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    return proc
 
 
 @pytest.fixture(scope="module")

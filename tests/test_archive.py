@@ -7,7 +7,6 @@ import sys
 import warnings
 from collections import Counter
 from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,8 +32,8 @@ from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate_controller
 from flockrl.experts import GLOBAL_EXPERT_KEY, GlobalExpert, LocalExpert
 from flockrl.policy import AggregationGNN
+from tests.cli import BIN, run
 
-BIN = Path(sys.executable).parent
 RECORDED = [
     ("agents", "position"),
     ("agents", "velocity"),
@@ -402,13 +401,6 @@ TINY = [
     "eval.baselines=[local_expert]",
     "eval.plots=false",
 ]
-
-
-def run(tool, *args, ok=True):
-    proc = subprocess.run([str(BIN / tool), *args], capture_output=True, text=True, timeout=600)
-    if ok and proc.returncode != 0:
-        raise AssertionError(f"{tool} {' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    return proc
 
 
 def test_train_records_by_default_and_trains_offline_from_the_archive(tmp_path):

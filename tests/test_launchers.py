@@ -2,13 +2,12 @@
 
 import importlib.util
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-BIN = Path(sys.executable).parent
+from tests.cli import run
+
 TINY = [
     "compile=false",
     "trainer.episodes=2",
@@ -22,9 +21,7 @@ TINY = [
 
 
 def train(*args):
-    proc = subprocess.run([str(BIN / "flockrl-train"), *args], capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
-    return proc
+    return run("flockrl-train", *args)
 
 
 def sweep_results(root: Path) -> dict:

@@ -1,38 +1,29 @@
 """The plugin route: a third-party package adds a scenario; a broken plugin hurts only itself."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-BIN = Path(sys.executable).parent
+from tests.cli import BIN, run
+
 ROOT = Path(__file__).resolve().parents[1]
 RING = ROOT / "plugins" / "flockrl-ring"
-
-
-def run(*args, env=None):
-    return subprocess.run(
-        [str(a) for a in args], capture_output=True, text=True, timeout=600, env={**os.environ, **(env or {})}
-    )
 
 
 @pytest.fixture(scope="module")
 def ring_installed():
     pip = [BIN / "python", "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "-e", RING]
-    proc = run(*pip)
-    assert proc.returncode == 0, proc.stderr
+    run(*pip)
     yield
-    run(BIN / "python", "-m", "pip", "uninstall", "-y", "-q", "flockrl-ring")
+    run(BIN / "python", "-m", "pip", "uninstall", "-y", "-q", "flockrl-ring", ok=False)
 
 
 def test_installed_plugin_is_listed_and_trains(ring_installed, tmp_path):
-    helped = run(BIN / "flockrl-train", "--help")
+    helped = run("flockrl-train", "--help")
     assert "scenario: grid_radial, leaders, quadrotor_lite, random_flock, ring" in helped.stdout
     proc = run(
-        BIN / "flockrl-train",
+        "flockrl-train",
         "scenario=ring",
         "scenario.n_agents=24",
         "scenario.speed=1.5",
@@ -48,7 +39,7 @@ def test_installed_plugin_is_listed_and_trains(ring_installed, tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["scenario"]["name"] == "ring" and results["scenario"]["speed"] == 1.5
     assert results["controllers"]["gnn"]["cost_mean"] > 0
-    bad = run(BIN / "flockrl-train", "scenario=ring", "scenario.radius_of_ring=3", "--cfg", "job")
+    bad = run("flockrl-train", "scenario=ring", "scenario.radius_of_ring=3", "--cfg", "job", ok=False)
     assert bad.returncode != 0 and "radius_of_ring" in bad.stderr
 
 
@@ -58,11 +49,11 @@ def test_a_broken_plugin_is_named_and_does_not_break_the_others(tmp_path):
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-plugin\nVersion: 0.0\n")
     (dist / "entry_points.txt").write_text("[flockrl.scenarios]\nbroken = no_such_module:Broken\n")
     env = {"PYTHONPATH": str(tmp_path)}
-    helped = run(BIN / "flockrl-train", "--help", env=env)
+    helped = run("flockrl-train", "--help", env=env)
     assert helped.returncode == 0 and "broken, grid_radial, leaders" in helped.stdout
     assert "scenario plugin 'broken' (entry point 'no_such_module:Broken'" in helped.stderr
     ok = run(
-        BIN / "flockrl-eval",
+        "flockrl-eval",
         "policy=global_expert",
         "eval.baselines=[]",
         "compile=false",
@@ -73,7 +64,7 @@ def test_a_broken_plugin_is_named_and_does_not_break_the_others(tmp_path):
         env=env,
     )
     assert ok.returncode == 0, ok.stderr[-2000:]
-    proc = run(BIN / "flockrl-eval", "scenario=broken", "policy=global_expert", "compile=false", env=env)
+    proc = run("flockrl-eval", "scenario=broken", "policy=global_expert", "compile=false", env=env, ok=False)
     assert proc.returncode == 2
     assert (
         "scenario plugin 'broken' (entry point 'no_such_module:Broken' in group 'flockrl.scenarios') "
