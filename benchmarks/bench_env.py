@@ -67,12 +67,12 @@ def time_numpy(env: FlockingEnv, steps: int) -> float:
 
 
 def time_flockrl(env: FlockingEnv, steps: int) -> float:
+    """Seconds for ``steps`` steps of ``env.rollout`` from a fresh reset (the reset not counted)."""
     policy = GlobalExpert()
-    td = env.reset()
-    policy(td)
-    td = env.step(td)  # warm-up
+    env.rollout(2, policy)  # warm-up (and compilation)
+    start_state = env.reset()
     start = time.perf_counter()
-    env.rollout(steps, policy, tensordict=env.reset(), auto_reset=False, break_when_any_done=False)
+    env.rollout(steps, policy, tensordict=start_state, auto_reset=False, break_when_any_done=False)
     return time.perf_counter() - start
 
 
