@@ -2,6 +2,7 @@
 
     flockrl-reproduce                         # everything (hours on 2 cores), jobs side by side
     flockrl-reproduce velocity radius         # some experiments
+    flockrl-reproduce collector.num_envs=8    # Hydra overrides (KEY=VALUE) go to every job
     flockrl-reproduce --report-only           # redo the reports and the summary from finished runs
 
 Each experiment is one Hydra multirun of a preset in ``conf/experiment/`` (the command is printed
@@ -57,9 +58,11 @@ VARIANTS = {  # the comms sweeps again, on the models trained under loss
 }
 
 
-def command(name: str, launcher: str | None) -> list[str]:
-    """The multirun of experiment ``name``, run by ``launcher`` (a hydra/launcher preset)."""
+def command(name: str, launcher: str | None, overrides: list[str] = ()) -> list[str]:
+    """The multirun of experiment ``name``, run by ``launcher`` (a hydra/launcher preset), with
+    extra Hydra ``overrides`` for every job."""
     launch = [f"hydra/launcher={launcher}"] if launcher else []
+    launch += list(overrides)
     if name in VARIANTS:
         preset = VARIANTS[name][0]
         return [
@@ -91,14 +94,21 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="flockrl-reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("experiments", nargs="*", metavar="NAME", help=f"which (default all): {', '.join(names)}")
+    parser.add_argument(
+        "experiments",
+        nargs="*",
+        metavar="NAME|KEY=VALUE",
+        help=f"which experiments (default all): {', '.join(names)}; KEY=VALUE: a Hydra override for every job",
+    )
     parser.add_argument("--launcher", default="parallel", help="hydra/launcher preset ('' for one job at a time)")
     parser.add_argument("--report-only", action="store_true", help="only redo the reports and the summary")
-    args = parser.parse_args(argv)
-    unknown = sorted(set(args.experiments) - set(names))
+    args = parser.parse_intermixed_args(argv)  # names, overrides and options in any order
+    overrides = [a for a in args.experiments if "=" in a]
+    chosen = [a for a in args.experiments if "=" not in a]
+    unknown = sorted(set(chosen) - set(names))
     if unknown:
         parser.error(f"unknown experiment(s) {unknown}; choose from {names}")
-    chosen = args.experiments or names
+    chosen = chosen or names
     ROOT.mkdir(parents=True, exist_ok=True)
     timings_file = ROOT / "timings.json"
     timings = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
@@ -106,7 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     for name in chosen:
         if args.report_only:
             continue
-        argv_ = command(name, args.launcher)
+        argv_ = command(name, args.launcher, overrides)
         seconds = run(argv_, ROOT / f"{name}.log")
         timings[name] = {"command": " ".join(argv_), "seconds": seconds}
         timings_file.write_text(json.dumps(timings, indent=1))

@@ -143,6 +143,17 @@ def test_multirun_and_report(tmp_path):
     assert (tmp_path / "report.png").stat().st_size > 10_000
 
 
+def test_reproduce_runs_an_experiment_with_overrides_and_writes_the_summary(tmp_path):
+    run("flockrl-reproduce", "baseline", "--launcher", "", *TINY, "policy.K=1,2", cwd=tmp_path)
+    root = tmp_path / "outputs" / "experiments"
+    assert len(list((root / "baseline").glob("*/results.json"))) == 2
+    timings = json.loads((root / "timings.json").read_text())
+    assert "scenario.n_agents=20" in timings["baseline"]["command"] and timings["baseline"]["seconds"] > 0
+    summary = (root / "summary.md").read_text()
+    assert "## Baseline" in summary and "| policy.K |" in summary and "scenario.n_agents=20" in summary
+    assert (root / "baseline" / "report.png").is_file()
+
+
 def test_checkpoint_directory_picks_the_run_with_the_asked_k(tmp_path):
     sweep = tmp_path / "sweep"
     run("flockrl-train", "-m", "policy.K=1,2", *TINY, "record.enabled=false", f"hydra.sweep.dir={sweep}")
