@@ -14,7 +14,9 @@ def run(tool, *args, ok=True, env=None, cwd=None, timeout=900):
     With ``ok``, a non-zero exit fails the test with the tool's output.
     """
     command = [str(tool if Path(str(tool)).is_absolute() else BIN / tool), *map(str, args)]
-    proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout, cwd=cwd, env={**os.environ, **(env or {})})
+    proc = subprocess.run(
+        command, capture_output=True, text=True, timeout=timeout, cwd=cwd, env={**os.environ, **(env or {})}
+    )
     if ok and proc.returncode != 0:
         raise AssertionError(f"{' '.join(command)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     return proc
