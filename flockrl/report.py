@@ -26,6 +26,8 @@ from flockrl.errors import BadInput
 from flockrl.plots import plt
 
 POLICY_KEYS = ("policy.",)
+# The experts keep green (global) and red (local); learned controllers never wear those.
+LEARNED_COLOURS = ["tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:cyan", "tab:olive", "tab:gray"]
 
 
 def load_jobs(root: Path) -> list[dict]:
@@ -50,11 +52,16 @@ def _label(value) -> str:
     return json.dumps(value) if isinstance(value, (list, dict)) else str(value)
 
 
+def _order(value) -> tuple:
+    """Numbers in numeric order, before anything else in label order (job dirs sort 0, 1, 10, 2)."""
+    return (0, value, "") if isinstance(value, (int, float)) else (1, 0, _label(value))
+
+
 def table(jobs: list[dict], keys: list[str]) -> tuple[list[str], list[list[str]]]:
     controllers = list(dict.fromkeys(c for j in jobs for c in j["results"]["controllers"]))
     header = keys + [f"{c} cost" for c in controllers] + ["train s"]
     rows = []
-    for j in jobs:
+    for j in sorted(jobs, key=lambda j: [_order(j["params"].get(k)) for k in keys]):
         res = j["results"]["controllers"]
         cells = [_label(j["params"].get(k, "")) for k in keys]
         cells += [f"{res[c]['cost_mean']:.4g} ± {res[c]['cost_std']:.3g}" if c in res else "" for c in controllers]
@@ -64,14 +71,18 @@ def table(jobs: list[dict], keys: list[str]) -> tuple[list[str], list[list[str]]
     return header, rows
 
 
-def figure(jobs: list[dict], keys: list[str], x_key: str | None, path: Path, title: str) -> Path | None:
+def series(jobs: list[dict], keys: list[str], x_key: str | None):
+    """The figure's data: ``(x_key, categories, lines)``, ``lines[label][x]`` = [(mean, std), ...].
+
+    One line per GNN setting of the other swept keys, one per expert; ``categories`` names the
+    x positions when the parameter is not a number (hidden=[32, 32], ...). None without any key.
+    """
     numeric = [k for k in keys if all(isinstance(j["params"].get(k), (int, float)) for j in jobs)]
     if x_key is None:
         candidates = [k for k in numeric if not k.startswith(POLICY_KEYS)] or numeric or keys
         if not candidates:
             return None
         x_key = max(candidates, key=lambda k: len({_label(j["params"].get(k)) for j in jobs}))
-    # A numeric parameter is its own axis; any other (hidden=[32, 32], ...) is a category.
     categories = None if x_key in numeric else list(dict.fromkeys(_label(j["params"].get(x_key)) for j in jobs))
     lines: dict[str, dict[float, list[tuple[float, float]]]] = defaultdict(lambda: defaultdict(list))
     others = [k for k in keys if k != x_key]
@@ -84,15 +95,40 @@ def figure(jobs: list[dict], keys: list[str], x_key: str | None, path: Path, tit
             else:
                 label = " ".join([name.upper()] + [f"{k.split('.')[-1]}={_label(j['params'].get(k))}" for k in others])
             lines[label][x].append((r["cost_mean"], r["cost_std"]))
+    ordered = dict(sorted(lines.items(), key=lambda item: (item[0].endswith("expert"), item[0])))
+    return x_key, categories, ordered
+
+
+def _mean(points: list[tuple[float, float]]) -> tuple[float, float]:
+    return sum(m for m, _ in points) / len(points), sum(s for _, s in points) / len(points)
+
+
+def wide_table(data) -> list[str]:
+    """Markdown: one row per x, one column per line of the figure (the way one reads it)."""
+    x_key, categories, lines = data
+    xs = sorted({x for points in lines.values() for x in points})
+    md = ["| " + " | ".join([x_key, *lines]) + " |", "|" + "|".join("---" for _ in range(len(lines) + 1)) + "|"]
+    for x in xs:
+        cells = [categories[x] if categories else _label(x)]
+        cells += ["{:.4g} ± {:.3g}".format(*_mean(points[x])) if x in points else "" for points in lines.values()]
+        md.append("| " + " | ".join(cells) + " |")
+    return md
+
+
+def figure(data, path: Path, title: str) -> Path:
+    x_key, categories, lines = data
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    for label, points in sorted(lines.items(), key=lambda item: (item[0].endswith("expert"), item[0])):
+    learned = iter(LEARNED_COLOURS)
+    for label, points in lines.items():
         xs = sorted(points)
-        means = [sum(m for m, _ in points[x]) / len(points[x]) for x in xs]
-        stds = [sum(s for _, s in points[x]) / len(points[x]) for x in xs]
-        style = (
-            {"linestyle": "--", "color": "tab:green" if "global" in label else "tab:red"} if "expert" in label else {}
-        )
-        ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, label=label, **style)
+        means, stds = zip(*(_mean(points[x]) for x in xs))
+        if "expert" in label:
+            style = {"linestyle": "--", "color": "tab:green" if "global" in label else "tab:red"}
+        else:
+            style = {"color": next(learned, None)}
+        # On a log axis a bar below zero is meaningless: the lower bar stops at a tenth of the mean.
+        lower = [min(s, 0.9 * m) for m, s in zip(means, stds)]
+        ax.errorbar(xs, means, yerr=[lower, stds], marker="o", capsize=3, label=label, **style)
     if categories is not None:
         ax.set_xticks(range(len(categories)), categories, rotation=20)
     ax.set(xlabel=x_key, ylabel="cost (mean over test episodes)", yscale="log", title=title or f"cost against {x_key}")
@@ -111,14 +147,17 @@ def report(root: Path, x_key: str | None = None, title: str = "") -> dict:
     if x_key is not None and x_key not in keys:
         raise BadInput(f"--x {x_key!r} is not a swept parameter of {root}; swept: {keys or 'none'}")
     header, rows = table(jobs, keys)
-    md = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    data = series(jobs, keys, x_key)
+    # The figure's view first (cost by x, a column per line), then every job with its parameters.
+    md = wide_table(data) + [""] if data and len(keys) > 1 else []
+    md += ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     md += ["| " + " | ".join(r) + " |" for r in rows]
     (root / "report.md").write_text("\n".join(md) + "\n")
     with open(root / "report.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(header)
         writer.writerows(rows)
-    fig = figure(jobs, keys, x_key, root / "report.png", title)
+    fig = figure(data, root / "report.png", title) if data else None
     print("\n".join(md))
     print(f"\nwrote {root / 'report.md'}, {root / 'report.csv'}" + (f", {fig}" if fig else ""))
     return {"jobs": len(jobs), "swept": keys, "figure": fig}
