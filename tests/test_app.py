@@ -154,6 +154,26 @@ def test_reproduce_runs_an_experiment_with_overrides_and_writes_the_summary(tmp_
     assert (root / "baseline" / "report.png").is_file()
 
 
+def test_report_of_a_two_parameter_sweep_reads_like_the_figure(tmp_path):
+    # 12 jobs, so that the job directories sort 0, 1, 10, 11, 2, ... as strings
+    for job, (k, v) in enumerate((k, v) for k in (1, 2, 3) for v in (0.5, 1.5, 2.5, 4.5)):
+        (tmp_path / str(job) / ".hydra").mkdir(parents=True)
+        (tmp_path / str(job) / ".hydra" / "overrides.yaml").write_text(f"- policy.K={k}\n- scenario.v_init={v}\n")
+        controllers = {
+            "gnn": {"cost_mean": 10.0 * v + k, "cost_std": 1.0},
+            "local_expert": {"cost_mean": 100.0 * v, "cost_std": 5.0},
+            "global_expert": {"cost_mean": v, "cost_std": 0.5},
+        }
+        (tmp_path / str(job) / "results.json").write_text(json.dumps({"controllers": controllers}))
+    run("flockrl-report", str(tmp_path), "--x", "scenario.v_init")
+    lines = (tmp_path / "report.md").read_text().splitlines()
+    assert lines[0] == "| scenario.v_init | GNN K=1 | GNN K=2 | GNN K=3 | global expert | local expert |"
+    assert lines[2] == "| 0.5 | 6 ± 1 | 7 ± 1 | 8 ± 1 | 0.5 ± 0.5 | 50 ± 5 |"
+    assert lines[5] == "| 4.5 | 46 ± 1 | 47 ± 1 | 48 ± 1 | 4.5 ± 0.5 | 450 ± 5 |"
+    long_rows = [line.split(" | ")[:2] for line in lines[9:]]  # every job, in parameter order
+    assert long_rows == [[f"| {k}", str(v)] for k in (1, 2, 3) for v in (0.5, 1.5, 2.5, 4.5)]
+
+
 def test_checkpoint_directory_picks_the_run_with_the_asked_k(tmp_path):
     sweep = tmp_path / "sweep"
     run("flockrl-train", "-m", "policy.K=1,2", *TINY, "record.enabled=false", f"hydra.sweep.dir={sweep}")
