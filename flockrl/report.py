@@ -21,6 +21,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import yaml
+from matplotlib.ticker import MaxNLocator
 
 from flockrl.errors import BadInput
 from flockrl.plots import plt
@@ -131,6 +132,8 @@ def figure(data, path: Path, title: str) -> Path:
         ax.errorbar(xs, means, yerr=[lower, stds], marker="o", capsize=3, label=label, **style)
     if categories is not None:
         ax.set_xticks(range(len(categories)), categories, rotation=20)
+    elif all(float(x).is_integer() for points in lines.values() for x in points):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # K = 1..4, not 1.5
     ax.set(xlabel=x_key, ylabel="cost (mean over test episodes)", yscale="log", title=title or f"cost against {x_key}")
     ax.legend(fontsize=8)
     fig.tight_layout()
