@@ -124,9 +124,19 @@ def save_checkpoint(path: Path, policy: AggregationGNN, cfg: DictConfig, **state
         "config": OmegaConf.to_container(cfg, resolve=True),
         **state,
     }
+    save_atomically(data, path)
+
+
+def save_atomically(data, path: Path) -> None:
+    """``torch.save`` through a temporary file: never a half-written checkpoint or buffer behind."""
     tmp = path.with_suffix(".tmp")
-    torch.save(data, tmp)
-    tmp.replace(path)  # never leave a half-written checkpoint behind
+    try:
+        torch.save(data, tmp)
+    except (OSError, RuntimeError) as error:  # torch reports a full disk as an iostream RuntimeError
+        raise BadInput(
+            f"cannot write {tmp} ({error}): free some space; {path}, the last one written, is intact"
+        ) from error
+    tmp.replace(path)
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -219,16 +229,23 @@ def recording(cfg: DictConfig, out: Path, K: int):
         "policy": cfg.policy.name,
     }
     config = OmegaConf.to_yaml(cfg, resolve=True)
-    with ArchiveWriter(
-        path,
-        metadata=metadata,
-        config_yaml=config,
-        topics=cfg.record.topics,
-        every=cfg.record.every,
-        view_hz=cfg.record.view_hz,
-    ) as archive:
+    try:
+        archive = ArchiveWriter(
+            path,
+            metadata=metadata,
+            config_yaml=config,
+            topics=cfg.record.topics,
+            every=cfg.record.every,
+            view_hz=cfg.record.view_hz,
+        )
+    except OSError as error:
+        raise BadInput(
+            f"cannot create the archive {path}: {error.strerror or error}; free some space, or set "
+            "record.path=..., record.every=N (every N-th episode) or record.enabled=false"
+        ) from error
+    with archive:
         yield archive
-    print(f"archive: {path}")
+    print(f"archive: {path}" + (f" (incomplete: {archive.failure})" if archive.failure else ""))
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -463,7 +480,7 @@ def fit(cfg: DictConfig, policy, learner: ImitationLearner, quick_env, source: D
         save_checkpoint(
             out / "checkpoint.pt", policy, cfg, episode=episode, trainer=learner.state_dict(), **source.state()
         )
-        torch.save(learner.buffer.state_dict(), out / "buffer.pt")
+        save_atomically(learner.buffer.state_dict(), out / "buffer.pt")
 
     bar = tqdm(total=source.total, desc="training", unit="ep", dynamic_ncols=True)
     with open(out / "metrics.jsonl", "a") as log:

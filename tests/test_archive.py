@@ -1,6 +1,7 @@
 """The MCAP archive: bit-exact round trips, generic readers, crash recovery, damage, filters, the apps."""
 
 import json
+import resource
 import signal
 import subprocess
 import sys
@@ -425,6 +426,29 @@ def test_train_records_by_default_and_trains_offline_from_the_archive(tmp_path):
     assert p.returncode == 2 and "holds histories of K=3 but policy.K=2" in p.stderr
     p = run("flockrl-archive", "info", str(tmp_path / "nothing.mcap"), ok=False)
     assert p.returncode == 2 and "does not exist" in p.stderr
+
+
+def test_a_full_disk_stops_the_recording_not_the_run(tmp_path):
+    limit = 150_000  # bytes per file: the archive outgrows it during training, nothing else does
+
+    def small_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails (EFBIG), as on a full disk
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    small = ["trainer.episodes=16", "collector.num_envs=2", "trainer.buffer_capacity=50"]
+    command = [BIN / "flockrl-train", *TINY, *small, f"hydra.run.dir={tmp_path}"]
+    proc = subprocess.run(command, capture_output=True, text=True, preexec_fn=small_files, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "recording stopped, the run goes on" in proc.stderr and "(incomplete: File too large" in proc.stdout
+    assert json.loads((tmp_path / "results.json").read_text())["controllers"]["gnn"]["cost_mean"] > 0
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["episode"] == 16
+    (info,) = archive_info(tmp_path / "archive.mcap")  # the episodes flushed before the failure
+    assert 0 < info.sources["dagger"] < 16 and "eval/gnn" not in info.sources
+
+    # a checkpoint that does not fit: a one-line error, and the last complete checkpoint kept
+    command = [BIN / "flockrl-train", *TINY, "record.enabled=false", f"hydra.run.dir={tmp_path}"]
+    proc = subprocess.run(command, capture_output=True, text=True, preexec_fn=small_files, timeout=600)
+    assert proc.returncode == 2 and "flockrl: error: cannot write" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_eval_records_unless_switched_off(tmp_path):

@@ -3,6 +3,8 @@
 #   flockrl-train -m experiment=network && flockrl-report outputs/experiments/network
 policy:
   K: 3
+record:  # every 20th episode: all 400 take 0.5-1.1 GB a run at N = 100 (K = 1..4)
+  every: 20
 hydra:
   sweep:
     dir: outputs/experiments/network

@@ -7,6 +7,8 @@ defaults:
 eval:
   scenario:
     vehicle: quadrotor  # test on the quadrotor whatever the training vehicle
+record:  # every 20th episode: all 400 take 0.5-1.1 GB a run at N = 100 (K = 1..4)
+  every: 20
 hydra:
   sweep:
     dir: outputs/experiments/quadrotor

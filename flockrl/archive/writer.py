@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -143,6 +144,7 @@ class ArchiveWriter:
             )
         self._file.flush()
         self.closed = False
+        self.failure: str | None = None  # why recording stopped early (a full disk), if it did
 
     def _register(self, topics) -> dict[str, int]:
         json_schemas = {schemas.EPISODES_TOPIC: schemas.EPISODE_SCHEMA, schemas.METRICS_TOPIC: schemas.METRICS_SCHEMA}
@@ -186,13 +188,33 @@ class ArchiveWriter:
         self._write(schemas.EPISODES_TOPIC, log_time, json.dumps(record).encode())
         self._mcap.flush()
 
+    def _stop(self, error: OSError) -> None:
+        """The disk is full (or the file cannot grow): stop recording and let the run go on.
+
+        What was flushed, every episode before the one being written, stays recoverable
+        (``flockrl-archive info`` reads the prefix); losing the training to the archive would be worse.
+        """
+        self.failure = f"{error.strerror or error} after {self._episodes - 1} episodes"
+        self.closed = True
+        print(
+            f"flockrl: warning: archive {self.path}: {self.failure}; recording stopped, the run goes on",
+            file=sys.stderr,
+        )
+        try:
+            self._file.close()
+        except OSError:
+            pass  # the buffered tail is lost either way; the flushed episodes are on disk
+
     # ------------------------------------------------------------------------- closing
     def close(self) -> None:
         """Write the indexes and summary; the file is then a complete MCAP file."""
         if not self.closed:
+            try:
+                self._mcap.finish()
+                self._file.close()
+            except OSError as error:
+                self._stop(error)
             self.closed = True
-            self._mcap.finish()
-            self._file.close()
 
     def __enter__(self) -> ArchiveWriter:
         return self
@@ -276,11 +298,16 @@ class Recorder:
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
         view = batch.unsqueeze(-1) if batch.batch_dims == 1 else batch
+        if self.writer.failure is not None:
+            return batch  # recording stopped on a full disk; the collection goes on
         if self.writer.closed:
             raise BadInput(f"the archive {self.writer.path} is closed: a recorder cannot write to it any more")
         columns = self._columns(view)
-        for env in range(view.batch_size[0]):
-            self._record_env(env, columns)
+        try:
+            for env in range(view.batch_size[0]):
+                self._record_env(env, columns)
+        except OSError as error:
+            self.writer._stop(error)
         return batch
 
     # ------------------------------------------------------------------------- columns
