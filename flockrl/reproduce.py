@@ -113,9 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     timings_file = ROOT / "timings.json"
     timings = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
     by_name = {e.name: e for e in EXPERIMENTS}
-    for name in chosen:
-        if args.report_only:
-            continue
+    for name in [] if args.report_only else chosen:
         argv_ = command(name, args.launcher, overrides)
         seconds = run(argv_, ROOT / f"{name}.log")
         timings[name] = {"command": " ".join(argv_), "seconds": seconds}

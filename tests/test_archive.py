@@ -436,9 +436,7 @@ def test_a_full_disk_stops_the_recording_not_the_run(tmp_path):
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
     small = ["trainer.episodes=16", "collector.num_envs=2", "trainer.buffer_capacity=50"]
-    command = [BIN / "flockrl-train", *TINY, *small, f"hydra.run.dir={tmp_path}"]
-    proc = subprocess.run(command, capture_output=True, text=True, preexec_fn=small_files, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = run("flockrl-train", *TINY, *small, f"hydra.run.dir={tmp_path}", preexec_fn=small_files)
     assert "recording stopped, the run goes on" in proc.stderr and "(incomplete: File too large" in proc.stdout
     assert json.loads((tmp_path / "results.json").read_text())["controllers"]["gnn"]["cost_mean"] > 0
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["episode"] == 16
@@ -446,8 +444,8 @@ def test_a_full_disk_stops_the_recording_not_the_run(tmp_path):
     assert 0 < info.sources["dagger"] < 16 and "eval/gnn" not in info.sources
 
     # a checkpoint that does not fit: a one-line error, and the last complete checkpoint kept
-    command = [BIN / "flockrl-train", *TINY, "record.enabled=false", f"hydra.run.dir={tmp_path}"]
-    proc = subprocess.run(command, capture_output=True, text=True, preexec_fn=small_files, timeout=600)
+    args = [*TINY, "record.enabled=false", f"hydra.run.dir={tmp_path}"]
+    proc = run("flockrl-train", *args, ok=False, preexec_fn=small_files)
     assert proc.returncode == 2 and "flockrl: error: cannot write" in proc.stderr and "Traceback" not in proc.stderr
 
 

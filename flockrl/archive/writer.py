@@ -194,7 +194,7 @@ class ArchiveWriter:
         What was flushed, every episode before the one being written, stays recoverable
         (``flockrl-archive info`` reads the prefix); losing the training to the archive would be worse.
         """
-        self.failure = f"{error.strerror or error} after {self._episodes - 1} episodes"
+        self.failure = f"{error.strerror or error} at episode {self._episodes - 1}"
         self.closed = True
         print(
             f"flockrl: warning: archive {self.path}: {self.failure}; recording stopped, the run goes on",
