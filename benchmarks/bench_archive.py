@@ -25,8 +25,9 @@ import torch
 from flockrl.archive import ArchiveWriter
 from flockrl.dagger import DAggerCollector
 from flockrl.env import FlockingEnv
-from flockrl.experts import GLOBAL_EXPERT_KEY, GlobalExpert
-from flockrl.policy import ACTION_KEY, AggregationGNN
+from flockrl.experts import GlobalExpert
+from flockrl.keys import ACTION, EXPERT_ACTION
+from flockrl.policy import AggregationGNN
 
 MODES = ("off", "training", "all")
 
@@ -40,7 +41,7 @@ def bench(n_agents: int, steps: int, K: int, rounds: int, folder: Path) -> dict[
             env.scenario,
             source="bench",
             policy="mixture",
-            label_key=GLOBAL_EXPERT_KEY,
+            label_key=EXPERT_ACTION,
             history_length=K,
             shift="mean",
             episode_steps=steps,
@@ -61,7 +62,7 @@ def bench(n_agents: int, steps: int, K: int, rounds: int, folder: Path) -> dict[
         return batch
 
     collector = DAggerCollector(
-        env, GlobalExpert(), AggregationGNN(K=K), episode_length=steps, action_key=ACTION_KEY, postproc=postproc
+        env, GlobalExpert(), AggregationGNN(K=K), episode_length=steps, action_key=ACTION, postproc=postproc
     )
     seconds = {m: 0.0 for m in MODES}
     recording = {m: 0.0 for m in MODES}

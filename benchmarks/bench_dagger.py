@@ -17,9 +17,10 @@ import torch
 from flockrl.dagger import BetaSchedule, DAggerCollector
 from flockrl.env import FlockingEnv
 from flockrl.evaluate import evaluate
-from flockrl.experts import GLOBAL_EXPERT_KEY, GlobalExpert, LocalExpert
+from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.imitation import ImitationLearner
-from flockrl.policy import ACTION_KEY, HISTORY_KEY, AggregationGNN
+from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
+from flockrl.policy import AggregationGNN
 
 STEPS, UPDATES, EPISODES = 1000, 200, 400
 
@@ -28,7 +29,7 @@ def bench(B: int, K: int, rounds: int) -> tuple[float, float]:
     policy = AggregationGNN(K=K)
     env = FlockingEnv(num_envs=B, n_agents=100, history_length=K, max_steps=STEPS, seed=11, compile_dense=True)
     collector = DAggerCollector(env, GlobalExpert(), policy, episode_length=STEPS, schedule=BetaSchedule(), seed=11)
-    learner = ImitationLearner(policy, obs_key=HISTORY_KEY, label_key=GLOBAL_EXPERT_KEY, action_key=ACTION_KEY)
+    learner = ImitationLearner(policy, obs_key=HISTORY, label_key=EXPERT_ACTION, action_key=ACTION)
     collect = update = 0.0
     for r in range(rounds + 1):  # the first round compiles the env step: not counted
         t0 = time.perf_counter()

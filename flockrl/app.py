@@ -42,18 +42,19 @@ from flockrl.archive import ArchiveWriter, iter_episodes
 from flockrl.archive.reader import archive_files
 from flockrl.comms import CommsConfig, bytes_per_packet
 from flockrl.config import register_configs
-from flockrl.dagger import EXPERT_ACTED_KEY, BetaSchedule, DAggerCollector
+from flockrl.dagger import BetaSchedule, DAggerCollector
 from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate, evaluate_controller
-from flockrl.experts import GLOBAL_EXPERT_KEY, LOCAL_EXPERT_KEY, GlobalExpert, LocalExpert
+from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.imitation import ImitationLearner
-from flockrl.policy import ACTION_KEY, HISTORY_KEY, AggregationGNN
+from flockrl.keys import ACTION, EXPERT_ACTED, EXPERT_ACTION, HISTORY, LOCAL_EXPERT_ACTION
+from flockrl.policy import AggregationGNN
 from flockrl.scenario import Scenario, make_scenario
 
 CONFIG_PATH = "pkg://flockrl_conf"
 CHECKPOINT_FORMAT = 1
-EXPERTS = {"global": (GlobalExpert, GLOBAL_EXPERT_KEY), "local": (LocalExpert, LOCAL_EXPERT_KEY)}
+EXPERTS = {"global": (GlobalExpert, EXPERT_ACTION), "local": (LocalExpert, LOCAL_EXPERT_ACTION)}
 EXPERT_POLICIES = {"global_expert": GlobalExpert, "local_expert": LocalExpert}
 
 
@@ -334,9 +335,9 @@ def train(cfg: DictConfig) -> dict:
     expert_cls, label_key = EXPERTS[cfg.expert.name]
     learner = ImitationLearner(
         policy,
-        obs_key=HISTORY_KEY,
+        obs_key=HISTORY,
         label_key=label_key,
-        action_key=ACTION_KEY,
+        action_key=ACTION,
         lr=cfg.trainer.lr,
         batch_size=cfg.trainer.batch_size,
         capacity=cfg.trainer.buffer_capacity,
@@ -400,7 +401,7 @@ def dagger_source(cfg: DictConfig, policy, learner, expert, label_key, archive: 
         policy,
         episode_length=env.max_steps,
         schedule=schedule,
-        action_key=ACTION_KEY,
+        action_key=ACTION,
         seed=cfg.seed,
         postproc=recorder,
         backend=c.backend,
@@ -493,7 +494,7 @@ def fit(cfg: DictConfig, policy, learner: ImitationLearner, quick_env, source: D
                 "episode": episode,
                 "beta": float(batch["beta"][:, 0].mean()),
                 "loss": loss,
-                "expert_fraction": float(batch[EXPERT_ACTED_KEY].float().mean()),
+                "expert_fraction": float(batch[EXPERT_ACTED].float().mean()),
                 "train_cost": float(-batch["next", "agents", "reward"][..., 0, 0].sum(-1).mean()),
                 "buffer_steps": len(learner.buffer),
                 "collect_s": collect_s,

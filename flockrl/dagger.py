@@ -24,10 +24,9 @@ from torchrl.envs import EnvBase
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from flockrl.errors import BadInput
+from flockrl.keys import BETA, EXPERT_ACTED
 
 COLLECTOR_BACKENDS = ("direct", "process", "ray")
-EXPERT_ACTED_KEY = "expert_acted"
-BETA_KEY = "beta"
 
 
 @dataclass
@@ -81,7 +80,7 @@ class MixturePolicy(TensorDictModuleBase):
         self.register_buffer("beta", torch.as_tensor(beta, dtype=torch.float32).clone())
         self.rng = torch.Generator().manual_seed(seed)
         self.in_keys = sorted(set(expert.in_keys) | set(learner.in_keys), key=str)
-        self.out_keys = [action_key, EXPERT_ACTED_KEY, BETA_KEY] + ([label_key] if label_key is not None else [])
+        self.out_keys = [action_key, EXPERT_ACTED, BETA] + ([label_key] if label_key is not None else [])
 
     def set_beta(self, beta: float | torch.Tensor) -> None:
         self.beta = torch.as_tensor(beta, dtype=torch.float32, device=self.beta.device).clone()
@@ -99,8 +98,8 @@ class MixturePolicy(TensorDictModuleBase):
             mask = use_expert.reshape(*batch, *([1] * (expert_action.ndim - len(batch))))
             action = torch.where(mask, expert_action, learner_action)
         tensordict.set(self.action_key, action)
-        tensordict.set(EXPERT_ACTED_KEY, use_expert.unsqueeze(-1))
-        tensordict.set(BETA_KEY, self.beta.expand(batch).unsqueeze(-1).clone())
+        tensordict.set(EXPERT_ACTED, use_expert.unsqueeze(-1))
+        tensordict.set(BETA, self.beta.expand(batch).unsqueeze(-1).clone())
         if self.label_key is not None:
             tensordict.set(self.label_key, expert_action)
         return tensordict

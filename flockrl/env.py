@@ -15,10 +15,10 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from flockrl.comms import Channel, CommsConfig
-from flockrl.errors import BadInput
+from flockrl.errors import BadInput, require
 from flockrl.flocking import aggregate, flock_terms, global_expert_action, velocity_variance
 from flockrl.neighbours import NeighbourList, find_pairs, resolve_backend
-from flockrl.scenario import Scenario, make_scenario, require
+from flockrl.scenario import Scenario, make_scenario
 
 SHIFTS = ("mean", "sum")
 N_FEATURES = 6

@@ -4,6 +4,10 @@ The command-line apps print these as one line and exit with status 2; anything e
 keeps its traceback.
 """
 
+from __future__ import annotations
+
+from typing import Any
+
 
 class BadInput(ValueError):
     """A parameter, file or state that cannot be used."""
@@ -11,3 +15,9 @@ class BadInput(ValueError):
 
 class PluginError(BadInput, ImportError):
     """A scenario plugin that cannot be loaded."""
+
+
+def require(ok: bool, name: str, value: Any, allowed: str) -> None:
+    """Raise the error every bad parameter gets: its name, its value and what is allowed."""
+    if not ok:
+        raise BadInput(f"{name}={value!r} is not allowed: expected {allowed}")

@@ -11,15 +11,13 @@ from __future__ import annotations
 
 from tensordict.nn import TensorDictModuleBase
 
-ACTION_KEY = ("agents", "action")
-GLOBAL_EXPERT_KEY = ("agents", "expert_action")
-LOCAL_EXPERT_KEY = ("agents", "local_expert_action")
+from flockrl.keys import ACTION, EXPERT_ACTION, LOCAL_EXPERT_ACTION
 
 
 class KeyPolicy(TensorDictModuleBase):
     """Writes ``action_key`` from ``source_key``: an expert whose action the env already holds."""
 
-    def __init__(self, source_key=GLOBAL_EXPERT_KEY, action_key=ACTION_KEY):
+    def __init__(self, source_key=EXPERT_ACTION, action_key=ACTION):
         super().__init__()
         self.in_keys = [source_key]
         self.out_keys = [action_key]
@@ -31,12 +29,12 @@ class KeyPolicy(TensorDictModuleBase):
 class GlobalExpert(KeyPolicy):
     """The clairvoyant centralized controller u*_i (needs every agent's state)."""
 
-    def __init__(self, action_key=ACTION_KEY):
-        super().__init__(GLOBAL_EXPERT_KEY, action_key)
+    def __init__(self, action_key=ACTION):
+        super().__init__(EXPERT_ACTION, action_key)
 
 
 class LocalExpert(KeyPolicy):
     """The decentralized controller u+_i (sums over the neighbours N_i only)."""
 
-    def __init__(self, action_key=ACTION_KEY):
-        super().__init__(LOCAL_EXPERT_KEY, action_key)
+    def __init__(self, action_key=ACTION):
+        super().__init__(LOCAL_EXPERT_ACTION, action_key)

@@ -266,6 +266,46 @@ def resolve_backend(backend: str, n_agents: int) -> str:
     return backend
 
 
+def pairs_within(positions: Tensor, radius: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Every unordered pair ``i < j`` of agents closer than ``radius`` in flocks ``[..., N, 2]``.
+
+    Returns ``(flock, i, j, distance)``, each ``[P]``, sorted by flock, then i, then j (leading
+    dimensions are flattened into ``flock``). Up to :data:`DENSE_MAX_AGENTS` agents the pairs of
+    a block of flocks are compared all at once; above, a cell list finds them, so memory grows
+    with the pairs found, not with N^2. Both paths test the same squared distances: they give the
+    same pairs and distances bit for bit.
+    """
+    n = positions.shape[-2]
+    flat = positions.reshape(-1, n, 2)
+    limit = radius * radius
+    if n <= DENSE_MAX_AGENTS:
+        block = max(1, 2**22 // (n * n))
+        upper = torch.ones(n, n, dtype=torch.bool, device=positions.device).triu(1)
+        found, distances = [], []
+        for start in range(0, flat.shape[0], block):
+            p = flat[start : start + block]
+            dx = p[..., 0].unsqueeze(-1) - p[..., 0].unsqueeze(-2)
+            dy = p[..., 1].unsqueeze(-1) - p[..., 1].unsqueeze(-2)
+            sq = dx * dx + dy * dy
+            close = (sq < limit) & upper
+            index = close.nonzero()
+            index[:, 0] += start
+            found.append(index)
+            distances.append(sq[close].sqrt())
+        flock, i, j = torch.cat(found).unbind(-1)
+        return flock, i, j, torch.cat(distances)
+    s = CellStructure(flat.reshape(-1, 2), n, radius)
+    node_i, node_j = s.order.index_select(0, s.row), s.order.index_select(0, s.col)
+    keep = node_i < node_j
+    node_i, node_j = node_i[keep], node_j[keep]
+    order = torch.argsort(node_i * n + node_j % n)
+    node_i, node_j = node_i[order], node_j[order]
+    points = flat.reshape(-1, 2)
+    d = points.index_select(0, node_i) - points.index_select(0, node_j)
+    sq = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+    return node_i // n, node_i % n, node_j % n, sq.sqrt()
+
+
 def find_pairs(
     positions: Tensor,
     cutoff: float,

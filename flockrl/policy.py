@@ -15,10 +15,9 @@ from torch import nn
 from torchrl.modules import MLP
 
 from flockrl.errors import BadInput
+from flockrl.keys import ACTION, HISTORY
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
-HISTORY_KEY = ("agents", "history")
-ACTION_KEY = ("agents", "action")
 
 
 class AggregationGNN(TensorDictModuleBase):
@@ -37,8 +36,8 @@ class AggregationGNN(TensorDictModuleBase):
         activation: str = "tanh",
         n_features: int = 6,
         n_actions: int = 2,
-        in_key=HISTORY_KEY,
-        out_key=ACTION_KEY,
+        in_key=HISTORY,
+        out_key=ACTION,
     ):
         super().__init__()
         if not isinstance(K, int) or K < 1:

@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from flockrl.errors import BadInput, PluginError
+from flockrl.errors import BadInput, PluginError, require
 from flockrl.flocking import point_mass_step
 
 ENTRY_POINT_GROUP = "flockrl.scenarios"
@@ -53,12 +53,6 @@ class ScenarioConfig:
         require(self.dt > 0, "dt", self.dt, "a time step > 0")
         require(self.u_max > 0, "u_max", self.u_max, "a saturation > 0")
         require(self.max_steps >= 1, "max_steps", self.max_steps, "an episode length >= 1")
-
-
-def require(ok: bool, name: str, value: Any, allowed: str) -> None:
-    """Raise the ValueError every bad parameter gets: its name, its value and what is allowed."""
-    if not ok:
-        raise BadInput(f"{name}={value!r} is not allowed: expected {allowed}")
 
 
 class Scenario:

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.scenario import Scenario, require
+from flockrl.errors import require
+from flockrl.scenario import Scenario
 from flockrl_scenarios.random_flock import RandomFlock, RandomFlockConfig
 
 

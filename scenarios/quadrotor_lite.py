@@ -18,8 +18,9 @@ from dataclasses import dataclass
 
 import torch
 
+from flockrl.errors import require
 from flockrl.flocking import point_mass_step
-from flockrl.scenario import Scenario, ScenarioConfig, require
+from flockrl.scenario import Scenario, ScenarioConfig
 from flockrl_scenarios.grid_radial import grid_positions
 
 GRAVITY = 9.81

@@ -6,8 +6,9 @@ from dataclasses import dataclass
 
 import torch
 
+from flockrl.errors import require
 from flockrl.sampling import METHODS, sample_flock_positions
-from flockrl.scenario import Scenario, ScenarioConfig, require
+from flockrl.scenario import Scenario, ScenarioConfig
 
 
 @dataclass

@@ -27,11 +27,12 @@ from flockrl.archive import (
     schemas,
     validate_archive,
 )
-from flockrl.dagger import EXPERT_ACTED_KEY, DAggerCollector
+from flockrl.dagger import DAggerCollector
 from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate_controller
-from flockrl.experts import GLOBAL_EXPERT_KEY, GlobalExpert, LocalExpert
+from flockrl.experts import GlobalExpert, LocalExpert
+from flockrl.keys import EXPERT_ACTED, EXPERT_ACTION
 from flockrl.policy import AggregationGNN
 from tests.cli import BIN, run
 
@@ -57,7 +58,7 @@ def recorder(writer, env, source="rollout", **kwargs):
         env.scenario,
         source=source,
         policy="global_expert",
-        label_key=GLOBAL_EXPERT_KEY,
+        label_key=EXPERT_ACTION,
         history_length=env.history_length,
         shift=env.shift,
         episode_steps=env.max_steps,
@@ -117,7 +118,7 @@ def test_dagger_rounds_round_trip_bit_exact(tmp_path):
         collector = DAggerCollector(env, GlobalExpert(), AggregationGNN(K=3), episode_length=10, postproc=record)
         batches = [next(collector).clone() for _ in range(3)]
         collector.shutdown()
-    expert_acted = torch.cat([b[EXPERT_ACTED_KEY] for b in batches])
+    expert_acted = torch.cat([b[EXPERT_ACTED] for b in batches])
     assert expert_acted.any() and not expert_acted.all()  # both policies acted: the flag is carried
     td = read_archive(path)
     ref = torch.cat(batches)
@@ -235,10 +236,11 @@ CHILD = """
 import sys
 from flockrl.archive import ArchiveWriter
 from flockrl.env import FlockingEnv
-from flockrl.experts import GLOBAL_EXPERT_KEY, GlobalExpert
+from flockrl.experts import GlobalExpert
+from flockrl.keys import EXPERT_ACTION
 env = FlockingEnv(num_envs=2, n_agents=10, max_steps=8, history_length=2, seed=7)
 writer = ArchiveWriter(sys.argv[1])
-record = writer.recorder(env.scenario, source="child", policy="global_expert", label_key=GLOBAL_EXPERT_KEY,
+record = writer.recorder(env.scenario, source="child", policy="global_expert", label_key=EXPERT_ACTION,
                          history_length=2, shift="mean", episode_steps=8, expert_acts=True)
 rounds = 0
 while True:

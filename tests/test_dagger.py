@@ -6,8 +6,9 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from flockrl.dagger import EXPERT_ACTED_KEY, BetaSchedule, DAggerCollector, MixturePolicy
+from flockrl.dagger import BetaSchedule, DAggerCollector, MixturePolicy
 from flockrl.imitation import ImitationLearner
+from flockrl.keys import EXPERT_ACTED
 from tests.linear_env import GAIN, LinearSystemEnv, expert_module
 
 
@@ -29,7 +30,7 @@ def test_beta_schedule():
 def test_mixture_picks_per_env_with_probability_beta():
     mix = MixturePolicy(constant(1.0), constant(-1.0), beta=torch.full((4000,), 0.3), label_key="label")
     td = mix(TensorDict({"observation": torch.zeros(4000, 2)}, [4000]))
-    acted = td[EXPERT_ACTED_KEY].squeeze(-1)
+    acted = td[EXPERT_ACTED].squeeze(-1)
     assert abs(acted.float().mean() - 0.3) < 0.03
     assert torch.equal(td["action"].squeeze(-1) == 1.0, acted)
     assert (td["label"] == 1.0).all()  # the label is always the expert's
@@ -63,7 +64,7 @@ def test_dagger_collector_and_learner_learn_a_linear_system():
     assert losses[-1] < 0.01 * losses[0]
     torch.testing.assert_close(learner.module.weight.detach(), -GAIN, atol=0.05, rtol=0.0)
     # Late rounds mostly let the learner act: the schedule reached the collector.
-    assert batch[EXPERT_ACTED_KEY].float().mean() < 0.5
+    assert batch[EXPERT_ACTED].float().mean() < 0.5
 
 
 def test_collector_sees_the_learners_current_weights():

@@ -37,8 +37,8 @@ from mcap_protobuf.schema import register_schema as register_protobuf_schema
 from tensordict import TensorDictBase
 
 from flockrl.archive import schemas
-from flockrl.dagger import EXPERT_ACTED_KEY
 from flockrl.errors import BadInput
+from flockrl.keys import EXPERT_ACTED
 from flockrl.neighbours import DENSE_MAX_AGENTS, CellStructure
 from flockrl.scenario import Scenario
 
@@ -322,13 +322,13 @@ class Recorder:
                 )
             return tensor.detach().cpu().numpy()
 
-        if EXPERT_ACTED_KEY in batch.keys():
-            expert_acted = batch[EXPERT_ACTED_KEY].reshape(B, T).cpu().numpy()
+        if EXPERT_ACTED in batch.keys():
+            expert_acted = batch[EXPERT_ACTED].reshape(B, T).cpu().numpy()
         elif self.expert_acts is not None:
             expert_acted = np.full((B, T), self.expert_acts)
         else:
             raise BadInput(
-                f"the batch has no {EXPERT_ACTED_KEY!r}: tell the recorder whether the expert acts (expert_acts=)"
+                f"the batch has no {EXPERT_ACTED!r}: tell the recorder whether the expert acts (expert_acts=)"
             )
         if "beta" in batch.keys():
             beta = batch["beta"].reshape(B, T).cpu().numpy()

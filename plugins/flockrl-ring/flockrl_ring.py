@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.scenario import Scenario, ScenarioConfig, require
+from flockrl.errors import require
+from flockrl.scenario import Scenario, ScenarioConfig
 
 
 @dataclass

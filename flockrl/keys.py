@@ -1,0 +1,53 @@
+"""The observation contract in one place: every TensorDict key flockrl reads or writes, the
+feature count, and what a controller observes.
+
+An env step carries, under the agent group ``"agents"`` (batch ``[B, N]``), the state
+(:data:`POSITION`, :data:`VELOCITY` and any scenario state), the features :data:`OBSERVATION`
+x_i, the aggregation history :data:`HISTORY` z_i (``[B, N, K, N_FEATURES]``, slot 0 = x_i), both
+experts' actions and, from the policy, :data:`ACTION`; per flock, ``"step_count"`` and ``"dt"``.
+DAgger adds, per flock, :data:`EXPERT_ACTED` and :data:`BETA`. docs/design.md has the whole table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from flockrl.errors import require
+
+GROUP = "agents"
+POSITION = (GROUP, "position")
+VELOCITY = (GROUP, "velocity")
+OBSERVATION = (GROUP, "observation")
+HISTORY = (GROUP, "history")
+ACTION = (GROUP, "action")
+#: The clairvoyant global expert's action at this state: the DAgger label.
+EXPERT_ACTION = (GROUP, "expert_action")
+LOCAL_EXPERT_ACTION = (GROUP, "local_expert_action")
+REWARD = (GROUP, "reward")
+STEP_COUNT = "step_count"
+DT = "dt"
+#: Written by DAgger's mixture, per flock and step: whether the expert's action was executed, and beta.
+EXPERT_ACTED = "expert_acted"
+BETA = "beta"
+
+#: x_i = [sum (v_i - v_j), sum d_ij / s_ij^2, sum d_ij / s_ij]: three 2-vectors.
+N_FEATURES = 6
+SHIFTS = ("mean", "sum")
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """What a controller observes: the aggregation history of ``K`` slots (K - 1 neighbour
+    exchanges) built with the graph shift operator ``shift`` (``"mean"``: the neighbours'
+    average, ``"sum"``: binary adjacency). The env is built from it; checkpoints and archives
+    store it. The experts read the env's own state and observe ``K = 1``."""
+
+    K: int = 3
+    shift: str = "mean"
+
+    def __post_init__(self):
+        require(isinstance(self.K, int) and self.K >= 1, "K", self.K, "an integer >= 1 (K = 1: local features only)")
+        require(self.shift in SHIFTS, "shift", self.shift, f"one of {SHIFTS}")
+
+    def as_dict(self) -> dict:
+        return {"K": self.K, "shift": self.shift}
