@@ -26,7 +26,7 @@ from flockrl.archive import ArchiveWriter
 from flockrl.dagger import DAggerCollector
 from flockrl.env import FlockingEnv
 from flockrl.experts import GlobalExpert
-from flockrl.keys import ACTION, EXPERT_ACTION
+from flockrl.keys import ACTION, EXPERT_ACTION, Aggregation
 from flockrl.policy import AggregationGNN
 
 MODES = ("off", "training", "all")
@@ -34,7 +34,7 @@ MODES = ("off", "training", "all")
 
 def bench(n_agents: int, steps: int, K: int, rounds: int, folder: Path) -> dict[str, tuple[float, float, float]]:
     """Per mode: collection seconds per episode, seconds of it in the recorder, bytes per agent-step."""
-    env = FlockingEnv(num_envs=1, n_agents=n_agents, history_length=K, max_steps=steps, seed=3)
+    env = FlockingEnv(num_envs=1, n_agents=n_agents, aggregation=Aggregation(K=K), max_steps=steps, seed=3)
     writers = {m: ArchiveWriter(folder / f"{n_agents}_{m}.mcap", topics=m) for m in MODES[1:]}
     recorders = {
         m: w.recorder(

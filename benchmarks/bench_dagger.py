@@ -19,7 +19,7 @@ from flockrl.env import FlockingEnv
 from flockrl.evaluate import evaluate
 from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.imitation import ImitationLearner
-from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
+from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY, Aggregation
 from flockrl.policy import AggregationGNN
 
 STEPS, UPDATES, EPISODES = 1000, 200, 400
@@ -27,7 +27,7 @@ STEPS, UPDATES, EPISODES = 1000, 200, 400
 
 def bench(B: int, K: int, rounds: int) -> tuple[float, float]:
     policy = AggregationGNN(K=K)
-    env = FlockingEnv(num_envs=B, n_agents=100, history_length=K, max_steps=STEPS, seed=11, compile_dense=True)
+    env = FlockingEnv(num_envs=B, n_agents=100, aggregation=Aggregation(K=K), max_steps=STEPS, seed=11, compile=True)
     collector = DAggerCollector(env, GlobalExpert(), policy, episode_length=STEPS, schedule=BetaSchedule(), seed=11)
     learner = ImitationLearner(policy, obs_key=HISTORY, label_key=EXPERT_ACTION, action_key=ACTION)
     collect = update = 0.0
@@ -52,10 +52,10 @@ def main():
 
     policy = AggregationGNN(K=a.K)
 
-    def make_env(k):
-        return FlockingEnv(num_envs=20, n_agents=100, history_length=k, max_steps=STEPS, seed=11, compile_dense=True)
+    def make_env(aggregation):
+        return FlockingEnv(num_envs=20, n_agents=100, aggregation=aggregation, max_steps=STEPS, seed=11, compile=True)
 
-    controllers = {"gnn": (policy, a.K), "local_expert": (LocalExpert(), 1), "global_expert": (GlobalExpert(), 1)}
+    controllers = {"gnn": policy, "local_expert": LocalExpert(), "global_expert": GlobalExpert()}
     evaluate(controllers, make_env, 100, 1)  # compile the test shapes
     start = time.perf_counter()
     evaluate(controllers, make_env, STEPS, 1234)

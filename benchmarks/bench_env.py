@@ -22,6 +22,7 @@ import torch
 
 from flockrl.env import FlockingEnv
 from flockrl.experts import GlobalExpert
+from flockrl.keys import Aggregation
 
 K = 4
 
@@ -94,7 +95,9 @@ def main():
         runs = {}
         numpy_fits = B * N * N <= 16 * 1000 * 1000
         if numpy_fits:
-            env = FlockingEnv(num_envs=B, n_agents=N, history_length=K, max_steps=10**9, seed=0, backend="dense")
+            env = FlockingEnv(
+                num_envs=B, n_agents=N, aggregation=Aggregation(K=K), max_steps=10**9, seed=0, backend="dense"
+            )
             np_steps = max(2, steps // 4) if N >= 1000 else steps
             runs["numpy"] = B * N * np_steps / time_numpy(env, np_steps)
             runs["dense"] = B * N * steps / time_flockrl(env, steps)
@@ -102,15 +105,17 @@ def main():
                 env = FlockingEnv(
                     num_envs=B,
                     n_agents=N,
-                    history_length=K,
+                    aggregation=Aggregation(K=K),
                     max_steps=10**9,
                     seed=0,
-                    backend="dense",
-                    compile_dense=True,
+                    neighbours="dense",
+                    compile=True,
                 )
                 runs["compiled"] = B * N * steps / time_flockrl(env, steps)
         if N >= 1000 or B * N * N > 16 * 1000 * 1000:
-            env = FlockingEnv(num_envs=B, n_agents=N, history_length=K, max_steps=10**9, seed=0, backend="cell_list")
+            env = FlockingEnv(
+                num_envs=B, n_agents=N, aggregation=Aggregation(K=K), max_steps=10**9, seed=0, backend="cell_list"
+            )
             runs["cell list"] = B * N * steps / time_flockrl(env, steps)
         cells = " ".join(
             f"{runs[k]:12,.0f}" if k in runs else f"{'-':>12}" for k in ("numpy", "dense", "compiled", "cell list")
@@ -123,7 +128,9 @@ def main():
         # The random flock's density grows as sqrt(N); at 100,000 agents its disc (N^(1/4)) is
         # denser than random hard-disc packing allows, so keep the N = 100 density instead.
         disc = (N / 100) ** 0.5 * 100**0.25
-        env = FlockingEnv(num_envs=1, n_agents=N, history_length=K, max_steps=10**9, seed=0, disc_radius=disc)
+        env = FlockingEnv(
+            num_envs=1, n_agents=N, aggregation=Aggregation(K=K), max_steps=10**9, seed=0, disc_radius=disc
+        )
         start = time.perf_counter()
         env.reset()
         reset = time.perf_counter() - start

@@ -12,6 +12,7 @@ import torch
 
 from flockrl.env import FlockingEnv
 from flockrl.experts import GlobalExpert, LocalExpert
+from flockrl.keys import Aggregation
 
 
 def main():
@@ -31,7 +32,7 @@ def main():
         v_init=a.v_init,
         dt=a.dt,
         max_steps=a.steps,
-        history_length=1,
+        aggregation=Aggregation(K=1),
         seed=a.seed,
     )
     print(

@@ -1,16 +1,48 @@
-# flockrl-train and flockrl-eval. Every group option is backed by a dataclass schema
-# (flockrl/config.py); scenarios come from the installed scenario plugins.
+# flockrl-train and flockrl-eval: every value of a run. Types and descriptions are the dataclass
+# schemas in flockrl/config.py (flockrl-train --help lists them); scenarios come from the
+# installed scenario plugins, with their own defaults.
 defaults:
   - app_schema
   - scenario: random_flock
   - policy: gnn
-  - expert: global
+  - expert: global_expert
   - comms: ideal
   - collector: dagger
-  - trainer: default
-  - eval: default
+  - record: all
   - _self_
   - experiment: null
+
+seed: 0
+device: cpu
+threads: null
+checkpoint: null
+archive: null
+
+env:
+  neighbours: auto
+  compile: true
+
+# The paper's learner: a FIFO buffer of 10,000 steps, 200 Adam updates (lr 5e-5, batches of 20
+# steps with all agents) after each of 400 episodes.
+trainer:
+  episodes: 400
+  lr: 5e-5
+  updates_per_episode: 200
+  batch_size: 20
+  buffer_capacity: 10000
+  eval_every: 50
+  eval_episodes: 4
+  checkpoint_every: 100
+  resume: null
+
+eval:
+  episodes: 20
+  steps: null
+  seed: 1234
+  baselines: [local_expert, global_expert]
+  snapshot_steps: [0, 300]
+  plots: true
+  scenario: {}
 
 hydra:
   run:

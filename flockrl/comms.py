@@ -25,39 +25,17 @@ env's random stream. With everything at zero the channel is exactly the ideal on
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
+from flockrl.config import CommsConfig
+from flockrl.delay import DelayLine
 from flockrl.errors import BadInput
+from flockrl.neighbours import Pairs
 
-FAILURES = ("silent", "crash")
 _MASK32 = 0xFFFFFFFF
-
-
-@dataclass
-class CommsConfig:
-    name: str = "ideal"
-    loss: float = 0.0  # probability that a packet is lost
-    burst_length: int = 1  # steps lost together (1: independent per link and step)
-    delay: int = 0  # steps packets travel
-    failed_agents: int = 0  # agents per flock that fail
-    failure: str = "silent"  # "silent": stop transmitting; "crash": also stop obeying
-    fail_step: int = 0  # the step they fail at
-
-    def __post_init__(self):
-        checks = [
-            (0.0 <= self.loss <= 1.0, "loss", self.loss, "a probability in [0, 1]"),
-            (self.burst_length >= 1, "burst_length", self.burst_length, "an integer >= 1 (steps)"),
-            (self.delay >= 0, "delay", self.delay, "an integer >= 0 (steps)"),
-            (self.failed_agents >= 0, "failed_agents", self.failed_agents, "an integer >= 0"),
-            (self.failure in FAILURES, "failure", self.failure, f"one of {FAILURES}"),
-            (self.fail_step >= 0, "fail_step", self.fail_step, "an integer >= 0"),
-        ]
-        for ok, name, value, allowed in checks:
-            if not ok:
-                raise BadInput(f"comms.{name}={value!r} is not allowed: expected {allowed}")
 
 
 def hash32(x: Tensor) -> Tensor:
@@ -79,24 +57,68 @@ def link_uniform(key: Tensor, receiver: Tensor, sender: Tensor, step: Tensor) ->
     return h.to(torch.float32) * (1.0 / 2**32)
 
 
+class Reception(NamedTuple):
+    """What the agents hear at one step: the links that carried a packet and what the packets say."""
+
+    pairs: Pairs  # i's neighbours where i believes them to be (where their packets were sent from)
+    delivered: Tensor  # per pair: whether j's packet reached i
+    velocity: Tensor  # [B, N, 2] the velocity each agent's packet reports
+    messages: Tensor | None  # [B, N, F] the aggregation sequence each agent's packet carries
+
+
 class Channel:
-    """The radio between neighbours; see the module docstring."""
+    """The radio between neighbours; see the module docstring.
+
+    It owns its state in the env's tensordicts: per agent ``"fails"`` (``[B, N]``, whether the
+    agent is one that fails) and, with a delay, ``"in_flight"`` (the packets on the air, a
+    :class:`~flockrl.delay.DelayLine` queue); per flock ``"comms_key"`` (the loss hash's key).
+    """
 
     def __init__(self, config: CommsConfig | None = None):
         self.config = config or CommsConfig()
+        self.in_flight = DelayLine(self.config.delay) if self.config.delay else None
 
     @property
     def delay(self) -> int:
         return self.config.delay
 
-    def draw_faults(self, n_flocks: int, n_agents: int, generator: torch.Generator, device) -> dict[str, Tensor]:
-        """Per flock at reset: the loss key ``[B]`` and which agents will fail ``[B, N]``."""
-        c = self.config
+    def state_spec(self, packet_size: int) -> tuple[dict, dict]:
+        """The carried state: per agent and per flock entries, ``name -> (trailing shape, dtype)``."""
+        agent = {"fails": ((), torch.bool)}
+        if self.in_flight is not None:
+            agent["in_flight"] = ((self.delay, packet_size), torch.float32)
+        return agent, {"comms_key": ((1,), torch.int64)}
+
+    def reset(self, packet: Tensor, generator: torch.Generator) -> tuple[dict, dict]:
+        """The state at reset of flocks whose first packets are ``packet`` ``[B, N, P]``: faults are
+        drawn, and the packets in flight before the start are the first ones."""
+        n_flocks, n_agents = packet.shape[:2]
+        c, device = self.config, packet.device
         if c.failed_agents > n_agents:
             raise BadInput(f"comms.failed_agents={c.failed_agents} is more than the flock's n_agents={n_agents}")
-        key = torch.randint(0, 2**32, (n_flocks,), generator=generator, device=device, dtype=torch.int64)
+        key = torch.randint(0, 2**32, (n_flocks, 1), generator=generator, device=device, dtype=torch.int64)
         rank = torch.rand(n_flocks, n_agents, generator=generator, device=device).argsort(-1).argsort(-1)
-        return {"comms_key": key, "fails": rank < c.failed_agents}
+        agent = {"fails": rank < c.failed_agents}
+        if self.in_flight is not None:
+            agent["in_flight"] = self.in_flight.start(packet)
+        return agent, {"comms_key": key}
+
+    def transmit(
+        self, state: dict[str, Tensor], key: Tensor, step: Tensor, packet: Tensor, pairs: Pairs, pairs_to
+    ) -> tuple[Reception, dict[str, Tensor]]:
+        """Every agent sends ``packet`` ``[B, N, 4 + F]`` (position, velocity, aggregation sequence) at
+        ``step`` (``[B]``); returns what arrives and the carried state that changed.
+
+        ``pairs`` are the true pairs; ``pairs_to(senders)`` gives the pairs when i knows j at
+        the position ``senders`` ``[B, N, 2]`` (with a delay, where j's arriving packet was sent).
+        """
+        updates = {}
+        if self.in_flight is not None:  # the packets sent `delay` steps ago arrive
+            packet, updates["in_flight"] = self.in_flight.push(state["in_flight"], packet)
+            pairs = pairs_to(packet[..., 0:2])
+        delivered = self.delivered(pairs, key, step, self.failed(state["fails"], step))
+        messages = packet[..., 4:] if packet.shape[-1] > 4 else None
+        return Reception(pairs, delivered, packet[..., 2:4], messages), updates
 
     def failed(self, fails: Tensor, step: Tensor) -> Tensor:
         """``[B, N]``: the agents failed at ``step`` (``[B]``)."""
@@ -119,9 +141,11 @@ class Channel:
             arrived = arrived & (link_uniform(k, i, j, t) >= c.loss)
         return arrived
 
-    def obeys(self, failed: Tensor) -> Tensor | None:
-        """``[B, N]`` bool of the agents that still obey commands (None: all)."""
-        return ~failed if self.config.failure == "crash" and self.config.failed_agents else None
+    def obeys(self, fails: Tensor, step: Tensor) -> Tensor | None:
+        """``[B, N]`` bool of the agents that still obey commands at ``step`` (None: all)."""
+        if self.config.failure == "crash" and self.config.failed_agents:
+            return ~self.failed(fails, step)
+        return None
 
 
 def bytes_per_packet(K: int, dtype: torch.dtype = torch.float32) -> int:

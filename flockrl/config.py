@@ -1,134 +1,175 @@
-"""The Hydra config schemas: one dataclass per config group option, registered in ConfigStore.
+"""The config schemas of flockrl-train and flockrl-eval: types and meanings here, values in YAML.
 
-Each YAML file under ``conf/<group>/`` extends its schema (``defaults: [/<group>_<name>_schema@_here_]``),
-so a wrong key or type fails at start with Hydra's message. Scenario configs come from the
-scenario plugins themselves: every entry point of ``flockrl.scenarios`` stores its ``Config``
-dataclass as ``scenario/<name>``.
+Every option's value lives in exactly one place: the YAML files under ``conf/`` (the primary
+``conf/config.yaml`` and one file per group option), read through these dataclasses, so a wrong
+key or type fails at start with Hydra's message. The comment after each field is its
+description. Two kinds of config are plain Python objects with their own defaults, because they
+are the library's API as much as the app's: :class:`CommsConfig` (the ideal channel by default;
+the ``comms`` group's options say what each one changes) and the scenarios' configs, which come
+from the scenario plugins themselves (every entry point of ``flockrl.scenarios`` stores its
+``Config`` dataclass as ``scenario/<name>``).
+
+This module does not import torch: the apps read their config before anything heavy loads.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
-from flockrl.comms import CommsConfig
-from flockrl.errors import BadInput
-from flockrl.scenario import load_scenario_class, scenario_entry_points
+from flockrl.errors import BadInput, require
 
 
+# ------------------------------------------------------------------------------ library configs
 @dataclass
-class GNNPolicyConfig:
-    name: str = "gnn"
-    K: int = 3  # slots of the aggregation sequence (K - 1 neighbour exchanges)
-    hidden: list[int] = field(default_factory=lambda: [32, 32])
-    activation: str = "tanh"
-    shift: str = "mean"  # the graph shift operator: "mean" or "sum"
+class CommsConfig:
+    """The radio between neighbours (see flockrl.comms); the defaults are the ideal channel."""
+
+    name: str = "ideal"
+    loss: float = 0.0  # probability that a packet is lost
+    burst_length: int = 1  # steps lost together (1: independent per link and step)
+    delay: int = 0  # steps packets travel
+    failed_agents: int = 0  # agents per flock that fail
+    failure: str = "silent"  # "silent": stop transmitting; "crash": also stop obeying
+    fail_step: int = 0  # the step they fail at
+
+    def __post_init__(self):
+        checks = [
+            (0.0 <= self.loss <= 1.0, "loss", self.loss, "a probability in [0, 1]"),
+            (self.burst_length >= 1, "burst_length", self.burst_length, "an integer >= 1 (steps)"),
+            (self.delay >= 0, "delay", self.delay, "an integer >= 0 (steps)"),
+            (self.failed_agents >= 0, "failed_agents", self.failed_agents, "an integer >= 0"),
+            (self.failure in ("silent", "crash"), "failure", self.failure, "one of ('silent', 'crash')"),
+            (self.fail_step >= 0, "fail_step", self.fail_step, "an integer >= 0"),
+        ]
+        for ok, name, value, allowed in checks:
+            require(ok, f"comms.{name}", value, allowed)
+
+    @property
+    def faulty(self) -> bool:
+        """Whether anything differs from the ideal channel."""
+        return self.loss > 0 or self.delay > 0 or self.failed_agents > 0
 
 
+# ---------------------------------------------------------------------------------- app configs
 @dataclass
-class ExpertPolicyConfig:
-    name: str = "global_expert"  # "global_expert" or "local_expert"
+class GNNConfig:
+    """policy=gnn: the delayed aggregation GNN."""
+
+    name: str = MISSING
+    K: int = MISSING  # slots of the aggregation sequence (K - 1 neighbour exchanges)
+    hidden: list[int] = MISSING  # widths of the MLP's hidden layers
+    activation: str = MISSING  # tanh, relu, elu, gelu or silu
+    shift: str = MISSING  # the graph shift operator: mean (neighbour average) or sum
 
 
 @dataclass
 class ExpertConfig:
-    """Which expert DAgger imitates: it acts with probability beta and gives every label."""
+    """An expert by name: global_expert (clairvoyant, centralized) or local_expert (neighbours only)."""
 
-    name: str = "global"  # "global" (clairvoyant, the paper's) or "local"
+    name: str = MISSING
 
 
 @dataclass
 class DAggerConfig:
-    name: str = "dagger"
-    num_envs: int = 1  # B flocks per DAgger round (1 = the original protocol)
-    beta_start: float = 1.0
-    beta_decay: float = 0.993  # beta <- max(beta * decay, beta_min) per episode
-    beta_min: float = 0.5
-    backend: str = "direct"  # "direct" (this process), "process" or "ray": TorchRL's collectors
-    num_workers: int = 2  # collector workers for backend process or ray, each with num_envs flocks
+    """collector=dagger: rounds of B whole episodes under the expert/learner mixture."""
+
+    name: str = MISSING
+    num_envs: int = MISSING  # B flocks per DAgger round (1 = the original protocol)
+    beta_start: float = MISSING
+    beta_decay: float = MISSING  # beta <- max(beta * decay, beta_min) per episode
+    beta_min: float = MISSING
+    backend: str = MISSING  # direct (this process), process or ray: TorchRL's collectors
+    num_workers: int = MISSING  # collector workers for backend process or ray, each with num_envs flocks
 
 
 @dataclass
 class OfflineConfig:
-    """Training from an archive alone (``collector=offline archive=PATH``), nothing simulated.
+    """collector=offline: training from an archive alone (archive=PATH), nothing simulated.
 
     The archived episodes are replayed in recorded order through the trainer's FIFO buffer,
-    each followed by ``trainer.updates_per_episode`` updates, as DAgger would have done with
-    them; ``trainer.episodes`` does not apply.
+    each followed by trainer.updates_per_episode updates, as DAgger would have done with them.
     """
 
-    name: str = "offline"
-    epochs: int = 1  # passes over the archive
-    sources: list[str] | None = field(default_factory=lambda: ["dagger"])  # which collections; None: all
+    name: str = MISSING
+    epochs: int = MISSING  # passes over the archive
+    sources: list[str] | None = MISSING  # which collections (dagger, eval/...); null: all
+
+
+@dataclass
+class EnvConfig:
+    """How FlockingEnv computes, not what it simulates (that is the scenario)."""
+
+    neighbours: str = MISSING  # neighbour back-end: auto (dense up to 256 agents, then a cell list), dense, cell_list
+    compile: bool = MISSING  # torch.compile the dense env step (a one-off ~20 s per shape)
+
+
+@dataclass
+class TrainerConfig:
+    episodes: int = MISSING  # training episodes (a multiple of the episodes per DAgger round)
+    lr: float = MISSING  # Adam's learning rate
+    updates_per_episode: int = MISSING  # Adam updates after each episode
+    batch_size: int = MISSING  # env steps per update, all agents
+    buffer_capacity: int = MISSING  # env steps kept in the FIFO replay buffer
+    eval_every: int = MISSING  # episodes between the quick evaluations shown on the progress bar
+    eval_episodes: int = MISSING  # test episodes of a quick evaluation
+    checkpoint_every: int = MISSING  # episodes between checkpoints (and at the end)
+    resume: str | None = MISSING  # a checkpoint.pt to continue from
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = MISSING  # test episodes (the same flocks for every controller)
+    steps: int | None = MISSING  # steps per test episode; null: the scenario's episode length
+    seed: int = MISSING  # the test flocks' seed
+    baselines: list[str] = MISSING  # experts evaluated beside the policy
+    snapshot_steps: list[int] = MISSING  # steps drawn in plots/snapshots.png
+    plots: bool = MISSING  # write plots/
+    scenario: dict[str, Any] = MISSING  # scenario parameters changed for the test only: +eval.scenario.v_init=1
 
 
 @dataclass
 class RecordConfig:
     """The MCAP archive flockrl-train and flockrl-eval write as they collect (see flockrl.archive)."""
 
-    enabled: bool = True
-    every: int = 1  # record every n-th episode
-    topics: str = "all"  # "all" (training data and the Foxglove view) or "training" (training data only)
-    view_hz: float = 50.0  # the Foxglove view's agents and lines at most this often in simulated time; 0: every step
-    path: str | None = None  # None: <run dir>/archive.mcap
-
-
-@dataclass
-class TrainerConfig:
-    episodes: int = 400  # training episodes (a multiple of collector.num_envs)
-    lr: float = 5e-5
-    updates_per_episode: int = 200
-    batch_size: int = 20  # env steps per update, all agents
-    buffer_capacity: int = 10_000  # env steps kept (FIFO)
-    eval_every: int = 50  # episodes between the quick evaluations shown on the progress bar
-    eval_episodes: int = 4  # test episodes of a quick evaluation
-    checkpoint_every: int = 100  # episodes between checkpoints (and at the end)
-    resume: str | None = None  # a checkpoint.pt to continue from
-
-
-@dataclass
-class EvalConfig:
-    episodes: int = 20
-    steps: int | None = None  # None: the scenario's episode length
-    seed: int = 1234  # the test flocks (the same for every controller)
-    baselines: list[str] = field(default_factory=lambda: ["local_expert", "global_expert"])  # run beside the policy
-    snapshot_steps: list[int] = field(default_factory=lambda: [0, 300])
-    plots: bool = True
-    scenario: dict[str, Any] = field(default_factory=dict)  # changed for the test only: +eval.scenario.v_init=1
+    name: str = MISSING
+    enabled: bool = MISSING  # record at all
+    every: int = MISSING  # record every n-th episode
+    topics: str = MISSING  # all (training data and the Foxglove view) or training (training data only)
+    view_hz: float = MISSING  # the Foxglove view at most this often in simulated time; 0: every step
+    path: str | None = MISSING  # null: <run dir>/archive.mcap
 
 
 @dataclass
 class AppConfig:
     """The primary config of flockrl-train and flockrl-eval (conf/config.yaml)."""
 
-    scenario: Any = MISSING
+    scenario: Any = MISSING  # what is simulated: a scenario plugin's config
     policy: Any = MISSING  # train: the learner; eval: the controller under test
-    expert: Any = MISSING
-    comms: CommsConfig = MISSING
-    collector: Any = MISSING
+    expert: ExpertConfig = MISSING  # the expert DAgger imitates (acts with probability beta, labels every step)
+    comms: CommsConfig = MISSING  # the radio between neighbours
+    collector: Any = MISSING  # where training data comes from
+    record: RecordConfig = MISSING
+    env: EnvConfig = MISSING
     trainer: TrainerConfig = MISSING
     eval: EvalConfig = MISSING
-    record: RecordConfig = field(default_factory=RecordConfig)
-    checkpoint: str | None = None  # flockrl-eval: the trained policy to evaluate
-    archive: str | None = None  # collector=offline: the archive (an .mcap file or a folder) to train from
-    seed: int = 0
-    device: str = "cpu"
-    threads: int | None = None  # torch.set_num_threads; None leaves torch's default
-    compile: bool = True  # torch.compile the dense env step (one-off ~20 s per shape)
-    backend: str = "auto"  # neighbour back-end: auto, dense or cell_list
+    checkpoint: str | None = MISSING  # flockrl-eval: a checkpoint.pt, or a folder of runs (the asked policy.K picks)
+    archive: str | None = MISSING  # collector=offline: the archive (an .mcap file or a folder) to train from
+    seed: int = MISSING
+    device: str = MISSING  # cpu, cuda, cuda:1, ...
+    threads: int | None = MISSING  # torch threads; null: flockrl's thread policy
 
 
 SCHEMAS = {
-    "policy": {"gnn": GNNPolicyConfig, "global_expert": ExpertPolicyConfig, "local_expert": ExpertPolicyConfig},
-    "expert": {"global": ExpertConfig, "local": ExpertConfig},
+    "policy": {"gnn": GNNConfig, "global_expert": ExpertConfig, "local_expert": ExpertConfig},
+    "expert": {"global_expert": ExpertConfig, "local_expert": ExpertConfig},
     "collector": {"dagger": DAggerConfig, "offline": OfflineConfig},
-    "trainer": {"default": TrainerConfig},
-    "eval": {"default": EvalConfig},
+    "record": {name: RecordConfig for name in ("all", "sweep", "off")},
     "comms": {name: CommsConfig for name in ("ideal", "lossy", "bursty", "delayed", "failures", "crash")},
 }
 
@@ -139,6 +180,8 @@ def register_configs() -> dict[str, str]:
     A scenario plugin that fails to import is reported on stderr and stored as a bare node, so
     that the other scenarios keep working and selecting the broken one fails with its error.
     """
+    from flockrl.scenario import load_scenario_class, scenario_entry_points
+
     cs = ConfigStore.instance()
     cs.store(name="app_schema", node=AppConfig)
     for group, options in SCHEMAS.items():
@@ -153,8 +196,8 @@ def register_configs() -> dict[str, str]:
             print(f"flockrl: {err}", file=sys.stderr)
             cs.store(group="scenario", name=name, node={"name": name})
             continue
-        defaults = {f.name: f.default for f in dataclasses.fields(config) if f.default is not dataclasses.MISSING}
-        if defaults.get("name") != name:
-            raise BadInput(f"scenario plugin {name!r} ({ep.value}): its Config.name must be {name!r}")
-        cs.store(group="scenario", name=name, node=config)
+        if not (dataclasses.is_dataclass(config) and "name" in {f.name for f in dataclasses.fields(config)}):
+            raise BadInput(f"scenario plugin {name!r} ({ep.value}): its Config must be a ScenarioConfig dataclass")
+        # The entry point's name is the scenario's one name: the config node carries it.
+        cs.store(group="scenario", name=name, node=dataclasses.replace(config(), name=name))
     return broken

@@ -11,7 +11,6 @@ observed, and which policy acted.
 from __future__ import annotations
 
 import functools
-import math
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -111,6 +110,9 @@ class DAggerCollector:
     Built on :class:`~torchrl.collectors.Collector`; beta follows ``schedule`` per episode, each
     of the B episodes of a round getting its own. The env must end its episodes after
     ``episode_length`` steps. ``action_key`` defaults to the env's; ``postproc`` sees every batch.
+    Iteration ends after ``total_episodes`` episodes (None: never); :meth:`state_dict` and
+    :meth:`load_state_dict` carry what an exact resume needs (the schedule, every random
+    stream, the env's pending initial state).
 
     ``backend="direct"`` steps ``env`` (an env) in this process. ``backend="process"`` or
     ``"ray"`` runs ``num_workers`` copies through TorchRL's multi-process or Ray collector: then
@@ -127,6 +129,7 @@ class DAggerCollector:
         *,
         episode_length: int,
         schedule: BetaSchedule | None = None,
+        total_episodes: int | None = None,
         action_key=None,
         label_key=None,
         seed: int = 0,
@@ -150,6 +153,7 @@ class DAggerCollector:
         self.num_workers = num_workers if remote else 1
         self.episode_length = episode_length
         self.schedule = schedule or BetaSchedule()
+        self.total_episodes = total_episodes
         self.postproc = postproc
         action_key = probe.action_key if action_key is None else action_key
         mixture = functools.partial(MixturePolicy, expert, learner, torch.ones(self.num_envs), action_key, label_key)
@@ -194,6 +198,8 @@ class DAggerCollector:
         return self
 
     def __next__(self) -> TensorDictBase:
+        if self.total_episodes is not None and self.episodes >= self.total_episodes:
+            raise StopIteration
         betas = self.schedule.next(self.num_workers * self.num_envs)
         self.mixture.set_beta(betas[: self.num_envs])
         if self.remote:  # the direct collector steps this very mixture
@@ -211,9 +217,31 @@ class DAggerCollector:
 
     @property
     def episodes(self) -> int:
+        """Episodes collected so far."""
         return self.schedule.episodes
 
+    def state_dict(self) -> dict:
+        """The schedule's position, the coin flips' and the env's random streams, and the
+        collector's carried tensordict (the initial flocks of the next round, drawn already)."""
+        if self.remote:
+            raise BadInput("a DAggerCollector with a remote backend cannot be checkpointed: use backend='direct'")
+        env = self.collector.env
+        state = {"episodes": self.schedule.episodes, "mixture_rng": self.mixture.rng.get_state()}
+        if hasattr(env, "rng"):
+            state["env_rng"] = env.rng.get_state()
+        if hasattr(env, "comms_rng"):
+            state["env_comms_rng"] = env.comms_rng.get_state()
+        state["carrier"] = self.collector._carrier.to_dict()  # TorchRL does not save it; plain tensors load safely
+        return state
 
-def rounds_for(episodes: int, num_envs: int) -> int:
-    """DAgger rounds that cover ``episodes`` episodes with ``num_envs`` per round."""
-    return math.ceil(episodes / num_envs)
+    def load_state_dict(self, state: dict) -> None:
+        if self.remote:
+            raise BadInput("a DAggerCollector with a remote backend cannot be resumed: use backend='direct'")
+        env = self.collector.env
+        self.schedule.episodes = state["episodes"]
+        self.mixture.rng.set_state(state["mixture_rng"])
+        if "env_rng" in state:
+            env.rng.set_state(state["env_rng"])
+        if "env_comms_rng" in state:
+            env.comms_rng.set_state(state["env_comms_rng"])
+        self.collector._carrier.update(state["carrier"], inplace=True)

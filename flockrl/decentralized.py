@@ -9,7 +9,7 @@ Each :class:`Agent` holds only its own aggregation sequence z_i. At every step i
 4. sets z_i = [x_i; y_1; ...; y_K-1], acts u_i = pi(z_i), and transmits z_i.
 
 Nothing here is batched or vectorized: it is the plain, slow statement of what one robot does,
-kept as the reference the batched env's history is tested against (tests/test_decentralized.py).
+kept as the reference the batched env's history is tested against (tests/test_env.py and tests/test_comms.py).
 """
 
 from __future__ import annotations
@@ -20,20 +20,20 @@ import torch
 from torch import Tensor
 
 from flockrl.comms import Channel, link_uniform
+from flockrl.keys import N_FEATURES, Aggregation
 
 
 class Agent:
     """One robot: its aggregation sequence and the local computations of Algorithm 1."""
 
-    def __init__(self, history_length: int, shift: str = "mean"):
-        self.K = history_length
-        self.shift = shift
+    def __init__(self, aggregation: Aggregation):
+        self.K, self.shift = aggregation.K, aggregation.shift
         self.z: Tensor | None = None  # [K, 6], what this agent sent last
 
     @staticmethod
     def features(r_i: Tensor, v_i: Tensor, neighbours: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
         """x_i from the sensed (r_j, v_j) of the neighbours: [sum(v_i - v_j), sum d/s^2, sum d/s]."""
-        x = torch.zeros(6, dtype=r_i.dtype)
+        x = torch.zeros(N_FEATURES, dtype=r_i.dtype)
         for r_j, v_j in neighbours:
             d = r_i - r_j
             s = float(d @ d)
@@ -44,7 +44,7 @@ class Agent:
 
     def update(self, x_i: Tensor, inbox: Sequence[Tensor]) -> Tensor:
         """Build z_i from the own features and the neighbours' previous sequences."""
-        z = torch.zeros(self.K, 6, dtype=x_i.dtype)
+        z = torch.zeros(self.K, N_FEATURES, dtype=x_i.dtype)
         z[0] = x_i
         for z_j in inbox:
             z[1:] += z_j[:-1]
@@ -75,8 +75,7 @@ def run_decentralized(
     positions: Tensor,
     velocities: Tensor,
     radius: float,
-    history_length: int,
-    shift: str = "mean",
+    aggregation: Aggregation,
     policy: Callable[[Tensor], Tensor] | None = None,
     channel: Channel | None = None,
     comms_key: int = 0,
@@ -92,14 +91,14 @@ def run_decentralized(
     as a neighbour when the position j reported is within R of its own.
     """
     T, N, _ = positions.shape
-    K = history_length
+    K = aggregation.K
     delay = channel.delay if channel is not None else 0
     fail_step = channel.config.fail_step if channel is not None else 0
     fails = [False] * N if fails is None else [bool(f) for f in fails]
-    agents = [Agent(K, shift) for _ in range(N)]
-    previous = [torch.zeros(K, 6, dtype=positions.dtype) for _ in range(N)]  # what each sent last step
+    agents = [Agent(aggregation) for _ in range(N)]
+    previous = [torch.zeros(K, N_FEATURES, dtype=positions.dtype) for _ in range(N)]  # what each sent last step
     sent: list[list[tuple[Tensor, Tensor, Tensor]]] = [[] for _ in range(N)]  # every packet, in order
-    history = torch.zeros(T, N, K, 6, dtype=positions.dtype)
+    history = torch.zeros(T, N, K, N_FEATURES, dtype=positions.dtype)
     actions = torch.zeros(T, N, 2, dtype=positions.dtype) if policy is not None else None
     for n in range(T):
         r, v = positions[n], velocities[n]

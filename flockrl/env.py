@@ -1,9 +1,13 @@
 """FlockingEnv: B flocks of N agents stepped together as one TorchRL env.
 
-Every step carries, under the group ``"agents"`` (batch ``[B, N]``): the state (position,
-velocity and any scenario state), the observation x_i, the causal aggregation history z_i
-(``[B, N, K, 6]``, slot 0 = x_i), the global expert's action (the DAgger label) and the local
-expert's action. The reward is minus the velocity variance after the step, shared by all agents.
+The env is stateless in TorchRL's sense (like ``torchrl.envs.PendulumEnv`` or the Brax envs):
+what it carries from step to step lives under ``"state"``, declared in ``state_spec``, and
+``_step`` reads it back from the input tensordict. The observations are separate entries under
+the agent group ``"agents"`` (batch ``[B, N]``): the state as the agents see it (position,
+velocity, any scenario state), the features x_i, the causal aggregation history z_i
+(``[B, N, K, 6]``, slot 0 = x_i) and both experts' actions. Transforms may rewrite or drop
+observations freely; the dynamics only ever read ``"state"`` and the action.
+docs/design.md gives the whole TensorDict contract.
 """
 
 from __future__ import annotations
@@ -15,34 +19,37 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from flockrl.comms import Channel, CommsConfig
+from flockrl.delay import DelayLine
 from flockrl.errors import BadInput, require
 from flockrl.flocking import aggregate, flock_terms, global_expert_action, velocity_variance
+from flockrl.keys import GROUP, N_FEATURES, Aggregation
 from flockrl.neighbours import NeighbourList, find_pairs, resolve_backend
 from flockrl.scenario import Scenario, make_scenario
 
-SHIFTS = ("mean", "sum")
-N_FEATURES = 6
 #: The cell list's Verlet skin, as a fraction of the cut-off: larger means fewer rebuilds of the
 #: neighbour list but more candidate pairs per step.
 NEIGHBOUR_SKIN = 0.25
+#: What the agents observe of the state, besides the scenario's own state.
+OBSERVED = ("position", "velocity", "observation", "history", "expert_action", "local_expert_action")
 
 
 class FlockingEnv(EnvBase):
-    """Batched flocking env; see the module docstring and DESIGN.md's TensorDict contract.
+    """Batched flocking env; see the module docstring and docs/design.md.
 
     Args:
         scenario: a scenario name (an entry point of ``flockrl.scenarios``) or a Scenario.
         num_envs: B, the number of flocks stepped together.
-        n_agents, radius, rho, dt, u_max, max_steps: override the scenario's defaults.
-        history_length: K, the slots of the aggregation history (K - 1 neighbour exchanges).
-        shift: the graph shift operator, ``"mean"`` (neighbour average) or ``"sum"``.
-        backend: neighbour back-end, ``"auto"``, ``"dense"`` or ``"cell_list"``.
-        compile_dense: ``torch.compile`` the dense step (about 10x faster at B = 64, N = 100 on CPU,
+        aggregation: the history the controller observes (:class:`~flockrl.keys.Aggregation`:
+            K slots, the shift operator; by default K = 3, the neighbours' mean); build it from
+            the policy's, ``policy.aggregation``.
+        neighbours: neighbour back-end, ``"auto"``, ``"dense"`` or ``"cell_list"``.
+        compile: ``torch.compile`` the dense step (about 10x faster at B = 64, N = 100 on CPU,
             after a one-off compilation of ~20 s per shape). The cell list does not compile.
         comms: the radio between neighbours (:class:`~flockrl.comms.CommsConfig`: loss, delay,
             failures); None is the ideal channel.
         device: where the flocks live. seed: the env's own random stream.
-        **scenario_params: the scenario's own parameters (``v_init``, ``v_bias``, ...).
+        **scenario_params: with a scenario name, its parameters (``n_agents``, ``radius``,
+            ``rho``, ``dt``, ``u_max``, ``max_steps``, ``v_init``, ...; None keeps a default).
     """
 
     _supports_set_state = True
@@ -52,259 +59,257 @@ class FlockingEnv(EnvBase):
         scenario: str | Scenario = "random_flock",
         *,
         num_envs: int = 1,
-        n_agents: int | None = None,
-        radius: float | None = None,
-        rho: float | None = None,
-        dt: float | None = None,
-        u_max: float | None = None,
-        max_steps: int | None = None,
-        history_length: int = 3,
-        shift: str = "mean",
-        backend: str = "auto",
-        compile_dense: bool = False,
+        aggregation: Aggregation | None = None,
+        neighbours: str = "auto",
+        compile: bool = False,
         comms: CommsConfig | None = None,
         device: str | torch.device = "cpu",
         seed: int | None = None,
         **scenario_params,
     ):
         if isinstance(scenario, str):
-            scenario = make_scenario(
-                scenario,
-                n_agents=n_agents,
-                radius=radius,
-                rho=rho,
-                dt=dt,
-                u_max=u_max,
-                max_steps=max_steps,
-                **scenario_params,
-            )
-        elif any(v is not None for v in (n_agents, radius, rho, dt, u_max, max_steps)) or scenario_params:
+            scenario = make_scenario(scenario, **scenario_params)
+        elif scenario_params:
             raise BadInput("pass parameters to the Scenario object itself, not to FlockingEnv, when giving one")
         require(isinstance(num_envs, int) and num_envs >= 1, "num_envs", num_envs, "an integer >= 1")
-        require(
-            isinstance(history_length, int) and history_length >= 1,
-            "history_length",
-            history_length,
-            "an integer K >= 1 (K = 1: local features only)",
-        )
-        require(shift in SHIFTS, "shift", shift, f"one of {SHIFTS}")
+        aggregation = Aggregation() if aggregation is None else aggregation
+        require(isinstance(aggregation, Aggregation), "aggregation", aggregation, "a flockrl.keys.Aggregation")
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self.scenario = scenario
         cfg = scenario.config
         self.n_agents = cfg.n_agents
         self.radius = cfg.radius
         self.rho = cfg.radius if cfg.rho is None else cfg.rho
-        self.history_length = history_length
-        self.shift = shift
-        self.backend = resolve_backend(backend, cfg.n_agents)
+        self.aggregation = aggregation
+        self.max_steps = cfg.max_steps
+        self.backend = resolve_backend(neighbours, cfg.n_agents)
         cutoff = max(self.radius, self.rho) / scenario.command_scale
         self._neighbours = NeighbourList(cutoff, NEIGHBOUR_SKIN * cutoff) if self.backend == "cell_list" else None
         self.channel = None if comms is None else Channel(comms)
-        self._carried = self._carried_state()
-        self._step_inputs = ["action", "position", "velocity", "history", *self._carried]
+        d = scenario.observation_delay
+        self.observation_delay = DelayLine(d) if d else None  # the true (position, velocity) d steps ago
         # Steps have one shape, [B, N]; resets of a few flocks stay eager rather than recompile.
-        compiled = compile_dense and self.backend == "dense"
+        compiled = compile and self.backend == "dense"
         if compiled:
             # One graph per (B, N, K): a sweep builds a few envs per job (training, quick and full
             # evaluation), more than dynamo's default of 8 graphs per function before it gives up.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         self._transition_step = torch.compile(self._transition, dynamic=False) if compiled else self._transition
-        self.max_steps = cfg.max_steps
         self.rng = torch.Generator(device=self.device)
         self.comms_rng = torch.Generator(device=self.device)  # keeps the channel off the env's stream
         self._set_seed(int(torch.randint(0, 2**62, ())) if seed is None else seed)
         self._make_specs()
 
+    @property
+    def group_map(self) -> dict[str, list[str]]:
+        """The one agent group, as TorchRL's multi-agent tools read it."""
+        return {GROUP: [f"agent_{i}" for i in range(self.n_agents)]}
+
     # ----------------------------------------------------------------------------- specs
-    def _make_specs(self) -> None:
-        B, N, K = self.batch_size[0], self.n_agents, self.history_length
-        s = self.scenario
-        scale = s.command_scale
+    @property
+    def packet_size(self) -> int:
+        """What an agent broadcasts per step: position, velocity and K - 1 slots of features."""
+        return 4 + (self.aggregation.K - 1) * N_FEATURES
+
+    def _carried(self) -> tuple[dict, dict]:
+        """The carried state's entries, per agent and per flock: ``name -> (trailing shape, dtype)``."""
+        K = self.aggregation.K
         agent = {
-            "position": Unbounded((B, N, 2), device=self.device),
-            "velocity": Unbounded((B, N, 2), device=self.device),
-            "observation": Unbounded((B, N, N_FEATURES), device=self.device),
-            "history": Unbounded((B, N, K, N_FEATURES), device=self.device),
-            "expert_action": Unbounded((B, N, 2), device=self.device),
-            "local_expert_action": Unbounded((B, N, 2), device=self.device),
+            "position": ((2,), torch.float32),
+            "velocity": ((2,), torch.float32),
+            "history": ((K, N_FEATURES), torch.float32),
+            **self.scenario.extra_state,
         }
-        for name, (tail, dtype) in self._carried.items():
-            if dtype == torch.bool:
-                agent[name] = Categorical(2, (B, N, *tail), dtype=torch.bool, device=self.device)
-            else:
-                agent[name] = Unbounded((B, N, *tail), dtype=dtype, device=self.device)
-        per_flock = {
-            "step_count": Unbounded((B, 1), dtype=torch.int64, device=self.device),
-            "dt": Unbounded((B, 1), device=self.device),
-        }
+        flock = {"step": ((1,), torch.int64)}
+        if self.observation_delay is not None:
+            agent["past_states"] = ((self.observation_delay.length, 4), torch.float32)
         if self.channel is not None:
-            per_flock["comms_key"] = Unbounded((B, 1), dtype=torch.int64, device=self.device)
-        self.observation_spec = Composite(agents=Composite(agent, shape=(B, N)), **per_flock, shape=(B,))
-        limit = s.config.u_max / scale
-        self.action_spec = Composite(
-            agents=Composite(action=Bounded(-limit, limit, (B, N, 2), device=self.device), shape=(B, N)),
+            channel_agent, channel_flock = self.channel.state_spec(self.packet_size)
+            agent |= channel_agent
+            flock |= channel_flock
+        return agent, flock
+
+    def _make_specs(self) -> None:
+        B, N, K = self.batch_size[0], self.n_agents, self.aggregation.K
+        dev = self.device
+
+        def spec(shape, dtype):
+            if dtype == torch.bool:
+                return Categorical(2, shape, dtype=torch.bool, device=dev)
+            return Unbounded(shape, dtype=dtype, device=dev)
+
+        agent, flock = self._carried()
+        state = Composite(
+            agents=Composite({k: spec((B, N, *tail), dt) for k, (tail, dt) in agent.items()}, shape=(B, N)),
+            **{k: spec((B, *tail), dt) for k, (tail, dt) in flock.items()},
             shape=(B,),
         )
-        self.reward_spec = Composite(
-            agents=Composite(reward=Unbounded((B, N, 1), device=self.device), shape=(B, N)), shape=(B,)
+        observed = {
+            "position": spec((B, N, 2), torch.float32),
+            "velocity": spec((B, N, 2), torch.float32),
+            "observation": spec((B, N, N_FEATURES), torch.float32),
+            "history": spec((B, N, K, N_FEATURES), torch.float32),
+            "expert_action": spec((B, N, 2), torch.float32),
+            "local_expert_action": spec((B, N, 2), torch.float32),
+            **{k: spec((B, N, *tail), dt) for k, (tail, dt) in self.scenario.extra_state.items()},
+        }
+        self.observation_spec = Composite(
+            agents=Composite(observed, shape=(B, N)),
+            step_count=spec((B, 1), torch.int64),
+            dt=spec((B, 1), torch.float32),
+            state=state.clone(),
+            shape=(B,),
         )
-        done = Categorical(2, (B, 1), dtype=torch.bool, device=self.device)
+        self.state_spec = Composite(state=state, shape=(B,))
+        limit = self.scenario.config.u_max / self.scenario.command_scale
+        self.action_spec = Composite(
+            agents=Composite(action=Bounded(-limit, limit, (B, N, 2), device=dev), shape=(B, N)), shape=(B,)
+        )
+        self.reward_spec = Composite(agents=Composite(reward=spec((B, N, 1), torch.float32), shape=(B, N)), shape=(B,))
+        done = Categorical(2, (B, 1), dtype=torch.bool, device=dev)
         self.full_done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(), shape=(B,))
 
-    def _carried_state(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-        """Per-agent state carried from step to step besides position, velocity and history."""
-        carried = dict(self.scenario.extra_state)
-        if d := self.scenario.observation_delay:  # the d states before this one, oldest first
-            carried |= {"past_position": ((d, 2), torch.float32), "past_velocity": ((d, 2), torch.float32)}
-        if self.channel is not None:
-            carried["fails"] = ((), torch.bool)
-            if k := self.channel.delay:  # the packets in flight, oldest first
-                carried |= {"sent_position": ((k, 2), torch.float32), "sent_velocity": ((k, 2), torch.float32)}
-                if self.history_length > 1:
-                    carried["sent_history"] = ((k, (self.history_length - 1) * N_FEATURES), torch.float32)
-        return carried
-
     # ------------------------------------------------------------------------- stepping
-    def _observe(self, state: dict[str, Tensor], history: Tensor | None, comms: dict[str, Tensor] | None) -> dict:
-        """Features, history and both experts at the (observed) state, in the policy's units.
-
-        ``history`` is every agent's previous sequence (None at reset); ``comms`` the channel's
-        per-flock ``key`` and ``step`` and the ``failed`` agents (None: the ideal channel). Also
-        returns the packets still in flight, to be carried.
-        """
+    def _observe(self, state: dict[str, Tensor], step: Tensor, key: Tensor | None) -> tuple[dict, dict]:
+        """What the agents observe at the carried ``state`` (at ``step``, ``[B]``): features,
+        history and both experts, in the policy's units; and the carried entries that changed
+        (delay lines). ``state["history"]`` is the previous step's history (zeros at reset)."""
         s = self.scenario
-        position, velocity = self._observed_state(state)
-        scale, K = s.command_scale, self.history_length
+        scale, K = s.command_scale, self.aggregation.K
         radius, rho, u_max = self.radius / scale, self.rho / scale, s.config.u_max / scale
-        if K == 1:
-            messages = None
-        elif history is None:
-            messages = position.new_zeros(*position.shape[:-1], (K - 1) * N_FEATURES)
-        else:
-            messages = history[..., : K - 1, :].flatten(-2)
-        pairs = find_pairs(position / scale, max(radius, rho), self.backend, self._neighbours)
-        out = {}
-        if comms is None:
-            terms = flock_terms(pairs, velocity / scale, radius, rho, u_max, messages)
+        cutoff = max(radius, rho)
+        updates = {}
+        position, velocity = state["position"], state["velocity"]
+        if self.observation_delay is not None:  # the agents see the state of d steps ago
+            seen, updates["past_states"] = self.observation_delay.push(
+                state["past_states"], torch.cat([position, velocity], -1)
+            )
+            position, velocity = seen[..., 0:2], seen[..., 2:4]
+        position, velocity = position / scale, velocity / scale
+        messages = state["history"][..., : K - 1, :].flatten(-2) if K > 1 else None
+        pairs = find_pairs(position, cutoff, self.backend, self._neighbours)
+        if self.channel is None:
+            terms = flock_terms(pairs, velocity, radius, rho, u_max, messages)
             global_action = terms.global_action
         else:
-            global_action = global_expert_action(pairs, velocity / scale, rho, u_max)
-            packet = {"position": position, "velocity": velocity, "history": messages}
-            received = self._in_flight(state, packet, out) if self.channel.delay else packet
-            if self.channel.delay:  # neighbours are where their packets say they were
-                pairs = find_pairs(
-                    position / scale, max(radius, rho), self.backend, senders=received["position"] / scale
-                )
-            delivered = self.channel.delivered(pairs, comms["key"], comms["step"], comms["failed"])
-            terms = flock_terms(
+            global_action = global_expert_action(pairs, velocity, rho, u_max)
+            packet = torch.cat([position, velocity] + ([messages] if messages is not None else []), -1)
+            heard, radio = self.channel.transmit(
+                state,
+                key,
+                step,
+                packet,
                 pairs,
-                velocity / scale,
+                lambda senders: find_pairs(position, cutoff, self.backend, senders=senders),
+            )
+            updates |= radio
+            terms = flock_terms(
+                heard.pairs,
+                velocity,
                 radius,
                 rho,
                 u_max,
-                received.get("history"),
-                delivered,
-                received["velocity"] / scale,
+                heard.messages,
+                heard.delivered,
+                heard.velocity,
                 with_global=False,
             )
         slots = [terms.features.unsqueeze(-2)]
         if K > 1:
-            slots.append(aggregate(terms.received, terms.degree, self.shift).unflatten(-1, (K - 1, N_FEATURES)))
-        out |= {
+            shifted = aggregate(terms.received, terms.degree, self.aggregation.shift)
+            slots.append(shifted.unflatten(-1, (K - 1, N_FEATURES)))
+        observed = {
             "observation": terms.features,
             "history": torch.cat(slots, -2),
             "expert_action": global_action,
             "local_expert_action": terms.local_action,
         }
-        return out
+        return observed, updates
 
-    @staticmethod
-    def _in_flight(state: dict[str, Tensor], packet: dict[str, Tensor | None], out: dict) -> dict[str, Tensor]:
-        """With a delayed channel: the oldest packets in flight arrive, this step's join the queue."""
-        received = {}
-        for key, value in packet.items():
-            if value is not None:
-                queue = state[f"sent_{key}"]
-                received[key] = queue[..., 0, :]
-                out[f"sent_{key}"] = torch.cat([queue[..., 1:, :], value.unsqueeze(-2)], -2)
-        return received
+    def _transition(
+        self, state: dict[str, Tensor], action: Tensor, dt: Tensor, key: Tensor | None, step: Tensor
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
+        """One step as a pure function of tensors (compiled on request).
 
-    def _observed_state(self, agents: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        if self.scenario.observation_delay:
-            return agents["past_position"][..., 0, :], agents["past_velocity"][..., 0, :]
-        return agents["position"], agents["velocity"]
+        ``state`` holds the carried per-agent entries, ``step`` ``[B]`` counts the steps before
+        this one. Returns the new carried entries, the new observations (sharing tensors with
+        them) and whether the action and the new state are finite.
+        """
+        s = self.scenario
+        command = (action * s.command_scale).clamp(-s.config.u_max, s.config.u_max)
+        radio_obeys = None if self.channel is None else self.channel.obeys(state["fails"], step)
+        for obeys in (s.obeys_commands(state), radio_obeys):
+            if obeys is not None:  # leaders, crashed agents: their commands do nothing
+                command = command * obeys.unsqueeze(-1)
+        moved = s.move(state, command, dt)
+        finite = torch.isfinite(action).all() & torch.isfinite(moved["position"]).all()
+        finite = finite & torch.isfinite(moved["velocity"]).all()
+        carried = {**state, **moved}
+        observed, updates = self._observe(carried, step + 1, key)
+        carried |= updates
+        carried["history"] = observed["history"]
+        cost = velocity_variance(carried["velocity"])
+        observed["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
+        return carried, observed, finite
+
+    def _state_of(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.get("state", None)
+        if state is None:
+            raise BadInput(
+                "FlockingEnv.step needs the carried state under 'state' (declared in env.state_spec): pass "
+                "the tensordict that reset() or the previous step returned, with the action set in it"
+            )
+        return state
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = self._state_of(tensordict)
+        agents = state["agents"]
+        carried = {key: agents[key] for key in agents.keys()}
+        action = tensordict["agents", "action"]
+        dt = self.scenario.draw_dt(self.batch_size[0], self.rng, self.device)
+        key = state["comms_key"].squeeze(-1) if self.channel is not None else None
+        step = state["step"]
+        with torch.no_grad():  # one grad mode: a compiled step would recompile on the other
+            carried, observed, finite = self._transition_step(carried, action, dt, key, step.squeeze(-1))
+        if not finite:
+            self._check_finite("action", action=action)
+            self._check_finite("state", position=carried["position"], velocity=carried["velocity"])
+        step = step + 1
+        truncated = step >= self.max_steps
+        flock = {"step": step}
+        if key is not None:
+            flock["comms_key"] = state["comms_key"]
+        return self._output(carried, observed, flock, dt.unsqueeze(-1), truncated)
+
+    def _output(self, carried: dict, observed: dict, flock: dict, dt: Tensor, truncated: Tensor) -> TensorDict:
+        """The tensordict of one step (or reset): observations, carried state, done flags."""
+        n_flocks = truncated.shape[0]
+        for name in ("position", "velocity", *self.scenario.extra_state):
+            observed[name] = carried[name]
+        agents_shape, device = (n_flocks, self.n_agents), self.device
+        return TensorDict(
+            {
+                GROUP: TensorDict(observed, batch_size=agents_shape, device=device),
+                "state": TensorDict(
+                    {GROUP: TensorDict(carried, batch_size=agents_shape, device=device), **flock},
+                    batch_size=(n_flocks,),
+                    device=device,
+                ),
+                "step_count": flock["step"],
+                "dt": dt,
+                "done": truncated,
+                "terminated": torch.zeros_like(truncated),
+                "truncated": truncated,
+            },
+            batch_size=(n_flocks,),
+            device=device,
+        )
 
     def _check_finite(self, what: str, **tensors: Tensor) -> None:
         for name, value in tensors.items():
             if not torch.isfinite(value).all():
                 bad = (~torch.isfinite(value)).flatten(1).any(-1).nonzero().flatten().tolist()
                 raise BadInput(f"non-finite {what} {name!r} in flock(s) {bad[:10]}: states and actions must be finite")
-
-    def _radio_obeys(self, agents: dict[str, Tensor], step: Tensor) -> Tensor | None:
-        return None if self.channel is None else self.channel.obeys(self.channel.failed(agents["fails"], step))
-
-    def _comms(self, agents: dict[str, Tensor], key: Tensor, step: Tensor) -> dict[str, Tensor] | None:
-        if self.channel is None:
-            return None
-        return {"key": key, "step": step, "failed": self.channel.failed(agents["fails"], step)}
-
-    def _transition(
-        self, agents: dict[str, Tensor], dt: Tensor, key: Tensor | None, step: Tensor
-    ) -> tuple[dict[str, Tensor], Tensor]:
-        """One step's physics and observation as a pure function of tensors (compiled on request).
-
-        ``step`` ``[B]`` counts the steps before this one. Returns the new ("agents", ...)
-        entries and whether the action and the new state are finite.
-        """
-        s = self.scenario
-        action = agents["action"]
-        command = (action * s.command_scale).clamp(-s.config.u_max, s.config.u_max)
-        for obeys in (s.obeys_commands(agents), self._radio_obeys(agents, step)):
-            if obeys is not None:  # leaders, crashed agents: their commands do nothing
-                command = command * obeys.unsqueeze(-1)
-        state = dict(s.move(agents, command, dt))
-        finite = (
-            torch.isfinite(action).all()
-            & torch.isfinite(state["position"]).all()
-            & torch.isfinite(state["velocity"]).all()
-        )
-        for name in self._carried:
-            state.setdefault(name, agents[name])
-        if s.observation_delay:  # the d states before this one, oldest first: the oldest is seen
-            for name in ("position", "velocity"):
-                past = agents[f"past_{name}"]
-                state[f"past_{name}"] = torch.cat([past[..., 1:, :], agents[name].unsqueeze(-2)], -2)
-        state.update(self._observe(state, agents["history"], self._comms(agents, key, step + 1)))
-        cost = velocity_variance(state["velocity"])
-        state["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
-        return state, finite
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        agents = tensordict["agents"]
-        inputs = {key: agents[key] for key in self._step_inputs}
-        dt = self.scenario.draw_dt(self.batch_size[0], self.rng, self.device)
-        key = tensordict["comms_key"].squeeze(-1) if self.channel is not None else None
-        with torch.no_grad():  # one grad mode: a compiled step would recompile on the other
-            state, finite = self._transition_step(inputs, dt, key, tensordict["step_count"].squeeze(-1))
-        if not finite:
-            self._check_finite("action", action=inputs["action"])
-            self._check_finite("state", position=state["position"], velocity=state["velocity"])
-        step_count = tensordict["step_count"] + 1
-        truncated = step_count >= self.max_steps
-        per_flock = {} if key is None else {"comms_key": tensordict["comms_key"]}
-        return TensorDict(
-            {
-                "agents": TensorDict(state, batch_size=(*self.batch_size, self.n_agents), device=self.device),
-                "step_count": step_count,
-                "dt": dt.unsqueeze(-1),
-                "done": truncated,
-                "terminated": torch.zeros_like(truncated),
-                "truncated": truncated,
-                **per_flock,
-            },
-            batch_size=self.batch_size,
-            device=self.device,
-        )
 
     # ---------------------------------------------------------------------------- reset
     def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool = False, **kwargs) -> TensorDictBase:
@@ -314,46 +319,36 @@ class FlockingEnv(EnvBase):
         n_new = B if flocks is None else flocks.numel()
 
         if set_state:
-            given = tensordict["agents"] if flocks is None else tensordict["agents"][flocks]
-            state = {k: given[k] for k in ("position", "velocity", *self.scenario.extra_state)}
+            given = tensordict[GROUP] if flocks is None else tensordict[GROUP][flocks]
+            carried = {k: given[k] for k in ("position", "velocity", *self.scenario.extra_state)}
         else:
-            state = self.scenario.initial_state(n_new, self.rng, self.device)
-        self._check_finite("initial state", position=state["position"], velocity=state["velocity"])
-        if tuple(state["position"].shape) != (n_new, N, 2):
+            carried = self.scenario.initial_state(n_new, self.rng, self.device)
+        self._check_finite("initial state", position=carried["position"], velocity=carried["velocity"])
+        if tuple(carried["position"].shape) != (n_new, N, 2):
             raise BadInput(
-                f"scenario {self.scenario.name!r} gave positions of shape {tuple(state['position'].shape)}, "
+                f"scenario {self.scenario.name!r} gave positions of shape {tuple(carried['position'].shape)}, "
                 f"expected {(n_new, N, 2)}"
             )
-        if d := self.scenario.observation_delay:
-            state["past_position"] = state["position"].unsqueeze(-2).expand(-1, -1, d, -1).clone()
-            state["past_velocity"] = state["velocity"].unsqueeze(-2).expand(-1, -1, d, -1).clone()
-        per_flock, comms = {}, None
-        step = torch.zeros(n_new, dtype=torch.int64, device=self.device)
+        position, velocity = carried["position"], carried["velocity"]
+        carried["history"] = position.new_zeros(n_new, N, self.aggregation.K, N_FEATURES)
+        if self.observation_delay is not None:
+            carried["past_states"] = self.observation_delay.start(torch.cat([position, velocity], -1))
+        step = torch.zeros(n_new, 1, dtype=torch.int64, device=self.device)
+        flock, key = {"step": step}, None
         if self.channel is not None:
-            faults = self.channel.draw_faults(n_new, N, self.comms_rng, self.device)
-            state["fails"] = faults["fails"]
-            per_flock["comms_key"] = faults["comms_key"].unsqueeze(-1)
-            comms = self._comms(state, faults["comms_key"], step)
-            if k := self.channel.delay:  # in flight before the start: the packet of step 0
-                position, velocity = self._observed_state(state)
-                state["sent_position"] = position.unsqueeze(-2).expand(-1, -1, k, -1).clone()
-                state["sent_velocity"] = velocity.unsqueeze(-2).expand(-1, -1, k, -1).clone()
-                if self.history_length > 1:
-                    zeros = position.new_zeros(n_new, N, k, (self.history_length - 1) * N_FEATURES)
-                    state["sent_history"] = zeros
-        state.update(self._observe(state, None, comms))
-        new = TensorDict(
-            {
-                "agents": TensorDict(state, batch_size=(n_new, N), device=self.device),
-                "step_count": step.unsqueeze(-1),
-                "dt": torch.zeros(n_new, 1, device=self.device),
-                "done": torch.zeros(n_new, 1, dtype=torch.bool, device=self.device),
-                "terminated": torch.zeros(n_new, 1, dtype=torch.bool, device=self.device),
-                "truncated": torch.zeros(n_new, 1, dtype=torch.bool, device=self.device),
-                **per_flock,
-            },
-            batch_size=(n_new,),
-            device=self.device,
+            scale = self.scenario.command_scale
+            seen = carried["past_states"][..., 0, :] if self.observation_delay is not None else None
+            first = torch.cat([position, velocity], -1) if seen is None else seen
+            packet = torch.cat([first / scale, position.new_zeros(n_new, N, self.packet_size - 4)], -1)
+            channel_agent, channel_flock = self.channel.reset(packet, self.comms_rng)
+            carried |= channel_agent
+            flock |= channel_flock
+            key = flock["comms_key"].squeeze(-1)
+        observed, updates = self._observe(carried, step.squeeze(-1), key)
+        carried |= updates
+        carried["history"] = observed["history"]
+        new = self._output(
+            carried, observed, flock, position.new_zeros(n_new, 1), torch.zeros_like(step, dtype=torch.bool)
         )
         if flocks is None:
             return new

@@ -24,6 +24,7 @@ from torch import Tensor
 from torchrl.collectors import Collector
 
 from flockrl.env import FlockingEnv
+from flockrl.keys import Aggregation
 from flockrl.neighbours import CellStructure
 
 #: Steps per collector batch: bounds the memory of long evaluations of large flocks.
@@ -114,22 +115,24 @@ def evaluate_controller(
 
 
 def evaluate(
-    controllers: dict[str, tuple[object, int]],
-    make_env: Callable[[int], FlockingEnv],
+    controllers: dict[str, object],
+    make_env: Callable[[Aggregation], FlockingEnv],
     steps: int,
     seed: int,
     snapshot_steps=(0, 300),
     postproc_for=None,
 ) -> dict[str, ControllerResult]:
-    """Evaluate ``{name: (policy, K)}`` on the same flocks; ``make_env(K)`` builds the test env.
+    """Evaluate ``{name: policy}`` on the same flocks; ``make_env(policy.aggregation)`` builds the
+    test env for what a policy observes (one env per distinct aggregation).
 
     ``postproc_for(name)`` may give a collector post-processing step per controller.
     """
     results = {}
-    envs: dict[int, FlockingEnv] = {}
-    for name, (policy, K) in controllers.items():
-        if K not in envs:
-            envs[K] = make_env(K)
+    envs: dict[Aggregation, FlockingEnv] = {}
+    for name, policy in controllers.items():
+        aggregation = policy.aggregation
+        if aggregation not in envs:
+            envs[aggregation] = make_env(aggregation)
         post = postproc_for(name) if postproc_for is not None else None
-        results[name] = evaluate_controller(envs[K], policy, steps, seed, snapshot_steps, post)
+        results[name] = evaluate_controller(envs[aggregation], policy, steps, seed, snapshot_steps, post)
     return results

@@ -1,40 +1,51 @@
-"""The two expert controllers as TensorDict policies.
+"""The two expert controllers as TensorDict policies, and their registry.
 
 The env computes both experts at every state from the same pass over the neighbour pairs that
 gives the features (see :func:`flockrl.flocking.flock_terms`), so an expert policy is the read of
 its key: it costs nothing and always sees exactly what the env's scenario makes it see (scaled
-units, delayed observations). For the experts as plain functions of positions and velocities,
-see :func:`flockrl.flocking.global_expert` and :func:`flockrl.flocking.local_expert`.
+units, delayed observations). It needs no aggregation history: it observes ``K = 1``. For the
+experts as plain functions of positions and velocities, see :func:`flockrl.flocking.global_expert`
+and :func:`flockrl.flocking.local_expert`.
 """
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 from tensordict.nn import TensorDictModuleBase
 
-from flockrl.keys import ACTION, EXPERT_ACTION, LOCAL_EXPERT_ACTION
+from flockrl.keys import ACTION, EXPERT_ACTION, LOCAL_EXPERT_ACTION, Aggregation
 
 
-class KeyPolicy(TensorDictModuleBase):
-    """Writes ``action_key`` from ``source_key``: an expert whose action the env already holds."""
+class Expert(TensorDictModuleBase):
+    """Writes ``action_key`` from the env's entry ``label_key``, where the env holds its action."""
 
-    def __init__(self, source_key=EXPERT_ACTION, action_key=ACTION):
+    name: ClassVar[str]
+    label_key: ClassVar[tuple[str, str]]
+    aggregation = Aggregation(K=1)
+
+    def __init__(self, action_key=ACTION):
         super().__init__()
-        self.in_keys = [source_key]
+        self.in_keys = [self.label_key]
         self.out_keys = [action_key]
 
     def forward(self, tensordict):
         return tensordict.set(self.out_keys[0], tensordict.get(self.in_keys[0]).clone())
 
 
-class GlobalExpert(KeyPolicy):
+class GlobalExpert(Expert):
     """The clairvoyant centralized controller u*_i (needs every agent's state)."""
 
-    def __init__(self, action_key=ACTION):
-        super().__init__(EXPERT_ACTION, action_key)
+    name = "global_expert"
+    label_key = EXPERT_ACTION
 
 
-class LocalExpert(KeyPolicy):
+class LocalExpert(Expert):
     """The decentralized controller u+_i (sums over the neighbours N_i only)."""
 
-    def __init__(self, action_key=ACTION):
-        super().__init__(LOCAL_EXPERT_ACTION, action_key)
+    name = "local_expert"
+    label_key = LOCAL_EXPERT_ACTION
+
+
+#: Every expert by its name (the config's ``expert=`` and ``policy=`` options, the results' names).
+EXPERTS: dict[str, type[Expert]] = {cls.name: cls for cls in (GlobalExpert, LocalExpert)}

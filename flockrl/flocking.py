@@ -1,6 +1,6 @@
 """The flocking math of Tolstaya et al. (CoRL 2019), batched over any leading dimensions.
 
-Conventions (DESIGN.md): d_ij = r_i - r_j, s_ij = ||d_ij||^2, N_i = {j != i : ||d_ij|| < R}.
+Conventions (docs/design.md): d_ij = r_i - r_j, s_ij = ||d_ij||^2, N_i = {j != i : ||d_ij|| < R}.
 
 * features x_i = [sum_{N_i} (v_i - v_j), sum_{N_i} d_ij / s_ij^2, sum_{N_i} d_ij / s_ij]
 * grad_{r_i} U(r_i, r_j) = -2 d_ij / s_ij^2 + 2 d_ij / s_ij when ||d_ij|| < rho, else 0

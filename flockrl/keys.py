@@ -1,11 +1,13 @@
 """The observation contract in one place: every TensorDict key flockrl reads or writes, the
-feature count, and what a controller observes.
+feature count, and what a controller observes (:class:`Aggregation`).
 
-An env step carries, under the agent group ``"agents"`` (batch ``[B, N]``), the state
-(:data:`POSITION`, :data:`VELOCITY` and any scenario state), the features :data:`OBSERVATION`
-x_i, the aggregation history :data:`HISTORY` z_i (``[B, N, K, N_FEATURES]``, slot 0 = x_i), both
-experts' actions and, from the policy, :data:`ACTION`; per flock, ``"step_count"`` and ``"dt"``.
-DAgger adds, per flock, :data:`EXPERT_ACTED` and :data:`BETA`. docs/design.md has the whole table.
+An env step carries, under the agent group ``"agents"`` (batch ``[B, N]``), what the agents
+observe: :data:`POSITION`, :data:`VELOCITY` and any scenario state, the features
+:data:`OBSERVATION` x_i, the aggregation history :data:`HISTORY` z_i (``[B, N, K, N_FEATURES]``,
+slot 0 = x_i, see :class:`Aggregation`) and both experts' actions; from the policy,
+:data:`ACTION`; per flock, :data:`STEP_COUNT` and :data:`DT`; and, under :data:`STATE`, what the
+env carries from step to step. DAgger adds, per flock, :data:`EXPERT_ACTED` and :data:`BETA`.
+docs/design.md has the whole table.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ LOCAL_EXPERT_ACTION = (GROUP, "local_expert_action")
 REWARD = (GROUP, "reward")
 STEP_COUNT = "step_count"
 DT = "dt"
+#: The env's carried state (its ``state_spec``): what ``_step`` reads back.
+STATE = "state"
 #: Written by DAgger's mixture, per flock and step: whether the expert's action was executed, and beta.
 EXPERT_ACTED = "expert_acted"
 BETA = "beta"
@@ -36,11 +40,12 @@ SHIFTS = ("mean", "sum")
 
 
 @dataclass(frozen=True)
-class ObservationSpec:
+class Aggregation:
     """What a controller observes: the aggregation history of ``K`` slots (K - 1 neighbour
     exchanges) built with the graph shift operator ``shift`` (``"mean"``: the neighbours'
-    average, ``"sum"``: binary adjacency). The env is built from it; checkpoints and archives
-    store it. The experts read the env's own state and observe ``K = 1``."""
+    average, ``"sum"``: binary adjacency). Policies and experts expose theirs as
+    ``.aggregation``; the env is built from it; checkpoints and archives store it. The experts
+    read their action from the env's own state and observe ``K = 1``."""
 
     K: int = 3
     shift: str = "mean"

@@ -17,7 +17,6 @@ per-pair weights).
 from __future__ import annotations
 
 import warnings
-from typing import Literal
 
 import torch
 from torch import Tensor
@@ -27,7 +26,6 @@ from flockrl.errors import BadInput
 # The cell list's sums are sparse CSR products, which torch labels beta; they are exact sums.
 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
 
-Backend = Literal["auto", "dense", "cell_list"]
 BACKENDS = ("auto", "dense", "cell_list")
 
 #: ``backend="auto"`` uses the dense back-end up to this many agents per flock (the crossover

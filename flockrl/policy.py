@@ -14,8 +14,8 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.modules import MLP
 
-from flockrl.errors import BadInput
-from flockrl.keys import ACTION, HISTORY
+from flockrl.errors import BadInput, require
+from flockrl.keys import ACTION, HISTORY, N_FEATURES, Aggregation
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
 
@@ -27,6 +27,7 @@ class AggregationGNN(TensorDictModuleBase):
         K: slots of the aggregation sequence it expects (K - 1 neighbour exchanges).
         hidden: widths of the hidden layers (the paper: two of 32).
         activation: one of :data:`ACTIVATIONS` (the paper: tanh).
+        shift: the graph shift operator the env builds its history with (``"mean"``, ``"sum"``).
     """
 
     def __init__(
@@ -34,41 +35,39 @@ class AggregationGNN(TensorDictModuleBase):
         K: int = 3,
         hidden: Sequence[int] = (32, 32),
         activation: str = "tanh",
-        n_features: int = 6,
+        shift: str = "mean",
         n_actions: int = 2,
         in_key=HISTORY,
         out_key=ACTION,
     ):
         super().__init__()
-        if not isinstance(K, int) or K < 1:
-            raise BadInput(f"K={K!r} is not allowed: expected an integer >= 1")
-        if activation not in ACTIVATIONS:
-            raise BadInput(f"activation={activation!r} is not one of {sorted(ACTIVATIONS)}")
-        if any(int(h) < 1 for h in hidden):
-            raise BadInput(f"hidden={list(hidden)!r} is not allowed: expected positive layer widths")
-        self.K, self.hidden, self.activation, self.n_features = K, [int(h) for h in hidden], activation, n_features
+        self.aggregation = Aggregation(K=K, shift=shift)
+        require(activation in ACTIVATIONS, "activation", activation, f"one of {sorted(ACTIVATIONS)}")
+        hidden = list(hidden)
+        require(all(isinstance(h, int) and h >= 1 for h in hidden), "hidden", hidden, "a list of layer widths >= 1")
+        self.hidden, self.activation = hidden, activation
         self.in_keys, self.out_keys = [in_key], [out_key]
         self.mlp = MLP(
-            in_features=K * n_features,
+            in_features=K * N_FEATURES,
             out_features=n_actions,
             num_cells=self.hidden,
             activation_class=ACTIVATIONS[activation],
         )
 
+    @property
+    def K(self) -> int:
+        return self.aggregation.K
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         history = tensordict.get(self.in_keys[0])
-        if history.shape[-2:] != (self.K, self.n_features):
+        if history.shape[-2:] != (self.K, N_FEATURES):
             raise BadInput(
                 f"the policy was built for K={self.K} but the history {self.in_keys[0]} has shape "
                 f"{tuple(history.shape)} (K={history.shape[-2]}): build the env with "
-                f"history_length={self.K}, or the policy with K={history.shape[-2]}"
+                f"aggregation=policy.aggregation"
             )
         return tensordict.set(self.out_keys[0], self.mlp(history.flatten(-2)))
 
     def config(self) -> dict:
         """What rebuilds this architecture (stored in checkpoints)."""
-        return {"K": self.K, "hidden": self.hidden, "activation": self.activation}
-
-    @property
-    def n_parameters(self) -> int:
-        return sum(p.numel() for p in self.parameters())
+        return {**self.aggregation.as_dict(), "hidden": self.hidden, "activation": self.activation}

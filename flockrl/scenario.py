@@ -38,7 +38,7 @@ ENTRY_POINT_GROUP = "flockrl.scenarios"
 class ScenarioConfig:
     """The parameters every scenario has. A scenario's ``Config`` subclasses this."""
 
-    name: str = "random_flock"
+    name: str | None = None  # the scenario's entry-point name (set when it is built by name)
     n_agents: int = 100
     radius: float = 1.0  # R: communication and sensing radius (m)
     rho: float | None = None  # cut-off of the collision potential; None means rho = R
@@ -58,12 +58,12 @@ class ScenarioConfig:
 class Scenario:
     """Base class of a scenario plugin; see the module docstring for what it decides.
 
-    A plugin is one class: ``name``, ``Config`` and :meth:`initial_state`; the other hooks
-    have the paper's defaults. The three attributes below are class defaults that ``__init__``
-    may set per instance from the config (e.g. a vehicle model chosen by a parameter).
+    A plugin is one class: ``Config`` and :meth:`initial_state`; the other hooks have the
+    paper's defaults. Its name is the one its entry point gives it (``self.name``). The three
+    attributes below are class defaults that ``__init__`` may set per instance from the config
+    (e.g. a vehicle model chosen by a parameter).
     """
 
-    name: ClassVar[str]
     Config: ClassVar[type[ScenarioConfig]] = ScenarioConfig
     #: The policy and the experts see positions and velocities divided by l and their command
     #: is multiplied by l: ``u = l * pi(x / l)``.
@@ -76,6 +76,10 @@ class Scenario:
 
     def __init__(self, config: ScenarioConfig):
         self.config = config
+
+    @property
+    def name(self) -> str | None:
+        return self.config.name
 
     def initial_state(self, n_flocks: int, generator: torch.Generator, device: torch.device) -> dict[str, Tensor]:
         """``position`` and ``velocity`` ``[n_flocks, N, 2]`` plus any :attr:`extra_state`."""

@@ -17,7 +17,6 @@ from flockrl.scenario import Scenario, ScenarioConfig
 
 @dataclass
 class GridRadialConfig(ScenarioConfig):
-    name: str = "grid_radial"
     max_steps: int = 500
     spacing: float = 0.8  # m between grid neighbours
     rows: int = 10  # the grid has ceil(N / rows) columns
@@ -39,7 +38,6 @@ def grid_positions(n_agents: int, rows: int, spacing: float, device) -> torch.Te
 
 
 class GridRadial(Scenario):
-    name = "grid_radial"
     Config = GridRadialConfig
 
     def initial_state(self, n_flocks, generator, device):

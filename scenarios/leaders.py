@@ -17,7 +17,6 @@ from flockrl_scenarios.random_flock import RandomFlock, RandomFlockConfig
 
 @dataclass
 class LeadersConfig(RandomFlockConfig):
-    name: str = "leaders"
     max_steps: int = 200
     n_leaders: int = 2
 
@@ -32,7 +31,6 @@ class LeadersConfig(RandomFlockConfig):
 
 
 class Leaders(Scenario):
-    name = "leaders"
     Config = LeadersConfig
     extra_state = {"leader": ((), torch.bool)}
 

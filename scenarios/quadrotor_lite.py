@@ -29,7 +29,6 @@ VEHICLES = ("quadrotor", "point_mass")
 
 @dataclass
 class QuadrotorLiteConfig(ScenarioConfig):
-    name: str = "quadrotor_lite"
     n_agents: int = 50
     radius: float = 9.0
     u_max: float = 3.0
@@ -53,7 +52,6 @@ class QuadrotorLiteConfig(ScenarioConfig):
 
 
 class QuadrotorLite(Scenario):
-    name = "quadrotor_lite"
     Config = QuadrotorLiteConfig
 
     def __init__(self, config):

@@ -13,7 +13,6 @@ from flockrl.scenario import Scenario, ScenarioConfig
 
 @dataclass
 class RandomFlockConfig(ScenarioConfig):
-    name: str = "random_flock"
     max_steps: int = 200  # the paper's text; the original code ran 1000 (experiment=reference)
     v_init: float = 3.0  # each velocity component ~ U(-v_init, v_init) ...
     v_bias: float | None = None  # ... plus one per-flock bias ~ U(-v_bias, v_bias); None = v_init
@@ -39,7 +38,6 @@ def random_velocities(n_flocks, n_agents, v_init, v_bias, generator, device):
 
 
 class RandomFlock(Scenario):
-    name = "random_flock"
     Config = RandomFlockConfig
 
     def initial_state(self, n_flocks, generator, device):

@@ -6,11 +6,12 @@ import pytest
 import torch
 
 from flockrl.env import FlockingEnv
+from flockrl.keys import Aggregation
 from flockrl.policy import AggregationGNN
 from tests.cli import run
 
 TINY = [
-    "compile=false",
+    "env.compile=false",
     "trainer.episodes=4",
     "collector.num_envs=2",
     "scenario.n_agents=20",
@@ -42,7 +43,7 @@ def test_train_writes_checkpoint_metrics_results_and_plots(trained):
     for png in ("costs.png", "curves.png", "snapshots.png"):
         assert (trained / "plots" / png).stat().st_size > 10_000
     ckpt = torch.load(trained / "checkpoint.pt", weights_only=True)
-    assert ckpt["policy"]["arch"] == {"K": 3, "hidden": [32, 32], "activation": "tanh"}
+    assert ckpt["policy"]["arch"] == {"K": 3, "shift": "mean", "hidden": [32, 32], "activation": "tanh"}
     assert ckpt["config"]["scenario"]["n_agents"] == 20 and ckpt["episode"] == 4
 
 
@@ -50,7 +51,7 @@ def test_eval_a_checkpoint_elsewhere_on_the_same_flocks(trained, tmp_path):
     run(
         "flockrl-eval",
         f"checkpoint={trained / 'checkpoint.pt'}",
-        "compile=false",
+        "env.compile=false",
         "scenario.n_agents=30",
         "scenario.v_init=2",
         "eval.episodes=2",
@@ -65,7 +66,7 @@ def test_eval_a_checkpoint_elsewhere_on_the_same_flocks(trained, tmp_path):
         "flockrl-eval",
         "policy=local_expert",
         "eval.baselines=[]",
-        "compile=false",
+        "env.compile=false",
         "scenario.n_agents=30",
         "scenario.v_init=2",
         "eval.episodes=2",
@@ -86,7 +87,7 @@ def test_transfer_to_other_scenarios(trained, tmp_path, scenario):
         "scenario.n_agents=20",
         "scenario.max_steps=10",
         "eval.episodes=2",
-        "compile=false",
+        "env.compile=false",
         f"hydra.run.dir={tmp_path}",
     )
     results = json.loads((tmp_path / "results.json").read_text())
@@ -97,7 +98,7 @@ def test_transfer_to_other_scenarios(trained, tmp_path, scenario):
 def test_eval_under_a_faulty_channel_and_a_test_only_scenario_change(trained, tmp_path):
     args = [
         f"checkpoint={trained / 'checkpoint.pt'}",
-        "compile=false",
+        "env.compile=false",
         "scenario.n_agents=20",
         "eval.episodes=2",
         "scenario.max_steps=15",
@@ -182,7 +183,7 @@ def test_checkpoint_directory_picks_the_run_with_the_asked_k(tmp_path):
         "flockrl-eval",
         f"checkpoint={sweep}",
         "policy.K=2",
-        "compile=false",
+        "env.compile=false",
         "scenario.n_agents=20",
         "eval.episodes=2",
         "scenario.max_steps=10",
@@ -190,7 +191,7 @@ def test_checkpoint_directory_picks_the_run_with_the_asked_k(tmp_path):
         f"hydra.run.dir={out}",
     )
     assert json.loads((out / "results.json").read_text())["policy"]["K"] == 2
-    p = run("flockrl-eval", f"checkpoint={sweep}", "compile=false", ok=False)
+    p = run("flockrl-eval", f"checkpoint={sweep}", "env.compile=false", ok=False)
     assert p.returncode == 2 and "is a directory with 2 checkpoints matching no policy key" in p.stderr
     assert "'K': 1" in p.stderr and "'K': 2" in p.stderr
 
@@ -200,22 +201,22 @@ def test_bad_input_gets_clear_errors(trained, tmp_path):
     assert p.returncode != 0 and "Could not find 'policy/foo'" in p.stderr and "gnn" in p.stderr
     p = run("flockrl-train", "trainer.bogus=1", ok=False)
     assert p.returncode != 0 and "bogus" in p.stderr
-    p = run("flockrl-eval", f"checkpoint={trained / 'checkpoint.pt'}", "policy.K=4", "compile=false", ok=False)
+    p = run("flockrl-eval", f"checkpoint={trained / 'checkpoint.pt'}", "policy.K=4", "env.compile=false", ok=False)
     assert p.returncode == 2 and "trained with policy.K=3 but policy.K=4 was asked" in p.stderr
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes((trained / "checkpoint.pt").read_bytes()[:500])
-    p = run("flockrl-eval", f"checkpoint={corrupt}", "compile=false", ok=False)
+    p = run("flockrl-eval", f"checkpoint={corrupt}", "env.compile=false", ok=False)
     assert p.returncode == 2 and "is not a readable flockrl checkpoint" in p.stderr
-    p = run("flockrl-eval", "compile=false", ok=False)
+    p = run("flockrl-eval", "env.compile=false", ok=False)
     assert p.returncode == 2 and "policy=gnn needs checkpoint=PATH" in p.stderr
-    p = run("flockrl-train", "policy=global_expert", "compile=false", ok=False)
+    p = run("flockrl-train", "policy=global_expert", "env.compile=false", ok=False)
     assert p.returncode == 2 and "has nothing to train" in p.stderr
     assert "Traceback" not in p.stderr
 
 
 def test_policy_refuses_a_history_of_another_length():
-    env = FlockingEnv(n_agents=10, history_length=4, seed=0)
+    env = FlockingEnv(n_agents=10, aggregation=Aggregation(K=4), seed=0)
     with pytest.raises(
-        ValueError, match=r"built for K=3 but the history .* \(K=4\): build the env with history_length=3"
+        ValueError, match=r"built for K=3 but the history .* \(K=4\): build the env with aggregation=policy.aggregation"
     ):
         AggregationGNN(K=3)(env.reset())

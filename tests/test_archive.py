@@ -32,7 +32,7 @@ from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate_controller
 from flockrl.experts import GlobalExpert, LocalExpert
-from flockrl.keys import EXPERT_ACTED, EXPERT_ACTION
+from flockrl.keys import EXPERT_ACTED, EXPERT_ACTION, Aggregation
 from flockrl.policy import AggregationGNN
 from tests.cli import BIN, run
 
@@ -59,8 +59,8 @@ def recorder(writer, env, source="rollout", **kwargs):
         source=source,
         policy="global_expert",
         label_key=EXPERT_ACTION,
-        history_length=env.history_length,
-        shift=env.shift,
+        history_length=env.aggregation.K,
+        shift=env.aggregation.shift,
         episode_steps=env.max_steps,
         **kwargs,
     )
@@ -68,7 +68,9 @@ def recorder(writer, env, source="rollout", **kwargs):
 
 def record_rollouts(path, rounds=3, num_envs=2, n_agents=10, steps=8, seed=0, scenario="random_flock", **kwargs):
     """``rounds`` rollouts of ``num_envs`` expert episodes into ``path``; returns them, ``[B, T]`` each."""
-    env = FlockingEnv(scenario, num_envs=num_envs, n_agents=n_agents, max_steps=steps, history_length=2, seed=seed)
+    env = FlockingEnv(
+        scenario, num_envs=num_envs, n_agents=n_agents, max_steps=steps, aggregation=Aggregation(K=2), seed=seed
+    )
     batches = []
     with ArchiveWriter(path, metadata={"seed": seed}, **kwargs) as writer:
         record = recorder(writer, env)
@@ -111,7 +113,7 @@ def assert_same_episodes(episodes, batches):
 
 # ------------------------------------------------------------------------ round trips
 def test_dagger_rounds_round_trip_bit_exact(tmp_path):
-    env = FlockingEnv("leaders", num_envs=2, n_agents=12, max_steps=10, history_length=3, seed=4)
+    env = FlockingEnv("leaders", num_envs=2, n_agents=12, max_steps=10, aggregation=Aggregation(K=3), seed=4)
     path = tmp_path / "dagger.mcap"
     with ArchiveWriter(path, config_yaml="seed: 4\n") as writer:
         record = recorder(writer, env, source="dagger", expert_acts=None)
@@ -131,7 +133,7 @@ def test_dagger_rounds_round_trip_bit_exact(tmp_path):
 
 def test_chunked_evaluation_round_trip(tmp_path):
     """Evaluation collects 150-step episodes in chunks of 75: each episode is still one, whole."""
-    env = FlockingEnv(num_envs=2, n_agents=10, max_steps=150, history_length=1, seed=0)
+    env = FlockingEnv(num_envs=2, n_agents=10, max_steps=150, aggregation=Aggregation(K=1), seed=0)
     path = tmp_path / "eval.mcap"
     with ArchiveWriter(path) as writer:
         result = evaluate_controller(env, LocalExpert(), 150, seed=5, snapshot_steps=(), postproc=recorder(writer, env))
@@ -237,8 +239,8 @@ import sys
 from flockrl.archive import ArchiveWriter
 from flockrl.env import FlockingEnv
 from flockrl.experts import GlobalExpert
-from flockrl.keys import EXPERT_ACTION
-env = FlockingEnv(num_envs=2, n_agents=10, max_steps=8, history_length=2, seed=7)
+from flockrl.keys import EXPERT_ACTION, Aggregation
+env = FlockingEnv(num_envs=2, n_agents=10, max_steps=8, aggregation=Aggregation(K=2), seed=7)
 writer = ArchiveWriter(sys.argv[1])
 record = writer.recorder(env.scenario, source="child", policy="global_expert", label_key=EXPERT_ACTION,
                          history_length=2, shift="mean", episode_steps=8, expert_acts=True)
@@ -262,7 +264,7 @@ def test_sigkill_mid_collection_leaves_every_completed_episode(tmp_path):
         episodes = list(iter_episodes(path))
     assert len(episodes) >= 6 and len(episodes) % 2 == 0  # rounds of 2, each flushed whole
     assert all(e.batch_size == (8,) and e["next", "done"][-1] for e in episodes)
-    env = FlockingEnv(num_envs=2, n_agents=10, max_steps=8, history_length=2, seed=7)
+    env = FlockingEnv(num_envs=2, n_agents=10, max_steps=8, aggregation=Aggregation(K=2), seed=7)
     assert_same_episodes(episodes, [env.rollout(8, GlobalExpert()) for _ in range(len(episodes) // 2)])
     (result,) = validate_archive(path)
     assert result.episodes == len(episodes) and any("recovered" in p for p in result.problems)
@@ -381,7 +383,7 @@ def test_thinning_and_training_topics_only(tmp_path):
 
 
 def test_recorder_refuses_what_it_cannot_record_exactly(tmp_path):
-    env = FlockingEnv(num_envs=1, n_agents=5, max_steps=3, history_length=1, seed=0)
+    env = FlockingEnv(num_envs=1, n_agents=5, max_steps=3, aggregation=Aggregation(K=1), seed=0)
     batch = env.rollout(3, GlobalExpert())
     with ArchiveWriter(tmp_path / "a.mcap") as writer:
         with pytest.raises(BadInput, match="expert_acts"):
@@ -394,7 +396,7 @@ def test_recorder_refuses_what_it_cannot_record_exactly(tmp_path):
 
 # --------------------------------------------------------------------------- apps
 TINY = [
-    "compile=false",
+    "env.compile=false",
     "scenario.n_agents=12",
     "scenario.max_steps=10",
     "trainer.updates_per_episode=3",

@@ -9,12 +9,13 @@ from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
 from flockrl.experts import LocalExpert
 from flockrl.flocking import features
+from flockrl.keys import Aggregation
 from flockrl.neighbours import CellListPairs, DensePairs
 from flockrl.sampling import uniform_disc
 
 
 def rollout(comms, steps=25, **kw):
-    kw = {"num_envs": 2, "n_agents": 24, "history_length": 3, "max_steps": 100, "seed": 4, "v_init": 3.0, **kw}
+    kw = {"num_envs": 2, "n_agents": 24, "max_steps": 100, "seed": 4, "v_init": 3.0, **kw}
     env = FlockingEnv(comms=comms, **kw)
     return env, env.rollout(steps, LocalExpert())
 
@@ -113,7 +114,7 @@ def test_delay_is_exact(delay):
 
 def test_silent_agents_are_never_heard_but_keep_flying():
     env, roll = rollout(CommsConfig(failed_agents=3, failure="silent", fail_step=4), steps=15, n_agents=20)
-    fails = roll[:, 0]["agents", "fails"]
+    fails = roll[:, 0]["state", "agents", "fails"]
     assert fails.sum() == 2 * 3
     states = trajectory(roll)
     for b in range(2):
@@ -134,7 +135,7 @@ def test_silent_agents_are_never_heard_but_keep_flying():
 
 def test_crashed_agents_stop_obeying_and_transmitting():
     env, roll = rollout(CommsConfig(failed_agents=2, failure="crash", fail_step=3), steps=12, n_agents=20)
-    fails = roll[:, 0]["agents", "fails"]
+    fails = roll[:, 0]["state", "agents", "fails"]
     v, v_next = roll["agents", "velocity"], roll["next", "agents", "velocity"]
     crashed = fails[:, None, :, None].expand_as(v)
     assert torch.equal(v_next[:, 3:][crashed[:, 3:]], v[:, 3:][crashed[:, 3:]])  # they coast
@@ -145,15 +146,15 @@ def test_crashed_agents_stop_obeying_and_transmitting():
 @pytest.mark.parametrize("backend", ["dense", "cell_list"])
 def test_history_equals_decentralized_agents_over_a_faulty_channel(backend):
     comms = CommsConfig(loss=0.3, burst_length=3, delay=2, failed_agents=2, fail_step=6)
-    env, roll = rollout(comms, steps=20, num_envs=1, n_agents=18, backend=backend)
+    env, roll = rollout(comms, steps=20, num_envs=1, n_agents=18, neighbours=backend)
     states = trajectory(roll)[0]
-    key = int(roll[0, 0]["comms_key"])
-    fails = roll[0, 0]["agents", "fails"].tolist()
+    key = int(roll[0, 0]["state", "comms_key"])
+    fails = roll[0, 0]["state", "agents", "fails"].tolist()
     reference, _ = run_decentralized(
         states["agents", "position"].double(),
         states["agents", "velocity"].double(),
         1.0,
-        3,
+        Aggregation(K=3),
         channel=env.channel,
         comms_key=key,
         fails=fails,
@@ -167,7 +168,7 @@ def test_history_equals_decentralized_agents_over_a_faulty_channel(backend):
 
 def test_global_expert_stays_clairvoyant():
     env, roll = rollout(CommsConfig(loss=0.5, delay=3, failed_agents=4), steps=6, num_envs=1)
-    ideal = FlockingEnv(num_envs=1, n_agents=24, history_length=3, max_steps=100, seed=4)
+    ideal = FlockingEnv(num_envs=1, n_agents=24, aggregation=Aggregation(K=3), max_steps=100, seed=4)
     td = roll[:, -1]["next"].select(("agents", "position"), ("agents", "velocity")).clone()
     expected = ideal.reset(td, set_state=True)["agents", "expert_action"]
     torch.testing.assert_close(roll[:, -1]["next", "agents", "expert_action"], expected)

@@ -10,6 +10,7 @@ from flockrl.decentralized import run_decentralized
 from flockrl.env import FlockingEnv
 from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.flocking import velocity_variance
+from flockrl.keys import Aggregation
 from flockrl.neighbours import DensePairs
 
 
@@ -26,7 +27,7 @@ def small_env(**kw):
 
 @pytest.mark.parametrize("B,N,K", [(1, 5, 1), (3, 12, 3), (2, 40, 4), (2, 300, 2)])
 def test_check_env_specs(B, N, K):
-    env = FlockingEnv(num_envs=B, n_agents=N, history_length=K, max_steps=10, seed=1)
+    env = FlockingEnv(num_envs=B, n_agents=N, aggregation=Aggregation(K=K), max_steps=10, seed=1)
     check_env_specs(env)
     td = env.reset()
     assert td["agents", "history"].shape == (B, N, K, 6)
@@ -35,7 +36,7 @@ def test_check_env_specs(B, N, K):
 
 def test_history_is_causal_recursion():
     """Slot k at step n is S_n S_(n-1) ... S_(n-k+1) x_(n-k), newest graph applied last."""
-    env = small_env(num_envs=1, n_agents=15, history_length=4, v_init=4.0)
+    env = small_env(num_envs=1, n_agents=15, aggregation=Aggregation(K=4), v_init=4.0)
     roll = env.rollout(6, GlobalExpert(), break_when_any_done=False)
     states = trajectory(roll)[0]  # x_0 .. x_6
     pos, x, hist = states["agents", "position"], states["agents", "observation"], states["agents", "history"]
@@ -56,14 +57,14 @@ def test_history_is_causal_recursion():
 @pytest.mark.parametrize("shift", ["mean", "sum"])
 @pytest.mark.parametrize("backend", ["dense", "cell_list"])
 def test_history_equals_decentralized_agents(shift, backend):
-    env = small_env(num_envs=1, n_agents=20, history_length=4, shift=shift, backend=backend, v_init=4.0)
+    env = small_env(num_envs=1, n_agents=20, aggregation=Aggregation(4, shift), neighbours=backend, v_init=4.0)
     roll = env.rollout(25, LocalExpert(), break_when_any_done=False)
     states = trajectory(roll)[0]
     pos, vel = states["agents", "position"], states["agents", "velocity"]
     adjacency = [(DensePairs(p, 1.0).sq_dist < 1.0) for p in pos]
     changes = sum(int((a != b).sum()) for a, b in zip(adjacency, adjacency[1:]))
     assert changes > 0, "the graph must change during the rollout for this test to mean something"
-    reference, _ = run_decentralized(pos.double(), vel.double(), 1.0, 4, shift)
+    reference, _ = run_decentralized(pos.double(), vel.double(), 1.0, Aggregation(4, shift))
     got = states["agents", "history"].double()
     torch.testing.assert_close(got, reference, rtol=1e-4, atol=1e-4 * float(reference.abs().max()))
 
@@ -113,7 +114,7 @@ def test_partial_reset_touches_only_the_reset_flocks():
     td = env.rollout(5, GlobalExpert(), break_when_any_done=False)[..., -1]["next"].clone()
     before = td.clone()
     td["_reset"] = torch.tensor([[True], [False], [False], [True]])
-    after = env.reset(td)
+    after = env.reset(td, set_state=False)  # new flocks, not the given state
     for b in (1, 2):
         assert (after[b] == before[b]).all()
     for b in (0, 3):
@@ -160,13 +161,12 @@ def test_global_expert_beats_local_expert():
     [
         ({"n_agents": 1}, "n_agents=1"),
         ({"n_agents": 2}, "n_agents=2"),  # the random flock needs 3
-        ({"history_length": 0}, "history_length=0"),
         ({"radius": 0.0}, "radius=0.0"),
         ({"radius": -1.0}, "radius=-1.0"),
         ({"rho": 0.0}, "rho=0.0"),
         ({"dt": 0.0}, "dt=0.0"),
-        ({"shift": "max"}, "shift='max'"),
-        ({"backend": "gpu"}, "backend='gpu'"),
+        ({"neighbours": "gpu"}, "backend='gpu'"),
+        ({"aggregation": 3}, "aggregation=3"),
         ({"num_envs": 0}, "num_envs=0"),
         ({"v_init": -1.0}, "v_init=-1.0"),
         ({"bogus": 1}, r"no parameter\(s\) \['bogus'\]"),
@@ -175,6 +175,12 @@ def test_global_expert_beats_local_expert():
 def test_bad_parameters_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         FlockingEnv(**{"n_agents": 10, **kwargs})
+
+
+@pytest.mark.parametrize("kwargs,match", [({"K": 0}, "K=0"), ({"K": 2.5}, "K=2.5"), ({"shift": "max"}, "shift='max'")])
+def test_bad_aggregations_are_named(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        Aggregation(**kwargs)
 
 
 def test_unknown_scenario_lists_the_available_ones():
@@ -207,10 +213,54 @@ def test_non_finite_action_and_unsampleable_start():
 @pytest.mark.parametrize("rho", [None, 0.8])
 def test_compiled_step_matches_eager(rho):
     # torch.compile's vectorized CPU code once summed a masked weight wrongly here: keep a check.
-    eager = FlockingEnv(num_envs=2, n_agents=40, rho=rho, history_length=3, max_steps=30, seed=3)
-    compiled = FlockingEnv(num_envs=2, n_agents=40, rho=rho, history_length=3, max_steps=30, seed=3, compile_dense=True)
+    eager = FlockingEnv(num_envs=2, n_agents=40, rho=rho, aggregation=Aggregation(K=3), max_steps=30, seed=3)
+    compiled = FlockingEnv(
+        num_envs=2, n_agents=40, rho=rho, aggregation=Aggregation(K=3), max_steps=30, seed=3, compile=True
+    )
     a = eager.rollout(30, GlobalExpert())
     b = compiled.rollout(30, GlobalExpert())
     for key in ["position", "velocity", "history", "expert_action", "local_expert_action"]:
         scale = float(a["next", "agents", key].abs().max())
         torch.testing.assert_close(b["next", "agents", key], a["next", "agents", key], rtol=1e-4, atol=1e-5 * scale)
+
+
+def test_transforms_rewrite_observations_without_touching_the_dynamics():
+    """The carried state lives under "state" (env.state_spec): a TorchRL transform stack that
+    normalizes the history in place, drops an observation, counts steps and sums rewards leaves
+    the flock's trajectory bit for bit what it is without transforms."""
+    from torchrl.envs import Compose, ExcludeTransform, ObservationNorm, RewardSum, StepCounter, TransformedEnv
+
+    def base():
+        return FlockingEnv(num_envs=2, n_agents=15, max_steps=20, seed=3)
+
+    env = TransformedEnv(
+        base(),
+        Compose(
+            ObservationNorm(loc=5.0, scale=3.0, in_keys=[("agents", "history")], standard_normal=True),
+            ExcludeTransform(("agents", "observation")),
+            StepCounter(max_steps=20),
+            RewardSum(in_keys=[("agents", "reward")], out_keys=[("agents", "episode_reward")]),
+        ),
+    )
+    check_env_specs(env)
+    env.set_seed(3)
+    got = env.rollout(20, GlobalExpert(), break_when_any_done=False)
+    want = base().rollout(20, GlobalExpert(), break_when_any_done=False)
+    for key in ("position", "velocity", "expert_action"):
+        assert torch.equal(got["next", "agents", key], want["next", "agents", key]), key
+    torch.testing.assert_close(got["next", "agents", "history"] * 3.0 + 5.0, want["next", "agents", "history"])
+    assert ("agents", "observation") not in got.keys(True)
+    rewards = want["next", "agents", "reward"].sum(1)
+    torch.testing.assert_close(got["next", "agents", "episode_reward"][:, -1], rewards)
+    assert env.base_env.group_map == {"agents": [f"agent_{i}" for i in range(15)]}
+
+
+def test_state_is_declared_and_step_needs_it():
+    env = small_env()
+    assert set(env.state_spec["state", "agents"].keys()) == {"position", "velocity", "history"}
+    td = env.reset()
+    action_only = TensorDict({"agents": TensorDict({"action": torch.zeros(2, 12, 2)}, [2, 12])}, [2])
+    with pytest.raises(ValueError, match="needs the carried state under 'state'"):
+        env.step(action_only)
+    td["agents", "action"] = torch.zeros(2, 12, 2)
+    assert env.step(td)["next", "step_count"].eq(1).all()

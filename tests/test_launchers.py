@@ -9,7 +9,7 @@ import pytest
 from tests.cli import run
 
 TINY = [
-    "compile=false",
+    "env.compile=false",
     "trainer.episodes=2",
     "collector.num_envs=2",
     "scenario.n_agents=10",

@@ -28,7 +28,7 @@ def test_installed_plugin_is_listed_and_trains(ring_installed, tmp_path):
         "scenario.n_agents=24",
         "scenario.speed=1.5",
         "scenario.max_steps=20",
-        "compile=false",
+        "env.compile=false",
         "trainer.episodes=2",
         "collector.num_envs=2",
         "trainer.updates_per_episode=5",
@@ -56,7 +56,7 @@ def test_a_broken_plugin_is_named_and_does_not_break_the_others(tmp_path):
         "flockrl-eval",
         "policy=global_expert",
         "eval.baselines=[]",
-        "compile=false",
+        "env.compile=false",
         "eval.episodes=1",
         "scenario.max_steps=5",
         "scenario.n_agents=10",
@@ -64,7 +64,7 @@ def test_a_broken_plugin_is_named_and_does_not_break_the_others(tmp_path):
         env=env,
     )
     assert ok.returncode == 0, ok.stderr[-2000:]
-    proc = run("flockrl-eval", "scenario=broken", "policy=global_expert", "compile=false", env=env, ok=False)
+    proc = run("flockrl-eval", "scenario=broken", "policy=global_expert", "env.compile=false", env=env, ok=False)
     assert proc.returncode == 2
     assert (
         "scenario plugin 'broken' (entry point 'no_such_module:Broken' in group 'flockrl.scenarios') "

@@ -9,6 +9,7 @@ from torchrl.envs.utils import check_env_specs
 from flockrl.env import FlockingEnv
 from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.flocking import features
+from flockrl.keys import Aggregation
 from flockrl.policy import AggregationGNN
 from flockrl.scenario import available_scenarios, make_scenario
 
@@ -21,7 +22,7 @@ def test_built_ins_are_registered_as_plugins():
 
 @pytest.mark.parametrize("name", BUILT_IN)
 def test_specs_experts_and_gnn(name):
-    env = FlockingEnv(name, num_envs=2, n_agents=30, history_length=2, max_steps=12, seed=0)
+    env = FlockingEnv(name, num_envs=2, n_agents=30, aggregation=Aggregation(K=2), max_steps=12, seed=0)
     check_env_specs(env)
     for policy in (GlobalExpert(), LocalExpert(), AggregationGNN(K=2)):
         roll = env.rollout(12, policy)

@@ -2,3 +2,6 @@
 defaults:
   - /collector_offline_schema@_here_
   - _self_
+name: offline
+epochs: 1
+sources: [dagger]

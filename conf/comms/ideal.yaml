@@ -2,3 +2,4 @@
 defaults:
   - /comms_ideal_schema@_here_
   - _self_
+name: ideal

@@ -2,8 +2,8 @@
 # The models the transfer experiments start from: K = 1..4 at the paper's baseline
 # (random flock, N = 100, R = 1, v_init = 3) and its protocol (400 episodes of 200 steps).
 #   flockrl-train -m experiment=baseline
-record:  # every 20th episode: all 400 take 0.5-1.1 GB a run at N = 100 (K = 1..4)
-  every: 20
+defaults:
+  - override /record: sweep
 hydra:
   sweep:
     dir: outputs/experiments/baseline

@@ -3,12 +3,11 @@
 # quadrotor, all tested on the light quadrotor, with both experts as bounds.
 #   flockrl-train -m experiment=quadrotor && flockrl-report outputs/experiments/quadrotor --x policy.K
 defaults:
+  - override /record: sweep
   - override /scenario: quadrotor_lite
 eval:
   scenario:
     vehicle: quadrotor  # test on the quadrotor whatever the training vehicle
-record:  # every 20th episode: all 400 take 0.5-1.1 GB a run at N = 100 (K = 1..4)
-  every: 20
 hydra:
   sweep:
     dir: outputs/experiments/quadrotor

@@ -1,8 +1,8 @@
 # @package _global_
 # Paper Fig. 3b: cost against the communication radius, K = 1..4 and both experts (N = 100, v_init = 3).
 #   flockrl-train -m experiment=radius && flockrl-report outputs/experiments/radius
-record:  # every 20th episode: all 400 take 0.5-1.1 GB a run at N = 100 (K = 1..4)
-  every: 20
+defaults:
+  - override /record: sweep
 hydra:
   sweep:
     dir: outputs/experiments/radius

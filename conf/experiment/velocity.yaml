@@ -1,8 +1,8 @@
 # @package _global_
 # Paper Fig. 3a: cost against the initial velocity, K = 1..4 and both experts (N = 100, R = 1).
 #   flockrl-train -m experiment=velocity && flockrl-report outputs/experiments/velocity
-record:  # every 20th episode: all 400 take 0.5-1.1 GB a run at N = 100 (K = 1..4)
-  every: 20
+defaults:
+  - override /record: sweep
 hydra:
   sweep:
     dir: outputs/experiments/velocity

@@ -1,4 +1,4 @@
-# The clairvoyant centralized controller (evaluation only: there is nothing to train).
+# The clairvoyant centralized controller (flockrl-eval only: there is nothing to train).
 defaults:
   - /policy_global_expert_schema@_here_
   - _self_

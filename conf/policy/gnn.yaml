@@ -1,4 +1,9 @@
-# The delayed aggregation GNN (the paper's default: K = 3, two hidden layers of 32, tanh).
+# The delayed aggregation GNN: the paper's K = 3, two hidden layers of 32, tanh, mean shift.
 defaults:
   - /policy_gnn_schema@_here_
   - _self_
+name: gnn
+K: 3
+hidden: [32, 32]
+activation: tanh
+shift: mean

@@ -18,7 +18,6 @@ from flockrl.scenario import Scenario, ScenarioConfig
 
 @dataclass
 class RingConfig(ScenarioConfig):
-    name: str = "ring"  # must be the entry point's name
     n_agents: int = 60
     max_steps: int = 200
     spacing: float = 0.8  # m between ring neighbours (< R: each agent hears its two neighbours)
@@ -32,7 +31,6 @@ class RingConfig(ScenarioConfig):
 
 
 class Ring(Scenario):
-    name = "ring"
     Config = RingConfig
 
     def initial_state(self, n_flocks, generator, device):

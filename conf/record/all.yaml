@@ -1,0 +1,10 @@
+# Every episode, the training data and the Foxglove view, into <run dir>/archive.mcap.
+defaults:
+  - /record_all_schema@_here_
+  - _self_
+name: all
+enabled: true
+every: 1
+topics: all
+view_hz: 50.0
+path: null

@@ -1,0 +1,7 @@
+# No archive.
+defaults:
+  - /record_off_schema@_here_
+  - all
+  - _self_
+name: off
+enabled: false

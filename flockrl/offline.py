@@ -1,0 +1,78 @@
+"""Training data from an archive alone: its episodes replayed in recorded order, as batches of one.
+
+:class:`OfflineCollector` is what ``collector=offline`` trains from, in the same loop as DAgger:
+each iteration yields one archived episode ``[1, T]``, ``epochs`` times over the archive.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+from tensordict import TensorDictBase
+
+from flockrl.archive import iter_episodes
+from flockrl.archive.reader import archive_files
+from flockrl.errors import BadInput, require
+from flockrl.keys import HISTORY, Aggregation
+
+
+class OfflineCollector:
+    """The archive's complete episodes from ``sources`` (None: all), ``epochs`` times, one per
+    iteration; each must carry the history of ``aggregation.K`` slots and ``label_key``."""
+
+    def __init__(self, path: str, *, aggregation: Aggregation, label_key, epochs: int = 1, sources=None):
+        require(epochs >= 1, "collector.epochs", epochs, "an integer >= 1 (passes over the archive)")
+        archive_files(path)  # fails now, not at the first round, if there is nothing there
+        self.path, self.aggregation, self.label_key = path, aggregation, label_key
+        self.epochs, self.sources = epochs, sources
+        self.episodes = 0  # episodes given so far
+        self.total_episodes = None  # not known before the archive is read
+        self._iterator: Iterator[TensorDictBase] | None = None
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        return self
+
+    def __next__(self) -> TensorDictBase:
+        if self._iterator is None:
+            self._iterator = self._episodes(skip=self.episodes)
+        episode = next(self._iterator)
+        self.episodes += 1
+        return episode.unsqueeze(0)
+
+    def _episodes(self, skip: int) -> Iterator[TensorDictBase]:
+        given = 0
+        for _ in range(self.epochs):
+            for episode in iter_episodes(self.path, source=self.sources):
+                self._check(episode)
+                given += 1
+                if given > skip:
+                    yield episode
+        if given == 0:
+            raise BadInput(f"archive={self.path!r} holds no complete episode from collector.sources={self.sources}")
+
+    def _check(self, episode: TensorDictBase) -> None:
+        """An archived episode must carry the history and the label the learner is set up for."""
+        if self.label_key not in episode.keys(True):
+            held = [k for k in episode["agents"].keys() if k.endswith("expert_action")]
+            raise BadInput(
+                f"archive={self.path!r} holds labels {held}, not {self.label_key[-1]!r}: choose the expert the "
+                f"archive was recorded with (expert=global_expert for 'expert_action', expert=local_expert for "
+                f"'local_expert_action')"
+            )
+        held_k = episode[HISTORY].shape[-2]
+        if held_k != self.aggregation.K:
+            raise BadInput(
+                f"archive={self.path!r} holds histories of K={held_k} but policy.K={self.aggregation.K}: "
+                f"use policy.K={held_k}"
+            )
+
+    def state_dict(self) -> dict:
+        return {"episodes": self.episodes}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue after the first ``state["episodes"]`` episodes of the replay."""
+        self.episodes = state["episodes"]
+        self._iterator = None
+
+    def shutdown(self) -> None:
+        self._iterator = None

@@ -1,0 +1,51 @@
+"""One evaluation's output: ``results.json``, the plots and the table printed at the end.
+
+``results.json`` holds the scenario, the policy (name and what it observes), the evaluation's
+settings, the radio and, per controller, the cost mean, std and per episode and the per-step
+curves (velocity difference, nearest-neighbour distance).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from flockrl import plots
+from flockrl.evaluate import ControllerResult
+
+
+def summary(
+    results: dict[str, ControllerResult], scenario: dict, policy: dict, evaluation: dict, comms: dict, packet: int
+) -> dict:
+    return {
+        "scenario": scenario,
+        "policy": policy,
+        "eval": evaluation,
+        "comms": comms,
+        "bytes_per_packet": packet,
+        "controllers": {name: r.summary() for name, r in results.items()},
+    }
+
+
+def write(out: Path, summary: dict) -> None:
+    (out / "results.json").write_text(json.dumps(summary, indent=1))
+
+
+def draw(out: Path, results: dict[str, ControllerResult], summary: dict, learned: str) -> None:
+    """``plots/costs.png``, ``curves.png`` (the paper's Fig. 2a/2b) and ``snapshots.png`` (2c/2d)."""
+    scenario, steps = summary["scenario"], summary["eval"]["steps"]
+    pdir = out / "plots"
+    pdir.mkdir(exist_ok=True)
+    title = f"{scenario['name']}, N={scenario['n_agents']}, R={scenario['radius']}, {steps} steps"
+    plots.plot_costs(results, pdir / "costs.png", title)
+    plots.plot_curves(results, scenario.get("dt", 0.01), pdir / "curves.png")
+    plots.plot_snapshots(results, [learned, "local_expert"], pdir / "snapshots.png")
+
+
+def print_table(summary: dict) -> None:
+    e, s = summary["eval"], summary["scenario"]
+    print(f"\n{e['episodes']} test episodes of {e['steps']} steps, {s['name']}, N={s['n_agents']}, R={s['radius']}")
+    print(f"| {'controller':<16} | {'cost mean':>12} | {'cost std':>12} |")
+    print(f"|{'-' * 18}|{'-' * 14}|{'-' * 14}|")
+    for name, r in summary["controllers"].items():
+        print(f"| {name:<16} | {r['cost_mean']:12.2f} | {r['cost_std']:12.2f} |")
