@@ -32,7 +32,7 @@ trainer:
   buffer_capacity: 10000
   eval_every: 50
   eval_episodes: 4
-  checkpoint_every: 100
+  checkpoint_every: 1
   resume: null
 
 eval:

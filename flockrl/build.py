@@ -11,14 +11,17 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import importlib.util
+import json
 import logging
 import multiprocessing
 import os
+import sys
 from pathlib import Path
 
 import torch
 
-from flockrl import checkpoint, results
+from flockrl import checkpoint, results, rundir
 from flockrl.comms import bytes_per_packet
 from flockrl.config import AppConfig
 from flockrl.dagger import BetaSchedule, DAggerCollector
@@ -29,7 +32,7 @@ from flockrl.experts import EXPERTS, Expert
 from flockrl.imitation import ImitationLearner
 from flockrl.keys import ACTION, HISTORY, Aggregation
 from flockrl.offline import OfflineCollector
-from flockrl.policy import AggregationGNN
+from flockrl.policy import ACTIVATIONS, AggregationGNN
 from flockrl.scenario import Scenario, load_scenario_class
 
 
@@ -41,29 +44,113 @@ class Run:
 
     def __init__(self, cfg: AppConfig, out: Path, asked: frozenset[str] = frozenset(), jobs: int | None = None):
         self.cfg, self.out, self.asked = cfg, out, asked
+        check_device(cfg.device)
         configure_torch(cfg, jobs)
         self.scenario = self._scenario(cfg.scenario)
-        self.test_scenario = self._scenario(dataclasses.replace(cfg.scenario, **self._test_changes()))
+        self.test_scenario = self._scenario(self._test_config())
         self.comms = cfg.comms if cfg.comms.faulty else None  # None is exactly the ideal channel, and cheaper
         self.expert_cls = EXPERTS[cfg.expert.name] if cfg.expert.name in EXPERTS else None
-        require(self.expert_cls is not None, "expert", cfg.expert.name, f"one of {sorted(EXPERTS)}")
+        require(self.expert_cls is not None, "expert.name", cfg.expert.name, f"one of {sorted(EXPERTS)}")
+        self._check()
+
+    def _check(self) -> None:
+        """What a value means next to the others' (each was checked alone when the config was read)."""
+        cfg, s = self.cfg, self.scenario.config
+        p = cfg.policy
+        if p.name == "gnn":
+            require(p.activation in ACTIVATIONS, "policy.activation", p.activation, f"one of {sorted(ACTIVATIONS)}")
+        else:
+            require(p.name in EXPERTS, "policy.name", p.name, f"gnn or an expert of {sorted(EXPERTS)}")
+        for baseline in cfg.eval.baselines:
+            require(baseline in EXPERTS, "eval.baselines", list(cfg.eval.baselines), f"experts from {sorted(EXPERTS)}")
+        for config in (s, self.test_scenario.config):
+            require(
+                cfg.comms.failed_agents <= config.n_agents,
+                "comms.failed_agents",
+                cfg.comms.failed_agents,
+                f"at most the flock's scenario.n_agents={config.n_agents}",
+            )
+        if cfg.comms.failed_agents:
+            require(
+                cfg.comms.fail_step < s.max_steps,
+                "comms.fail_step",
+                cfg.comms.fail_step,
+                f"a step within the episodes of scenario.max_steps={s.max_steps}",
+            )
+        c = cfg.collector
+        if c.name == "dagger":
+            if c.backend == "ray" and importlib.util.find_spec("ray") is None:
+                raise BadInput("collector.backend='ray' needs Ray, which is not installed: pip install 'flockrl[ray]'")
+            if cfg.archive is not None:
+                raise BadInput(f"archive={cfg.archive!r} is read by collector=offline only, not collector=dagger")
+            per_round = c.num_envs * (c.num_workers if c.backend != "direct" else 1)
+            self._fits(
+                per_round * s.max_steps * s.n_agents * _step_bytes(p),
+                f"a DAgger round of collector.num_envs={c.num_envs}"
+                + (f" x collector.num_workers={c.num_workers}" if c.backend != "direct" else "")
+                + f" flocks x scenario.max_steps={s.max_steps} steps x scenario.n_agents={s.n_agents} agents",
+            )
+        if p.name == "gnn":
+            t = cfg.trainer
+            self._fits(
+                t.buffer_capacity * s.n_agents * (p.K + 1) * 6 * 4,  # history and label per agent-step, float32
+                f"a replay buffer of trainer.buffer_capacity={t.buffer_capacity} steps of scenario.n_agents="
+                f"{s.n_agents} agents",
+            )
+        test = self.test_scenario.config
+        self._fits(
+            cfg.eval.episodes * min(test.max_steps, 100) * test.n_agents * _step_bytes(p),
+            f"an evaluation of eval.episodes={cfg.eval.episodes} flocks of {test.n_agents} agents",
+        )
+
+    @staticmethod
+    def _fits(nbytes: float, what: str) -> None:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        if nbytes > memory:
+            raise BadInput(
+                f"{what} needs about {nbytes / 2**30:.3g} GiB, more than this machine's {memory / 2**30:.3g} GiB: "
+                "make it smaller"
+            )
 
     @staticmethod
     def _scenario(config) -> Scenario:
         if isinstance(config, dict):  # a plugin that failed to import: loading it again gives its error
             load_scenario_class(config["name"])
-        return load_scenario_class(config.name)(config)
+        cls = load_scenario_class(config.name)
+        if type(config) is not cls.Config:
+            raise BadInput(
+                f"scenario.name={config.name!r} is not allowed: expected the chosen scenario's own name (choose "
+                f"another scenario with scenario={config.name})"
+            )
+        return cls(config)
 
-    def _test_changes(self) -> dict:
+    def _test_config(self):
         """The scenario as tested: ``eval.scenario`` changes, and ``eval.steps`` as its episode length."""
+        from omegaconf import OmegaConf
+        from omegaconf.errors import OmegaConfBaseException
+
         changes = dict(self.cfg.eval.scenario)
         fields = {f.name for f in dataclasses.fields(self.cfg.scenario)} - {"name"}
         unknown = sorted(set(changes) - fields)
         if unknown:
             raise BadInput(f"eval.scenario has no parameter(s) {unknown}; the scenario's are {sorted(fields)}")
         steps = self.cfg.eval.steps
-        require(steps is None or steps >= 1, "eval.steps", steps, "steps >= 1, or null for the episode length")
-        return changes | ({"max_steps": steps} if steps is not None else {})
+        if steps is not None:
+            if "max_steps" in changes:
+                raise BadInput("eval.steps and eval.scenario.max_steps both set the test episodes' length: give one")
+            changes["max_steps"] = steps
+        config = OmegaConf.structured(self.cfg.scenario)
+        for key, value in changes.items():
+            try:
+                config = OmegaConf.merge(config, {key: value})
+            except OmegaConfBaseException as err:
+                reason = str(err).splitlines()[0]
+                raise BadInput(f"eval.scenario.{key}={value!r} is not allowed: {reason}") from None
+        try:
+            return OmegaConf.to_object(config)
+        except BadInput as err:  # the scenario's own checks name scenario.<key>: here it is eval's
+            message = str(err)
+            raise BadInput("eval." + message if message.startswith("scenario.") else message) from None
 
     # -------------------------------------------------------------------------- envs
     def env(self, num_envs: int, aggregation: Aggregation, *, seed: int | None = None, test: bool = False):
@@ -124,14 +211,12 @@ class Run:
         remote = c.backend != "direct"
         per_round = c.num_envs * (c.num_workers if remote else 1)
         episodes = self.cfg.trainer.episodes
-        if c.num_envs < 1 or episodes < 1 or episodes % per_round:
+        if episodes % per_round:
             raise BadInput(
-                f"trainer.episodes={episodes} must be a positive multiple of the episodes per round, "
+                f"trainer.episodes={episodes} is not allowed: expected a multiple of the episodes per round, "
                 f"{per_round} (collector.num_envs={c.num_envs}"
                 + (f" x collector.num_workers={c.num_workers})" if remote else ")")
             )
-        if remote and self.cfg.trainer.resume:
-            raise BadInput(f"trainer.resume continues a run of collector.backend=direct, not {c.backend}")
         if c.backend == "process":  # TorchRL's process collectors need spawned workers (joblib, CUDA)
             multiprocessing.set_start_method("spawn", force=True)
         aggregation = policy.aggregation
@@ -166,15 +251,25 @@ class Run:
 
     # ----------------------------------------------------------------------- archive
     @contextlib.contextmanager
-    def archive(self, aggregation: Aggregation):
-        """The run's archive (None with ``record.enabled=false``), completed however the run ends."""
+    def archive(self, aggregation: Aggregation, first_episode: int = 0, continuing: bool = False):
+        """The run's archive (None with ``record.enabled=false``), completed however the run ends.
+
+        ``continuing``: the run was stopped before and goes on; it records into a new segment
+        beside the earlier ones, numbering episodes from ``first_episode`` on, and leaves out
+        those an earlier segment holds already.
+        """
         from flockrl.archive import ArchiveWriter  # the MCAP stack loads only when recording
 
         rec = self.cfg.record
         if not rec.enabled:
             yield None
             return
-        path = Path(rec.path) if rec.path else self.out / "archive.mcap"
+        base = Path(rec.path) if rec.path else self.out / "archive.mcap"
+        if base.is_dir():
+            raise BadInput(
+                f"record.path={str(base)!r} is a directory: give the archive's file, e.g. {base}/archive.mcap"
+            )
+        path, held = rundir.archive_segment(base, continuing)
         s = self.scenario.config
         metadata = {
             "scenario": s.name,
@@ -194,6 +289,8 @@ class Run:
                 topics=rec.topics,
                 every=rec.every,
                 view_hz=rec.view_hz,
+                first_episode=first_episode,
+                held=held,
             )
         except OSError as error:
             raise BadInput(
@@ -222,10 +319,10 @@ class Run:
         e = self.cfg.eval
         controllers = {name: policy}
         for baseline in e.baselines:
-            require(baseline in EXPERTS, "eval.baselines", baseline, f"experts from {sorted(EXPERTS)}")
             if baseline != name:
                 controllers[baseline] = EXPERTS[baseline]()
         steps = self.test_scenario.config.max_steps
+        snapshot_steps = tuple(sorted({min(n, steps) for n in e.snapshot_steps}))  # beyond the end: the last step
 
         def recorder(controller: str):
             aggregation = controllers[controller].aggregation
@@ -245,9 +342,17 @@ class Run:
             lambda aggregation: self.env(e.episodes, aggregation, seed=e.seed, test=True),
             steps,
             e.seed,
-            tuple(e.snapshot_steps),
+            snapshot_steps,
             recorder if archive is not None else None,
         )
+        for controller, outcome_of in outcome.items():
+            if not torch.isfinite(outcome_of.costs).all():
+                s = self.test_scenario.config
+                raise BadInput(
+                    f"the evaluation's cost of {controller} is not finite ({outcome_of.costs.tolist()[:4]}): the "
+                    f"velocity variance overflowed float32; lower scenario.v_init, scenario.u_max or scenario.dt "
+                    f"(now dt={s.dt:g}, u_max={s.u_max:g})"
+                )
         summary = results.summary(
             outcome,
             scenario=dataclasses.asdict(self.test_scenario.config),
@@ -280,16 +385,51 @@ class Run:
 
 def evaluate_checkpoint(run: Run) -> dict:
     """flockrl-eval: the controller under test and the baselines on the same test flocks."""
-    name, policy = run.controller()
-    with run.archive(policy.aggregation) as archive:
-        return run.evaluate(name, policy, archive)
+    with rundir.lock(run.out), rundir.StopSignals():
+        held = rundir.outputs(run.out)  # before this run's manifest: an interrupted evaluation's files
+        if rundir.start_evaluation(run.out, run.config_dict()):
+            print(f"flockrl: {run.out} holds this evaluation ({rundir.RESULTS}): nothing to do")
+            return json.loads((run.out / rundir.RESULTS).read_text())
+        name, policy = run.controller()
+        try:
+            with run.archive(policy.aggregation, continuing=bool(held)) as archive:
+                return run.evaluate(name, policy, archive)
+        except rundir.Stop as stopped:
+            print(f"flockrl: stopped by {stopped.args[0]}; run the same command again to evaluate", file=sys.stderr)
+            raise SystemExit(128 + stopped.signum) from None
+
+
+def _step_bytes(policy_cfg) -> int:
+    """Bytes a collected agent-step takes (state, observations, history, actions, next), roughly."""
+    K = getattr(policy_cfg, "K", 1)
+    return 2 * 4 * (16 + 2 * K * 6)
+
+
+def check_device(name: str) -> None:
+    """``device`` names a device this machine has."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        device = None
+    require(
+        device is not None and device.type in ("cpu", "cuda", "mps"), "device", name, "cpu, cuda or cuda:N (or mps)"
+    )
+    if device.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        require(
+            n > 0 and (device.index is None or device.index < n),
+            "device",
+            name,
+            f"a CUDA device this machine has: it has {n}" + ("" if n else " (this torch build or machine has no CUDA)"),
+        )
+    if device.type == "mps":
+        require(torch.backends.mps.is_available(), "device", name, "a device this machine has: it has no MPS")
 
 
 def configure_torch(cfg: AppConfig, jobs: int | None) -> None:
     """Threads (``threads``; by default cores / jobs under a parallel launcher), the seed, logging."""
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     threads = cfg.threads
-    require(threads is None or threads >= 1, "threads", threads, "an integer >= 1, or null for the default")
     if threads is None and jobs:  # jobs run side by side under a parallel launcher: share the cores
         threads = max(1, (os.cpu_count() or 1) // jobs)
     if threads is not None:

@@ -1,65 +1,224 @@
 """Checkpoints: a trained policy (architecture, what it observes, weights), the resolved config
-and the training state a resume needs; loading, checking and choosing them.
+and the training state a resume needs, as one unit; loading, checking and choosing them.
 
-A ``checkpoint.pt`` is a ``torch.save``'d dict: ``flockrl_checkpoint`` (the format),
-``policy`` (``arch``: K, shift, hidden, activation; ``state_dict``), ``config`` (the run's
-resolved config), ``episode`` and the training state (``learner``, ``collector``). The replay
-buffer is saved beside it as ``buffer.pt``.
+A run directory's checkpoint is ``checkpoint.pt`` and the replay files it names:
+
+* ``checkpoint.pt``, a ``torch.save``'d dict: ``flockrl_checkpoint`` (the format), ``policy``
+  (``arch``: K, shift, hidden, activation; ``state_dict``), ``config`` (the run's resolved
+  config), ``episode``, and the training state: ``learner`` (Adam, the batches' random stream),
+  ``collector`` (the beta schedule, every random stream, the pending initial flocks),
+  ``torch_rng`` (torch's global stream), ``elapsed_s`` and ``replay`` (the files below);
+* ``replay/<episode>.pt``: the steps one round added to the replay buffer (the learner's input and
+  the label), written as the round is added. The buffer is the last ``trainer.buffer_capacity``
+  steps of these files, rebuilt exactly as it was (same order, same slots) on resume.
+
+:func:`save` commits a checkpoint by renaming a complete, synced ``checkpoint.pt`` over the old
+one once every replay file it names is on disk; replay files no checkpoint needs any more are
+removed afterwards. A kill at any instant thus leaves the previous checkpoint or the new one,
+each with all its files: never a mixture. A checkpoint is small (the buffer's steps are written
+once, by the round that added them), so one is written after every round by default.
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict, TensorDictBase
 
 from flockrl.errors import BadInput
 from flockrl.policy import AggregationGNN
 
-FORMAT = 2
+FORMAT = 3
+#: Formats whose policy this flockrl reads (format 2 checkpoints evaluate, but do not resume).
+READABLE = (2, 3)
 #: The architecture keys a checkpoint fixes, as the policy config names them.
 ARCH_KEYS = ("K", "shift", "hidden", "activation")
+NAME = "checkpoint.pt"
+REPLAY = "replay"
 
 
-def save(path: Path, policy: AggregationGNN, config: dict, **state) -> None:
+def write_atomically(data, path: Path, last: str) -> None:
+    """``torch.save`` into ``path`` through a synced temporary file, renamed into place.
+
+    ``last`` says what a failure leaves intact (the previous checkpoint, or that there is none).
+    """
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as file:
+            torch.save(data, file)
+            file.flush()
+            os.fsync(file.fileno())
+        tmp.replace(path)
+    except (OSError, RuntimeError) as error:  # torch reports a full disk as an iostream RuntimeError
+        tmp.unlink(missing_ok=True)
+        reason = getattr(error, "strerror", None) or error
+        raise BadInput(f"cannot write {path} ({reason}): free some space; {last}") from None
+
+
+def _sync_directory(path: Path) -> None:
+    """The renames in ``path`` on disk (where the platform allows a directory to be synced)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _plain(steps: TensorDictBase) -> dict:
+    """Steps as plain tensors and the batch size of each nested TensorDict (what weights_only loads)."""
+    keys = [k if isinstance(k, tuple) else (k,) for k in steps.keys(True)]
+    sizes = {"/".join(k): list(steps.get(k).batch_size) for k in keys if isinstance(steps.get(k), TensorDictBase)}
+    return {"steps": steps.cpu().to_dict(), "batch_sizes": sizes}
+
+
+def _steps(data: dict, count: int) -> TensorDict:
+    steps = TensorDict.from_dict(data["steps"], batch_size=[count])
+    for key, size in sorted(data["batch_sizes"].items(), key=lambda item: item[0].count("/")):
+        steps.get(tuple(key.split("/"))).batch_size = torch.Size(size)
+    return steps
+
+
+class ReplayLog:
+    """The replay buffer's steps on disk, one file per round, in the order they were added.
+
+    ``total`` counts every step ever added; ``files`` lists ``(name, first, steps)`` of the
+    rounds still needed (their ``first`` is the step count before them); ``committed`` names the
+    files the last committed checkpoint needs.
+    """
+
+    def __init__(self, run_dir: Path, capacity: int):
+        self.run_dir, self.capacity = Path(run_dir), capacity
+        self.total, self.files, self.committed = 0, [], set()
+
+    def _remove_unneeded(self) -> None:
+        """Delete the files neither the buffer nor the last checkpoint needs (and a killed run's leftovers)."""
+        folder = self.run_dir / REPLAY
+        keep = self.committed | {Path(name).name for name, _, _ in self.files}
+        for path in folder.iterdir() if folder.is_dir() else ():
+            if path.name not in keep:
+                path.unlink(missing_ok=True)
+
+    def commit(self) -> None:
+        """A checkpoint naming ``files`` is on disk: what only older checkpoints needed may go."""
+        self.committed = {Path(name).name for name, _, _ in self.files}
+        self._remove_unneeded()
+
+    def append(self, episode: int, steps: TensorDictBase, last: str) -> None:
+        """Write the steps of the round that ended at ``episode`` (flat: ``[n]``)."""
+        (self.run_dir / REPLAY).mkdir(exist_ok=True)
+        name = f"{REPLAY}/{episode:09d}.pt"
+        write_atomically(_plain(steps), self.run_dir / name, last)
+        self.files.append((name, self.total, steps.batch_size[0]))
+        self.total += steps.batch_size[0]
+        # The rounds entirely older than the buffer's window are no longer needed.
+        window = self.total - self.capacity
+        dropped = False
+        while len(self.files) > 1 and self.files[1][1] <= window:
+            self.files.pop(0)
+            dropped = True
+        if dropped:
+            self._remove_unneeded()
+
+    def state_dict(self) -> dict:
+        return {"total": self.total, "files": [list(f) for f in self.files]}
+
+    def load(self, state: dict, source: Path, add) -> None:
+        """Rebuild the buffer from the files ``state`` names in ``source`` (a run directory):
+        ``add(steps)`` extends it. The files are copied here if ``source`` is another run's."""
+        self.total, self.files = state["total"], [tuple(f) for f in state["files"]]
+        self.committed = {Path(name).name for name, _, _ in self.files}
+        source = Path(source)
+        rounds = []
+        for name, _, count in self.files:
+            path = source / name
+            try:
+                steps = _steps(torch.load(path, map_location="cpu", weights_only=True), count)
+            except Exception as err:  # noqa: BLE001 - missing, truncated or foreign: the same clear message
+                raise BadInput(
+                    f"checkpoint {source / NAME} needs its replay file {path}, which cannot be read "
+                    f"({type(err).__name__}): the checkpoint is incomplete; copy the whole run directory"
+                ) from None
+            rounds.append(steps)
+            if source.resolve() != self.run_dir.resolve():
+                (self.run_dir / REPLAY).mkdir(exist_ok=True)
+                write_atomically(_plain(steps), self.run_dir / name, "no checkpoint of this run was written yet")
+        if not rounds:
+            return
+        # The buffer is circular: the uninterrupted run's step g sits in slot g % capacity. The first
+        # kept round starts at step first; filling first % capacity slots ahead of it puts every
+        # later step in its slot, and the kept rounds then overwrite the filler.
+        fill = self.files[0][1] % self.capacity
+        if fill:
+            add(torch.cat(rounds)[:fill])
+        for steps in rounds:
+            add(steps)
+
+
+def save(
+    run_dir: Path, policy: AggregationGNN, config: dict, episode: int, replay: ReplayLog, last: str, **state
+) -> None:
+    """Commit the checkpoint of ``run_dir`` at ``episode`` (see the module docstring)."""
     data = {
         "flockrl_checkpoint": FORMAT,
         "policy": {"arch": policy.config(), "state_dict": policy.state_dict()},
         "config": config,
+        "episode": episode,
+        "replay": replay.state_dict(),
         **state,
     }
-    write_atomically(data, path)
+    write_atomically(data, run_dir / NAME, last)
+    _sync_directory(run_dir)
+    replay.commit()
 
 
-def write_atomically(data, path: Path) -> None:
-    """``torch.save`` through a temporary file: never a half-written checkpoint or buffer behind."""
-    tmp = path.with_suffix(".tmp")
-    try:
-        torch.save(data, tmp)
-    except (OSError, RuntimeError) as error:  # torch reports a full disk as an iostream RuntimeError
-        raise BadInput(
-            f"cannot write {tmp} ({error}): free some space; {path}, the last one written, is intact"
-        ) from error
-    tmp.replace(path)
+def path_of(path: str | Path) -> Path:
+    """A checkpoint given as its file or as its run directory."""
+    path = Path(path)
+    return path / NAME if path.is_dir() and (path / NAME).is_file() else path
 
 
 def load(path: str | Path) -> dict:
-    path = Path(path)
+    path = path_of(path)
     if not path.is_file():
-        raise BadInput(f"checkpoint={str(path)!r} does not exist: give the checkpoint.pt a flockrl-train run wrote")
+        raise BadInput(f"checkpoint={str(path)!r} does not exist: give a run directory of flockrl-train, or its {NAME}")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unreadable file gets the same clear message
         raise BadInput(
             f"checkpoint={str(path)!r} is not a readable flockrl checkpoint ({type(err).__name__}: the file is "
-            f"truncated, corrupt or not a checkpoint): give the checkpoint.pt a flockrl-train run wrote"
+            f"truncated, corrupt or not a checkpoint): give the {NAME} a flockrl-train run wrote"
         ) from None
-    if not isinstance(data, dict) or data.get("flockrl_checkpoint") != FORMAT or "policy" not in data:
+    if not isinstance(data, dict) or data.get("flockrl_checkpoint") not in READABLE or "policy" not in data:
         raise BadInput(
             f"checkpoint={str(path)!r} is not a flockrl checkpoint of format {FORMAT} (an older flockrl wrote "
-            f"it, or it is not a checkpoint): give a checkpoint.pt this flockrl-train wrote"
+            f"it, or it is not a checkpoint): give a {NAME} this flockrl-train wrote"
         )
     return data
+
+
+def load_training(path: str | Path) -> tuple[Path, dict]:
+    """A checkpoint a run can continue from: its file and its content."""
+    path = path_of(path)
+    data = load(path)
+    if data["flockrl_checkpoint"] != FORMAT or "replay" not in data:
+        raise BadInput(
+            f"trainer.resume={str(path)!r} is a checkpoint of an older flockrl (format {data['flockrl_checkpoint']}), "
+            f"which does not hold what an exact resume needs: evaluate it with flockrl-eval checkpoint=..."
+        )
+    if data.get("collector") is None:
+        backend = data["config"]["collector"].get("backend")
+        raise BadInput(
+            f"trainer.resume={str(path)!r} is a run of collector.backend={backend}, whose workers' state is not "
+            f"saved: only collector.backend=direct (or collector=offline) runs resume"
+        )
+    return path, data
 
 
 def policy_from(data: dict, path) -> AggregationGNN:
@@ -92,12 +251,13 @@ def check_architecture(arch: dict, policy_cfg, path, asked: set[str]) -> None:
 
 
 def resolve(path: str, policy_cfg, asked: set[str]) -> Path:
-    """``checkpoint`` is a file, or a directory of runs: then the one trained with the asked
-    policy keys (``policy.K=3``, say) is used, and any other choice is an error that lists them."""
+    """``checkpoint`` is a file, a run directory, or a directory of runs: then the one trained
+    with the asked policy keys (``policy.K=3``, say) is used, and any other choice is an error
+    that lists them."""
     path = Path(path)
     if not path.is_dir():
         return path
-    found = sorted(path.rglob("checkpoint.pt"))
+    found = sorted(path.rglob(NAME))
     archs = {f: load(f)["policy"]["arch"] for f in found}
 
     def matches(arch: dict) -> bool:
@@ -109,6 +269,6 @@ def resolve(path: str, policy_cfg, asked: set[str]) -> Path:
         want = ", ".join(f"policy.{k}={_asked(policy_cfg, k)}" for k in sorted(asked)) or "no policy key"
         raise BadInput(
             f"checkpoint={str(path)!r} is a directory with {len(chosen)} checkpoints matching {want} "
-            f"(it holds: {listing}): ask the policy keys that pick one run, or give a checkpoint.pt"
+            f"(it holds: {listing}): ask the policy keys that pick one run, or give a {NAME}"
         )
     return chosen[0]

@@ -15,14 +15,61 @@ This module does not import torch: the apps read their config before anything he
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
 import sys
 from dataclasses import dataclass
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from flockrl.errors import BadInput, require
+from flockrl.keys import SHIFTS
+
+#: The largest seed: seeds are offset per collector worker and hashed for the radio, in 64 bits.
+MAX_SEED = 2**62
+
+
+# ---------------------------------------------------------------------------- validation helpers
+def integer(value, low: int, high: int | None = None) -> bool:
+    """Whether ``value`` is an int (not a bool) in ``[low, high]``."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low and (high is None or value <= high)
+
+
+def number(value, low: float, high: float = math.inf, *, above: bool = False) -> bool:
+    """Whether ``value`` is a finite number in ``[low, high]`` (``(low, high]`` with ``above``)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return False
+    return (value > low if above else value >= low) and value <= high
+
+
+def check(prefix: str, checks) -> None:
+    """``require`` each ``(ok, name, value, allowed)``, the name under ``prefix`` (``trainer.lr``)."""
+    for ok, name, value, allowed in checks:
+        require(ok, f"{prefix}.{name}", value, allowed)
+
+
+def unknown_keys(cfg: DictConfig, schema=None, prefix: str = "") -> list[str]:
+    """The keys of ``cfg`` that its dataclass schemas do not have (``+foo=1``, ``+trainer.foo=1``).
+
+    Hydra lets ``+key=value`` add keys to any node, and the typed config silently drops them:
+    every one is a typo or an option of another app, never a setting.
+    """
+    schema = schema or OmegaConf.get_type(cfg)
+    if not dataclasses.is_dataclass(schema):
+        return []
+    fields = {f.name for f in dataclasses.fields(schema)}
+    found = []
+    for key in cfg.keys():
+        path = f"{prefix}{key}"
+        if key not in fields:
+            found.append(path)
+            continue
+        node = cfg._get_node(key)
+        if isinstance(node, DictConfig) and not node._is_missing() and not node._is_none():
+            found += unknown_keys(node, OmegaConf.get_type(node), f"{path}.")
+    return found
 
 
 # ------------------------------------------------------------------------------ library configs
@@ -39,16 +86,17 @@ class CommsConfig:
     fail_step: int = 0  # the step they fail at
 
     def __post_init__(self):
-        checks = [
-            (0.0 <= self.loss <= 1.0, "loss", self.loss, "a probability in [0, 1]"),
-            (self.burst_length >= 1, "burst_length", self.burst_length, "an integer >= 1 (steps)"),
-            (self.delay >= 0, "delay", self.delay, "an integer >= 0 (steps)"),
-            (self.failed_agents >= 0, "failed_agents", self.failed_agents, "an integer >= 0"),
-            (self.failure in ("silent", "crash"), "failure", self.failure, "one of ('silent', 'crash')"),
-            (self.fail_step >= 0, "fail_step", self.fail_step, "an integer >= 0"),
-        ]
-        for ok, name, value, allowed in checks:
-            require(ok, f"comms.{name}", value, allowed)
+        check(
+            "comms",
+            [
+                (number(self.loss, 0.0, 1.0), "loss", self.loss, "a probability in [0, 1]"),
+                (integer(self.burst_length, 1), "burst_length", self.burst_length, "an integer >= 1 (steps)"),
+                (integer(self.delay, 0), "delay", self.delay, "an integer >= 0 (steps)"),
+                (integer(self.failed_agents, 0), "failed_agents", self.failed_agents, "an integer >= 0"),
+                (self.failure in ("silent", "crash"), "failure", self.failure, "one of ('silent', 'crash')"),
+                (integer(self.fail_step, 0), "fail_step", self.fail_step, "an integer >= 0"),
+            ],
+        )
 
     @property
     def faulty(self) -> bool:
@@ -66,6 +114,17 @@ class GNNConfig:
     hidden: list[int] = MISSING  # widths of the MLP's hidden layers
     activation: str = MISSING  # tanh, relu, elu, gelu or silu
     shift: str = MISSING  # the graph shift operator: mean (neighbour average) or sum
+
+    def __post_init__(self):
+        widths = list(self.hidden)
+        check(
+            "policy",
+            [
+                (integer(self.K, 1, 64), "K", self.K, "an integer in [1, 64] (slots of the aggregation sequence)"),
+                (all(integer(h, 1, 65536) for h in widths), "hidden", widths, "a list of layer widths in [1, 65536]"),
+                (self.shift in SHIFTS, "shift", self.shift, f"one of {SHIFTS}"),
+            ],
+        )
 
 
 @dataclass
@@ -87,6 +146,27 @@ class DAggerConfig:
     backend: str = MISSING  # direct (this process), process or ray: TorchRL's collectors
     num_workers: int = MISSING  # collector workers for backend process or ray, each with num_envs flocks
 
+    def __post_init__(self):
+        backends = ("direct", "process", "ray")
+        check(
+            "collector",
+            [
+                (integer(self.num_envs, 1), "num_envs", self.num_envs, "an integer >= 1 (flocks per round)"),
+                (number(self.beta_start, 0.0, 1.0), "beta_start", self.beta_start, "a probability in [0, 1]"),
+                (number(self.beta_decay, 0.0, 1.0, above=True), "beta_decay", self.beta_decay, "0 < decay <= 1"),
+                (number(self.beta_min, 0.0, 1.0), "beta_min", self.beta_min, "a probability in [0, 1]"),
+                (self.backend in backends, "backend", self.backend, f"one of {backends}"),
+                (integer(self.num_workers, 1), "num_workers", self.num_workers, "an integer >= 1"),
+            ],
+        )
+        # beta = max(beta_start * decay^n, beta_min): a floor above the start makes the start meaningless
+        require(
+            self.beta_min <= self.beta_start,
+            "collector.beta_min",
+            self.beta_min,
+            f"a floor <= collector.beta_start={self.beta_start}",
+        )
+
 
 @dataclass
 class OfflineConfig:
@@ -100,6 +180,21 @@ class OfflineConfig:
     epochs: int = MISSING  # passes over the archive
     sources: list[str] | None = MISSING  # which collections (dagger, eval/...); null: all
 
+    def __post_init__(self):
+        sources = None if self.sources is None else list(self.sources)
+        check(
+            "collector",
+            [
+                (integer(self.epochs, 1), "epochs", self.epochs, "an integer >= 1 (passes over the archive)"),
+                (
+                    sources is None or (len(sources) > 0 and all(isinstance(x, str) and x for x in sources)),
+                    "sources",
+                    sources,
+                    "a non-empty list of collection names (dagger, eval/gnn, ...), or null for all",
+                ),
+            ],
+        )
+
 
 @dataclass
 class EnvConfig:
@@ -107,6 +202,10 @@ class EnvConfig:
 
     neighbours: str = MISSING  # neighbour back-end: auto (dense up to 256 agents, then a cell list), dense, cell_list
     compile: bool = MISSING  # torch.compile the dense env step (a one-off ~20 s per shape)
+
+    def __post_init__(self):
+        choices = ("auto", "dense", "cell_list")
+        require(self.neighbours in choices, "env.neighbours", self.neighbours, f"one of {choices}")
 
 
 @dataclass
@@ -119,7 +218,33 @@ class TrainerConfig:
     eval_every: int = MISSING  # episodes between the quick evaluations shown on the progress bar
     eval_episodes: int = MISSING  # test episodes of a quick evaluation
     checkpoint_every: int = MISSING  # episodes between checkpoints (and at the end)
-    resume: str | None = MISSING  # a checkpoint.pt to continue from
+    resume: str | None = MISSING  # a run directory (or its checkpoint.pt) to continue from
+
+    def __post_init__(self):
+        check(
+            "trainer",
+            [
+                (integer(self.episodes, 1), "episodes", self.episodes, "an integer >= 1"),
+                (number(self.lr, 0.0, 1.0, above=True), "lr", self.lr, "Adam's step size, a number in (0, 1]"),
+                (
+                    integer(self.updates_per_episode, 1),
+                    "updates_per_episode",
+                    self.updates_per_episode,
+                    "an integer >= 1",
+                ),
+                (integer(self.buffer_capacity, 1), "buffer_capacity", self.buffer_capacity, "an integer >= 1 (steps)"),
+                (integer(self.eval_every, 1), "eval_every", self.eval_every, "an integer >= 1 (episodes)"),
+                (integer(self.eval_episodes, 1), "eval_episodes", self.eval_episodes, "an integer >= 1"),
+                (integer(self.checkpoint_every, 1), "checkpoint_every", self.checkpoint_every, "an integer >= 1"),
+                (self.resume is None or bool(self.resume), "resume", self.resume, "a run directory, or null"),
+            ],
+        )
+        require(
+            integer(self.batch_size, 1, self.buffer_capacity),
+            "trainer.batch_size",
+            self.batch_size,
+            f"an integer in [1, trainer.buffer_capacity={self.buffer_capacity}] (steps per update)",
+        )
 
 
 @dataclass
@@ -132,6 +257,24 @@ class EvalConfig:
     plots: bool = MISSING  # write plots/
     scenario: dict[str, Any] = MISSING  # scenario parameters changed for the test only: +eval.scenario.v_init=1
 
+    def __post_init__(self):
+        baselines, snapshots = list(self.baselines), list(self.snapshot_steps)
+        check(
+            "eval",
+            [
+                (integer(self.episodes, 1), "episodes", self.episodes, "an integer >= 1"),
+                (
+                    self.steps is None or integer(self.steps, 1),
+                    "steps",
+                    self.steps,
+                    "an integer >= 1, or null for the scenario's episode length",
+                ),
+                (integer(self.seed, 0, MAX_SEED), "seed", self.seed, f"an integer in [0, {MAX_SEED}]"),
+                (len(set(baselines)) == len(baselines), "baselines", baselines, "a list without repeats"),
+                (all(integer(n, 0) for n in snapshots), "snapshot_steps", snapshots, "a list of steps >= 0"),
+            ],
+        )
+
 
 @dataclass
 class RecordConfig:
@@ -143,6 +286,18 @@ class RecordConfig:
     topics: str = MISSING  # all (training data and the Foxglove view) or training (training data only)
     view_hz: float = MISSING  # the Foxglove view at most this often in simulated time; 0: every step
     path: str | None = MISSING  # null: <run dir>/archive.mcap
+
+    def __post_init__(self):
+        topics = ("all", "training")
+        check(
+            "record",
+            [
+                (integer(self.every, 1), "every", self.every, "an integer >= 1 (1 records every episode)"),
+                (self.topics in topics, "topics", self.topics, f"one of {topics}"),
+                (number(self.view_hz, 0.0), "view_hz", self.view_hz, "a rate >= 0 (0: every step)"),
+                (self.path is None or str(self.path).endswith(".mcap"), "path", self.path, "a file.mcap, or null"),
+            ],
+        )
 
 
 @dataclass
@@ -163,6 +318,32 @@ class AppConfig:
     seed: int = MISSING
     device: str = MISSING  # cpu, cuda, cuda:1, ...
     threads: int | None = MISSING  # torch threads; null: flockrl's thread policy
+
+    def __post_init__(self):
+        cores = os.cpu_count() or 1
+        checks = [
+            (integer(self.seed, 0, MAX_SEED), "seed", self.seed, f"an integer in [0, {MAX_SEED}]"),
+            (bool(self.device), "device", self.device, "a torch device: cpu, cuda, cuda:1, ..."),
+            (
+                self.threads is None or integer(self.threads, 1, cores),
+                "threads",
+                self.threads,
+                f"an integer in [1, {cores}] (this machine's cores), or null for the default",
+            ),
+            (self.checkpoint is None or bool(self.checkpoint), "checkpoint", self.checkpoint, "a path, or null"),
+            (self.archive is None or bool(self.archive), "archive", self.archive, "a path, or null"),
+        ]
+        for ok, name, value, allowed in checks:
+            require(ok, name, value, allowed)
+        for group in ("policy", "collector", "record", "comms"):
+            node, options = getattr(self, group), SCHEMAS[group]
+            name = getattr(node, "name", None)
+            require(
+                name in options and type(node) is options[name],
+                f"{group}.name",
+                name,
+                f"the name of the chosen {group} option, one of {sorted(options)} (choose another with {group}=NAME)",
+            )
 
 
 SCHEMAS = {

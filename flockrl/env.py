@@ -242,14 +242,17 @@ class FlockingEnv(EnvBase):
             if obeys is not None:  # leaders, crashed agents: their commands do nothing
                 command = command * obeys.unsqueeze(-1)
         moved = s.move(state, command, dt)
-        finite = torch.isfinite(action).all() & torch.isfinite(moved["position"]).all()
-        finite = finite & torch.isfinite(moved["velocity"]).all()
         carried = {**state, **moved}
         observed, updates = self._observe(carried, step + 1, key)
         carried |= updates
         carried["history"] = observed["history"]
         cost = velocity_variance(carried["velocity"])
         observed["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
+        finite = torch.isfinite(action).all() & torch.isfinite(cost).all()
+        for name in ("position", "velocity"):
+            finite = finite & torch.isfinite(moved[name]).all()
+        for name in ("history", "expert_action", "local_expert_action"):
+            finite = finite & torch.isfinite(observed[name]).all()
         return carried, observed, finite
 
     def _state_of(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -273,7 +276,7 @@ class FlockingEnv(EnvBase):
             carried, observed, finite = self._transition_step(carried, action, dt, key, step.squeeze(-1))
         if not finite:
             self._check_finite("action", action=action)
-            self._check_finite("state", position=carried["position"], velocity=carried["velocity"])
+            self._check_step(carried, observed, int(step.max()) + 1)
         step = step + 1
         truncated = step >= self.max_steps
         flock = {"step": step}
@@ -305,11 +308,54 @@ class FlockingEnv(EnvBase):
             device=device,
         )
 
-    def _check_finite(self, what: str, **tensors: Tensor) -> None:
+    def _check_finite(self, what: str, because: str = "states and actions must be finite", **tensors: Tensor) -> None:
         for name, value in tensors.items():
             if not torch.isfinite(value).all():
                 bad = (~torch.isfinite(value)).flatten(1).any(-1).nonzero().flatten().tolist()
-                raise BadInput(f"non-finite {what} {name!r} in flock(s) {bad[:10]}: states and actions must be finite")
+                raise BadInput(f"non-finite {what} {name!r} in flock(s) {bad[:10]}: {because}")
+
+    def _settings(self) -> str:
+        """The scenario settings that make states and costs grow (what to lower when they overflow)."""
+        c = self.scenario.config
+        names = ["dt", "u_max"] + [n for n in ("v_init", "v_bias", "speed", "radial_gain") if hasattr(c, n)]
+        return ", ".join(f"scenario.{n}={getattr(c, n)!r}" for n in names if getattr(c, n) is not None)
+
+    def _coincident(self, position: Tensor) -> str | None:
+        """Where two agents of a flock share a position (the features divide by their distance)."""
+        if self.n_agents > 1024:
+            return None
+        itself = torch.eye(self.n_agents, dtype=torch.bool, device=position.device)
+        d = torch.cdist(position, position).masked_fill(itself, torch.inf)
+        flock = int(d.flatten(1).min(-1).values.argmin())
+        nearest = d[flock]
+        if float(nearest.min()) > 1e-6 * self.radius:
+            return None
+        i, j = divmod(int(nearest.argmin()), self.n_agents)
+        return f"agents {i} and {j} of flock {flock} are at the same position ({float(nearest.min()):.3g} m apart)"
+
+    def _check_observed(self, observed: dict, position: Tensor, when: str) -> None:
+        """Observations and experts must be finite: say whether agents met, or what overflowed."""
+        names = ("observation", "history", "expert_action", "local_expert_action")
+        if all(bool(torch.isfinite(observed[name]).all()) for name in names):
+            return
+        met = self._coincident(position)
+        because = (
+            f"{met} {when}: the features divide by their distance (a scenario must keep its agents apart)"
+            if met
+            else f"{when}, the flocks' state overflowed float32; lower {self._settings()}"
+        )
+        for name in names:
+            self._check_finite("observation", because, **{name: observed[name]})
+
+    def _check_step(self, carried: dict, observed: dict, step: int) -> None:
+        overflow = f"at step {step} the dynamics overflowed float32; lower {self._settings()}"
+        self._check_finite("state", overflow, position=carried["position"], velocity=carried["velocity"])
+        self._check_observed(observed, carried["position"], f"at step {step}")
+        self._check_finite(
+            "reward",
+            f"at step {step} the velocity variance overflowed float32; lower {self._settings()}",
+            reward=observed["reward"],
+        )
 
     # ---------------------------------------------------------------------------- reset
     def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool = False, **kwargs) -> TensorDictBase:
@@ -345,6 +391,7 @@ class FlockingEnv(EnvBase):
             flock |= channel_flock
             key = flock["comms_key"].squeeze(-1)
         observed, updates = self._observe(carried, step.squeeze(-1), key)
+        self._check_observed(observed, position, "at reset")
         carried |= updates
         carried["history"] = observed["history"]
         new = self._output(

@@ -70,7 +70,9 @@ class ImitationLearner:
         return float(total) / n_updates
 
     def state_dict(self) -> dict:
-        return {"optimizer": self.optimizer.state_dict()}
+        """Adam's state and the batches' random stream: with the buffer's content, an exact resume."""
+        return {"optimizer": self.optimizer.state_dict(), "sampling_rng": self.buffer._rng.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
+        self.buffer._rng.set_state(state["sampling_rng"])

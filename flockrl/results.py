@@ -8,6 +8,7 @@ curves (velocity difference, nearest-neighbour distance).
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from flockrl import plots
@@ -27,8 +28,23 @@ def summary(
     }
 
 
+def strict(value):
+    """``value`` with every NaN or infinity as None (null): JSON has no such numbers, and a mean
+    over no agents (no neighbour within reach) is no number."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict(v) for v in value]
+    return value
+
+
 def write(out: Path, summary: dict) -> None:
-    (out / "results.json").write_text(json.dumps(summary, indent=1))
+    """``results.json``, strict JSON, written whole or not at all."""
+    tmp = out / "results.json.tmp"
+    tmp.write_text(json.dumps(strict(summary), indent=1, allow_nan=False))
+    tmp.replace(out / "results.json")
 
 
 def draw(out: Path, results: dict[str, ControllerResult], summary: dict, learned: str) -> None:

@@ -28,10 +28,18 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+from flockrl.config import integer, number
 from flockrl.errors import BadInput, PluginError, require
 from flockrl.flocking import point_mass_step
 
 ENTRY_POINT_GROUP = "flockrl.scenarios"
+
+#: Bounds on a scenario's parameters: far beyond any flock, and within them a float32 state stays finite.
+MAX_AGENTS = 10**6
+MAX_LENGTH = 1e6  # m: radii, spacings, discs
+MAX_SPEED = 1e6  # m/s (speeds), m/s^2 (accelerations)
+MAX_DT = 10.0  # s
+MAX_STEPS = 10**7
 
 
 @dataclass
@@ -47,12 +55,20 @@ class ScenarioConfig:
     max_steps: int = 1000  # episode length
 
     def __post_init__(self):
-        require(self.n_agents >= 2, "n_agents", self.n_agents, "an integer >= 2")
-        require(self.radius > 0, "radius", self.radius, "a radius > 0")
-        require(self.rho is None or self.rho > 0, "rho", self.rho, "a cut-off > 0, or None for rho = radius")
-        require(self.dt > 0, "dt", self.dt, "a time step > 0")
-        require(self.u_max > 0, "u_max", self.u_max, "a saturation > 0")
-        require(self.max_steps >= 1, "max_steps", self.max_steps, "an episode length >= 1")
+        self.check(integer(self.n_agents, 2, MAX_AGENTS), "n_agents", f"an integer in [2, {MAX_AGENTS}]")
+        self.check(number(self.radius, 0, MAX_LENGTH, above=True), "radius", f"a radius in (0, {MAX_LENGTH:g}] m")
+        self.check(
+            self.rho is None or number(self.rho, 0, MAX_LENGTH, above=True),
+            "rho",
+            f"a cut-off in (0, {MAX_LENGTH:g}] m, or None for rho = radius",
+        )
+        self.check(number(self.dt, 0, MAX_DT, above=True), "dt", f"a time step in (0, {MAX_DT:g}] s")
+        self.check(number(self.u_max, 0, MAX_SPEED, above=True), "u_max", f"a saturation in (0, {MAX_SPEED:g}] m/s^2")
+        self.check(integer(self.max_steps, 1, MAX_STEPS), "max_steps", f"an episode length in [1, {MAX_STEPS}] steps")
+
+    def check(self, ok: bool, name: str, allowed: str) -> None:
+        """The error a bad parameter gets, naming it as the config does: ``scenario.<name>``."""
+        require(ok, f"scenario.{name}", getattr(self, name), allowed)
 
 
 class Scenario:

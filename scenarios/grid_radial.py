@@ -11,8 +11,10 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.errors import require
-from flockrl.scenario import Scenario, ScenarioConfig
+from flockrl.config import integer, number
+from flockrl.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
+
+MAX_GAIN = 1e3  # 1/s
 
 
 @dataclass
@@ -25,9 +27,12 @@ class GridRadialConfig(ScenarioConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        require(self.spacing > 0, "spacing", self.spacing, "a spacing > 0")
-        require(self.rows >= 1, "rows", self.rows, "at least one row")
-        require(self.v_bias >= 0, "v_bias", self.v_bias, "a speed >= 0")
+        self.check(number(self.spacing, 1e-3, MAX_LENGTH), "spacing", f"a spacing in [0.001, {MAX_LENGTH:g}] m")
+        self.check(integer(self.rows, 1, self.n_agents), "rows", f"an integer in [1, n_agents={self.n_agents}]")
+        self.check(
+            number(self.radial_gain, -MAX_GAIN, MAX_GAIN), "radial_gain", f"a gain in [-{MAX_GAIN:g}, {MAX_GAIN:g}] 1/s"
+        )
+        self.check(number(self.v_bias, 0, MAX_SPEED), "v_bias", f"a speed in [0, {MAX_SPEED:g}] m/s")
 
 
 def grid_positions(n_agents: int, rows: int, spacing: float, device) -> torch.Tensor:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.errors import require
+from flockrl.config import integer
 from flockrl.scenario import Scenario
 from flockrl_scenarios.random_flock import RandomFlock, RandomFlockConfig
 
@@ -22,11 +22,8 @@ class LeadersConfig(RandomFlockConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        require(
-            0 <= self.n_leaders < self.n_agents,
-            "n_leaders",
-            self.n_leaders,
-            f"0 <= n_leaders < n_agents={self.n_agents}",
+        self.check(
+            integer(self.n_leaders, 0, self.n_agents - 1), "n_leaders", f"0 <= n_leaders < n_agents={self.n_agents}"
         )
 
 

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.errors import require
+from flockrl.config import integer, number
 from flockrl.flocking import point_mass_step
-from flockrl.scenario import Scenario, ScenarioConfig
+from flockrl.scenario import MAX_DT, MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 from flockrl_scenarios.grid_radial import grid_positions
 
 GRAVITY = 9.81
@@ -44,11 +44,19 @@ class QuadrotorLiteConfig(ScenarioConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        require(self.vehicle in VEHICLES, "vehicle", self.vehicle, f"one of {VEHICLES}")
-        require(self.dt_std >= 0, "dt_std", self.dt_std, "a spread >= 0")
-        require(self.attitude_tau > 0, "attitude_tau", self.attitude_tau, "a time constant > 0")
-        require(self.observation_delay >= 0, "observation_delay", self.observation_delay, "steps >= 0")
-        require(self.scale > 0, "scale", self.scale, "a scale > 0")
+        self.check(self.vehicle in VEHICLES, "vehicle", f"one of {VEHICLES}")
+        self.check(number(self.dt_std, 0, self.dt), "dt_std", f"a spread in [0, dt={self.dt}] s")
+        self.check(
+            number(self.attitude_tau, 0, MAX_DT, above=True), "attitude_tau", f"a time constant in (0, {MAX_DT:g}] s"
+        )
+        self.check(
+            integer(self.observation_delay, 0, self.max_steps - 1),
+            "observation_delay",
+            f"steps in [0, max_steps - 1 = {self.max_steps - 1}]",
+        )
+        self.check(number(self.scale, 0, MAX_LENGTH, above=True), "scale", f"a scale in (0, {MAX_LENGTH:g}]")
+        self.check(number(self.spacing, 1e-3, MAX_LENGTH), "spacing", f"a spacing in [0.001, {MAX_LENGTH:g}] m")
+        self.check(number(self.v_init, 0, MAX_SPEED), "v_init", f"a speed in [0, {MAX_SPEED:g}] m/s")
 
 
 class QuadrotorLite(Scenario):

@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.errors import require
+from flockrl.config import integer, number
 from flockrl.sampling import METHODS, sample_flock_positions
-from flockrl.scenario import Scenario, ScenarioConfig
+from flockrl.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 
 
 @dataclass
@@ -23,11 +23,30 @@ class RandomFlockConfig(ScenarioConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        require(self.n_agents >= 3, "n_agents", self.n_agents, "n_agents >= 3 for the random flock (2 neighbours each)")
-        require(self.v_init >= 0, "v_init", self.v_init, "a speed >= 0")
-        require(self.v_bias is None or self.v_bias >= 0, "v_bias", self.v_bias, "a speed >= 0, or None for v_init")
-        require(self.disc_radius is None or self.disc_radius > 0, "disc_radius", self.disc_radius, "a radius > 0")
-        require(self.init_method in METHODS, "init_method", self.init_method, f"one of {METHODS}")
+        self.check(self.n_agents >= 3, "n_agents", "n_agents >= 3 for the random flock (2 neighbours each)")
+        self.check(number(self.v_init, 0, MAX_SPEED), "v_init", f"a speed in [0, {MAX_SPEED:g}] m/s")
+        self.check(
+            self.v_bias is None or number(self.v_bias, 0, MAX_SPEED),
+            "v_bias",
+            f"a speed in [0, {MAX_SPEED:g}] m/s, or None for v_init",
+        )
+        self.check(
+            self.disc_radius is None or number(self.disc_radius, 0, MAX_LENGTH, above=True),
+            "disc_radius",
+            f"a radius in (0, {MAX_LENGTH:g}] m, or None for N^(1/4)",
+        )
+        # Agents closer than this start nearly on top of each other: the collision features blow up.
+        self.check(
+            number(self.min_distance, 1e-3, self.radius),
+            "min_distance",
+            f"a distance in [0.001, radius={self.radius}] m",
+        )
+        self.check(self.init_method in METHODS, "init_method", f"one of {METHODS}")
+        self.check(
+            self.init_max_tries is None or integer(self.init_max_tries, 1),
+            "init_max_tries",
+            "an integer >= 1, or None for the default",
+        )
 
 
 def random_velocities(n_flocks, n_agents, v_init, v_bias, generator, device):

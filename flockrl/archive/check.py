@@ -27,6 +27,7 @@ class FileInfo:
     steps: int = 0  # env steps of the complete episodes
     agent_steps: int = 0
     partial_steps: int = 0  # steps of episodes cut off before their end
+    last_episode: dict[str, int] = field(default_factory=dict)  # per source, the highest complete episode's number
     sources: Counter = field(default_factory=Counter)  # episodes per source
     scenarios: Counter = field(default_factory=Counter)  # episodes per scenario
     topics: Counter = field(default_factory=Counter)  # messages per topic
@@ -42,6 +43,7 @@ def file_info(path: Path) -> FileInfo:
         if topic == schemas.EPISODES_TOPIC:
             record = json.loads(message.data)
             info.episodes += 1
+            info.last_episode[record["source"]] = max(record["episode"], info.last_episode.get(record["source"], -1))
             info.steps += record["steps"]
             info.agent_steps += record["steps"] * record["n_agents"]
             info.sources[record["source"]] += 1

@@ -92,6 +92,9 @@ class ArchiveWriter:
         view_hz: the agents and the scene are shown at most this often in simulated time (every
             step where dt is longer; 0: every step): a screen shows no more, and at dt = 10 ms it
             halves what the view costs. The metrics are written every step.
+        first_episode: the first episode's number (a continued run numbers on from its checkpoint).
+        held: per source, the highest episode number an earlier segment of the run holds
+            complete: those episodes are not written again (a killed run's round in flight, redone).
     """
 
     def __init__(
@@ -104,6 +107,8 @@ class ArchiveWriter:
         every: int = 1,
         view_hz: float = VIEW_HZ,
         chunk_size: int = CHUNK_SIZE,
+        first_episode: int = 0,
+        held: Mapping[str, int] | None = None,
     ):
         if topics not in TOPIC_SETS:
             raise BadInput(f"record.topics={topics!r} is not allowed: expected one of {sorted(TOPIC_SETS)}")
@@ -128,7 +133,7 @@ class ArchiveWriter:
         self._mcap.start(library=f"flockrl {code_version()}")
         self.start_ns = time.time_ns()
         self._cursor_ns = self.start_ns
-        self._episodes = 0
+        self._episodes, self.held = first_episode, dict(held or {})
         self._channels = self._register(TOPIC_SETS[topics])
         created = datetime.fromtimestamp(self.start_ns / 1e9, timezone.utc).isoformat(timespec="seconds")
         commit = code_commit()
@@ -172,10 +177,11 @@ class ArchiveWriter:
         return Recorder(self, scenario, **kwargs)
 
     # ----------------------------------------------------------- used by the recorders
-    def _new_episode(self, steps: int, tick_ns: int) -> _Episode:
+    def _new_episode(self, steps: int, tick_ns: int, source: str) -> _Episode:
         number = self._episodes
         self._episodes += 1
-        episode = _Episode(number, recorded=number % self.every == 0, origin_ns=self._cursor_ns)
+        recorded = number % self.every == 0 and number > self.held.get(source, -1)
+        episode = _Episode(number, recorded=recorded, origin_ns=self._cursor_ns)
         if episode.recorded:
             self._cursor_ns += (steps + 1) * tick_ns
         return episode
@@ -363,7 +369,9 @@ class Recorder:
         for start, stop in zip(cuts[:-1], cuts[1:]):
             episode = self._open.get(env)
             if episode is None or steps[start] == 0:
-                episode = self._open[env] = self.writer._new_episode(self.episode_steps, self.tick_ns)
+                episode = self._open[env] = self.writer._new_episode(
+                    self.episode_steps, self.tick_ns, self.episode_info["source"]
+                )
                 episode.first_step = int(steps[start])
             if episode.recorded:
                 self._write_steps(episode, env, start, stop, c)

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.errors import require
-from flockrl.scenario import Scenario, ScenarioConfig
+from flockrl.config import number
+from flockrl.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 
 
 @dataclass
@@ -26,8 +26,9 @@ class RingConfig(ScenarioConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        require(self.spacing > 0, "spacing", self.spacing, "a spacing > 0")
-        require(self.speed >= 0 and self.jitter >= 0, "speed", self.speed, "speeds >= 0")
+        self.check(number(self.spacing, 1e-3, MAX_LENGTH), "spacing", f"a spacing in [0.001, {MAX_LENGTH:g}] m")
+        self.check(number(self.speed, 0, MAX_SPEED), "speed", f"a speed in [0, {MAX_SPEED:g}] m/s")
+        self.check(number(self.jitter, 0, MAX_SPEED), "jitter", f"a speed in [0, {MAX_SPEED:g}] m/s")
 
 
 class Ring(Scenario):
