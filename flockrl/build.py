@@ -33,7 +33,7 @@ from flockrl.imitation import ImitationLearner
 from flockrl.keys import ACTION, HISTORY, Aggregation
 from flockrl.offline import OfflineCollector
 from flockrl.policy import ACTIVATIONS, AggregationGNN
-from flockrl.scenario import Scenario, load_scenario_class
+from flockrl.scenario import Scenario, available_scenarios, load_scenario_class
 
 
 class Run:
@@ -116,13 +116,12 @@ class Run:
     def _scenario(config) -> Scenario:
         if isinstance(config, dict):  # a plugin that failed to import: loading it again gives its error
             load_scenario_class(config["name"])
-        cls = load_scenario_class(config.name)
-        if type(config) is not cls.Config:
+        if config.name not in available_scenarios() or type(config) is not load_scenario_class(config.name).Config:
             raise BadInput(
                 f"scenario.name={config.name!r} is not allowed: expected the chosen scenario's own name (choose "
                 f"another scenario with scenario={config.name})"
             )
-        return cls(config)
+        return load_scenario_class(config.name)(config)
 
     def _test_config(self):
         """The scenario as tested: ``eval.scenario`` changes, and ``eval.steps`` as its episode length."""
@@ -133,7 +132,11 @@ class Run:
         fields = {f.name for f in dataclasses.fields(self.cfg.scenario)} - {"name"}
         unknown = sorted(set(changes) - fields)
         if unknown:
-            raise BadInput(f"eval.scenario has no parameter(s) {unknown}; the scenario's are {sorted(fields)}")
+            key = unknown[0]
+            raise BadInput(
+                f"eval.scenario.{key}={changes[key]!r} is not allowed: the scenario has no parameter {key}; its "
+                f"parameters are {sorted(fields)}"
+            )
         steps = self.cfg.eval.steps
         if steps is not None:
             if "max_steps" in changes:
@@ -416,14 +419,10 @@ def check_device(name: str) -> None:
     )
     if device.type == "cuda":
         n = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        require(
-            n > 0 and (device.index is None or device.index < n),
-            "device",
-            name,
-            f"a CUDA device this machine has: it has {n}" + ("" if n else " (this torch build or machine has no CUDA)"),
-        )
+        allowed = f"cuda or cuda:0..cuda:{n - 1} (this machine has {n} CUDA devices)" if n else "cpu: no CUDA here"
+        require(n > 0 and (device.index is None or device.index < n), "device", name, allowed)
     if device.type == "mps":
-        require(torch.backends.mps.is_available(), "device", name, "a device this machine has: it has no MPS")
+        require(torch.backends.mps.is_available(), "device", name, "cpu: no MPS here")
 
 
 def configure_torch(cfg: AppConfig, jobs: int | None) -> None:

@@ -21,6 +21,7 @@ once, by the round that added them), so one is written after every round by defa
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -44,17 +45,18 @@ def write_atomically(data, path: Path, last: str) -> None:
 
     ``last`` says what a failure leaves intact (the previous checkpoint, or that there is none).
     """
+    buffer = io.BytesIO()
+    torch.save(data, buffer)  # in memory first: a failed write then says why (torch's own message does not)
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "wb") as file:
-            torch.save(data, file)
+            file.write(buffer.getbuffer())
             file.flush()
             os.fsync(file.fileno())
         tmp.replace(path)
-    except (OSError, RuntimeError) as error:  # torch reports a full disk as an iostream RuntimeError
+    except OSError as error:
         tmp.unlink(missing_ok=True)
-        reason = getattr(error, "strerror", None) or error
-        raise BadInput(f"cannot write {path} ({reason}): free some space; {last}") from None
+        raise BadInput(f"cannot write {path} ({error.strerror or error}): free some space; {last}") from None
 
 
 def _sync_directory(path: Path) -> None:
@@ -184,39 +186,40 @@ def path_of(path: str | Path) -> Path:
     return path / NAME if path.is_dir() and (path / NAME).is_file() else path
 
 
-def load(path: str | Path) -> dict:
-    path = path_of(path)
+def load(path: str | Path, option: str = "checkpoint") -> dict:
+    """The checkpoint at ``path`` (its file or its run directory); ``option`` names it in errors."""
+    given, path = path, path_of(path)
     if not path.is_file():
-        raise BadInput(f"checkpoint={str(path)!r} does not exist: give a run directory of flockrl-train, or its {NAME}")
+        raise BadInput(f"{option}={str(given)!r} does not exist: give a run directory of flockrl-train, or its {NAME}")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unreadable file gets the same clear message
         raise BadInput(
-            f"checkpoint={str(path)!r} is not a readable flockrl checkpoint ({type(err).__name__}: the file is "
-            f"truncated, corrupt or not a checkpoint): give the {NAME} a flockrl-train run wrote"
+            f"{option}={str(given)!r}: {path} is not a readable flockrl checkpoint ({type(err).__name__}: the file "
+            f"is truncated, corrupt or not a checkpoint): give the {NAME} a flockrl-train run wrote"
         ) from None
     if not isinstance(data, dict) or data.get("flockrl_checkpoint") not in READABLE or "policy" not in data:
         raise BadInput(
-            f"checkpoint={str(path)!r} is not a flockrl checkpoint of format {FORMAT} (an older flockrl wrote "
-            f"it, or it is not a checkpoint): give a {NAME} this flockrl-train wrote"
+            f"{option}={str(given)!r}: {path} is not a flockrl checkpoint of format {FORMAT} (an older flockrl "
+            f"wrote it, or it is not a checkpoint): give a {NAME} this flockrl-train wrote"
         )
     return data
 
 
-def load_training(path: str | Path) -> tuple[Path, dict]:
-    """A checkpoint a run can continue from: its file and its content."""
-    path = path_of(path)
-    data = load(path)
+def load_training(path: str | Path, option: str = "trainer.resume") -> tuple[Path, dict]:
+    """A checkpoint a run can continue from: its file and its content; ``option`` names it in errors."""
+    given, path = path, path_of(path)
+    data = load(given, option)
     if data["flockrl_checkpoint"] != FORMAT or "replay" not in data:
         raise BadInput(
-            f"trainer.resume={str(path)!r} is a checkpoint of an older flockrl (format {data['flockrl_checkpoint']}), "
-            f"which does not hold what an exact resume needs: evaluate it with flockrl-eval checkpoint=..."
+            f"{option}={str(given)!r}: {path} is a checkpoint of an older flockrl (format "
+            f"{data['flockrl_checkpoint']}), which lacks what an exact resume needs: evaluate it with flockrl-eval"
         )
     if data.get("collector") is None:
         backend = data["config"]["collector"].get("backend")
         raise BadInput(
-            f"trainer.resume={str(path)!r} is a run of collector.backend={backend}, whose workers' state is not "
-            f"saved: only collector.backend=direct (or collector=offline) runs resume"
+            f"{option}={str(given)!r} holds a run of collector.backend={backend}, whose workers' state is not "
+            f"saved: only collector.backend=direct (or collector=offline) runs continue"
         )
     return path, data
 

@@ -44,9 +44,12 @@ def _check_options(cfg: DictConfig, task: str, overrides: list[str]) -> None:
             "lists them)"
         )
     for override in overrides:
-        key = override.split("=", 1)[0]
+        key, _, value = override.partition("=")
+        node = OmegaConf.select(cfg, key, default=None, throw_on_missing=False)
+        if isinstance(node, bool) and value.lower() not in ("true", "false"):  # OmegaConf reads 2 as true
+            raise BadInput(f"{override} is not allowed: expected {key}=true or {key}=false")
         group = key.split(".", 1)[0].split("@", 1)[0]
-        if group in OTHER_APP[task]:
+        if group in OTHER_APP[task] and value != "null":
             other = APP_NAMES["train" if task == "evaluate" else "evaluate"]
             raise BadInput(f"{override} is not allowed: {key} is an option of {other}, which {APP_NAMES[task]} ignores")
 

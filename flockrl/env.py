@@ -325,7 +325,8 @@ class FlockingEnv(EnvBase):
         if self.n_agents > 1024:
             return None
         itself = torch.eye(self.n_agents, dtype=torch.bool, device=position.device)
-        d = torch.cdist(position, position).masked_fill(itself, torch.inf)
+        position = position.double()  # far-flung flocks overflow float32 distances, and would look coincident
+        d = torch.cdist(position, position).nan_to_num(nan=torch.inf).masked_fill(itself, torch.inf)
         flock = int(d.flatten(1).min(-1).values.argmin())
         nearest = d[flock]
         if float(nearest.min()) > 1e-6 * self.radius:
@@ -338,7 +339,8 @@ class FlockingEnv(EnvBase):
         names = ("observation", "history", "expert_action", "local_expert_action")
         if all(bool(torch.isfinite(observed[name]).all()) for name in names):
             return
-        met = self._coincident(position)
+        # Beyond ~1e15 m float32 positions lose the metres between agents: that is an overflow, not a meeting.
+        met = self._coincident(position) if float(position.abs().max()) < 1e15 else None
         because = (
             f"{met} {when}: the features divide by their distance (a scenario must keep its agents apart)"
             if met

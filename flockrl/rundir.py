@@ -219,11 +219,11 @@ def start_training(directory: Path, config: dict) -> Continuation:
         )
     own = directory / checkpoint.NAME
     if own.is_file():
-        data = checkpoint.load(own)
+        data = checkpoint.load(directory, "hydra.run.dir")
         changes = _check_continuation(own, data, config)
         if data["episode"] == config["trainer"]["episodes"] and (directory / RESULTS).is_file():
             return Continuation(data, directory, here=True, done=True)
-        own, data = checkpoint.load_training(own)
+        own, data = checkpoint.load_training(directory, "hydra.run.dir")
         _say(own, data, config, changes)
         write_manifest(directory, "train", config)
         return Continuation(data, directory, here=True)

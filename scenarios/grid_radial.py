@@ -28,7 +28,7 @@ class GridRadialConfig(ScenarioConfig):
     def __post_init__(self):
         super().__post_init__()
         self.check(number(self.spacing, 1e-3, MAX_LENGTH), "spacing", f"a spacing in [0.001, {MAX_LENGTH:g}] m")
-        self.check(integer(self.rows, 1, self.n_agents), "rows", f"an integer in [1, n_agents={self.n_agents}]")
+        self.check(integer(self.rows, 1), "rows", "an integer >= 1 (more rows than agents: one column)")
         self.check(
             number(self.radial_gain, -MAX_GAIN, MAX_GAIN), "radial_gain", f"a gain in [-{MAX_GAIN:g}, {MAX_GAIN:g}] 1/s"
         )

@@ -447,8 +447,8 @@ def test_a_full_disk_stops_the_recording_not_the_run(tmp_path):
     (info,) = archive_info(tmp_path / "archive.mcap")  # the episodes flushed before the failure
     assert 0 < info.sources["dagger"] < 16 and "eval/gnn" not in info.sources
 
-    # a checkpoint that does not fit: a one-line error, and the last complete checkpoint kept
-    args = [*TINY, "record.enabled=false", f"hydra.run.dir={tmp_path}"]
+    # a checkpoint that does not fit (a wide network's): a one-line error
+    args = [*TINY, "record.enabled=false", "policy.hidden=[256,256]", f"hydra.run.dir={tmp_path / 'wide'}"]
     proc = run("flockrl-train", *args, ok=False, preexec_fn=small_files)
     assert proc.returncode == 2 and "flockrl: error: cannot write" in proc.stderr and "Traceback" not in proc.stderr
 

@@ -3,5 +3,5 @@ defaults:
   - /record_off_schema@_here_
   - all
   - _self_
-name: off
+name: "off"  # quoted: YAML reads a bare off as false
 enabled: false

@@ -1,0 +1,243 @@
+"""Every option of flockrl-train and flockrl-eval with values it must refuse and values it must
+run with, the apps run in this process (a tiny job takes well under a second), and what counts
+as a clear refusal. Used by tests/test_bad_input.py and benchmarks/bad_input_census.py.
+
+A clear refusal is exit status 2 with no traceback and either one line ``flockrl: error: ...``
+that names the option, or Hydra's own message for a wrong type or key (it names the key).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+#: A tiny job: a round of one flock of 5 agents for 4 steps, one update, one test episode.
+TINY = [
+    "env.compile=false",
+    "scenario.n_agents=5",
+    "scenario.max_steps=4",
+    "trainer.episodes=1",
+    "trainer.updates_per_episode=1",
+    "trainer.batch_size=2",
+    "trainer.buffer_capacity=10",
+    "trainer.eval_every=1",
+    "trainer.eval_episodes=1",
+    "eval.episodes=1",
+    "eval.baselines=[]",
+    "eval.plots=false",
+    "record.enabled=false",
+]
+COUNTS = ["0", "-1", "-7", "1.5", "abc", "null", "true", "''"]  # for an integer >= 1
+NATURALS = ["-1", "-7", "1.5", "abc", "null", "true"]  # for an integer >= 0
+NON_FINITE = ["nan", "inf", "-inf"]
+#: flockrl-eval's tiny job: TINY less what only flockrl-train reads.
+TINY_EVAL = [o for o in TINY if not o.startswith(("trainer.", "collector."))]
+
+
+@dataclass
+class Option:
+    """An option, the values it must refuse and run with, and what else the run needs (``extra``)."""
+
+    key: str
+    invalid: list[str]
+    valid: list[str]
+    app: str = "flockrl-train"
+    extra: list[str] = field(default_factory=list)
+    names: tuple[str, ...] = ()  # what a refusal may name instead of ``key`` (a related option)
+
+    def override(self, value: str) -> str:
+        return f"{self.key}={value}"
+
+
+def _scenario(name: str, key: str, invalid, valid) -> Option:
+    return Option(f"scenario.{key}", invalid, valid, extra=[f"scenario={name}"] if name != "random_flock" else [])
+
+
+POSITIVE = ["0", "-1", "-1e-3", *NON_FINITE, "abc", "1e30"]
+SPEEDS = ["-1", *NON_FINITE, "1e30", "abc"]
+OPTIONS = [
+    # top level
+    Option("seed", ["-1", "1.5", "abc", "null", str(2**63), str(2**70)], ["0", "7", str(2**40)]),
+    Option("device", ["cuda", "cuda:3", "gpu", "''", "meta", "mps", "cpu:x"], ["cpu"]),
+    Option("threads", ["0", "-1", "100000", "1.5", "abc"], ["1", "null"]),
+    Option("archive", ["/tmp/flockrl-no-such.mcap", "''"], ["null"]),
+    Option("checkpoint", ["x.pt", "''"], ["null"], names=("checkpoint",)),
+    # env
+    Option("env.neighbours", ["gpu", "''", "1", "Dense"], ["auto", "dense", "cell_list"]),
+    Option("env.compile", ["abc", "2", "null"], ["false"]),
+    # trainer
+    Option("trainer.episodes", COUNTS, ["1", "2"]),
+    Option("trainer.lr", ["0", "-1", "1.5", "100", *NON_FINITE, "abc", "null"], ["1e-4", "0.01", "1"]),
+    Option("trainer.updates_per_episode", COUNTS, ["1", "3"]),
+    Option("trainer.batch_size", [*COUNTS, "11", "1000"], ["1", "10"], names=("trainer.buffer_capacity",)),
+    Option("trainer.buffer_capacity", [*COUNTS, "1"], ["2", "100"], names=("trainer.batch_size",)),
+    Option("trainer.eval_every", COUNTS, ["1", "100"]),
+    Option("trainer.eval_episodes", COUNTS, ["1", "2"]),
+    Option("trainer.checkpoint_every", COUNTS, ["1", "50"]),
+    Option("trainer.resume", ["/tmp/flockrl-no-such-run", "''"], ["null"]),
+    # eval
+    Option("eval.episodes", COUNTS, ["1", "2"]),
+    Option("eval.steps", ["0", "-1", "1.5", "abc", "''"], ["null", "1", "3"]),
+    Option("eval.seed", ["-1", "1.5", "abc", "null", str(2**70)], ["0", "99"]),
+    Option("eval.baselines", ["[foo]", "[local_expert,local_expert]", "local_expert", "[1]"], ["[]", "[local_expert]"]),
+    Option("eval.snapshot_steps", ["[-1]", "[abc]", "[1.5]", "3"], ["[]", "[0,2]", "[0,300]"]),
+    Option("eval.plots", ["abc", "2", "null"], ["true", "false"]),
+    Option("+eval.scenario.v_init", ["-1", "abc", *NON_FINITE, "1e30"], ["0", "1.5"]),
+    Option("+eval.scenario.n_agents", ["1", "0", "abc", "1.5"], ["6"]),
+    Option("+eval.scenario.foo", ["1"], []),
+    # record
+    Option("record.enabled", ["abc", "2", "null"], ["true", "false"]),
+    Option("record.every", COUNTS, ["1", "3"], extra=["record.enabled=true"]),
+    Option("record.topics", ["view", "''", "1"], ["all", "training"], extra=["record.enabled=true"]),
+    Option("record.view_hz", ["-1", *NON_FINITE, "abc"], ["0", "50"], extra=["record.enabled=true"]),
+    Option("record.path", ["''", "x.txt", "/tmp"], ["null"], extra=["record.enabled=true"]),
+    # collector=dagger
+    Option("collector.num_envs", COUNTS, ["1"], names=("trainer.episodes",)),
+    Option("collector.beta_start", ["-0.1", "1.5", *NON_FINITE, "abc"], ["1", "0.5"], names=("collector.beta_min",)),
+    Option("collector.beta_decay", ["0", "-1", "1.5", *NON_FINITE, "abc"], ["1", "0.9"]),
+    Option("collector.beta_min", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0.5", "1"], names=("collector.beta_start",)),
+    Option("collector.backend", ["ray", "threads", "''", "1"], ["direct"]),
+    Option("collector.num_workers", COUNTS, ["1", "4"]),
+    Option("collector.name", ["offline", "foo"], ["dagger"]),
+    # collector=offline: from the archive of a tiny recorded run ({archive})
+    Option("collector.epochs", COUNTS, ["1", "2"], extra=["collector=offline", "archive={archive}"]),
+    Option(
+        "collector.sources",
+        ["[foo]", "[]", "['']", "dagger"],
+        ["[dagger]", "null"],
+        extra=["collector=offline", "archive={archive}"],
+    ),
+    Option("archive", ["/tmp/flockrl-no-such.mcap", "''", "/proc/self"], ["{archive}"], extra=["collector=offline"]),
+    Option(
+        "expert",
+        ["local_expert"],
+        ["global_expert"],
+        extra=["collector=offline", "archive={archive}"],
+        names=("expert=",),
+    ),
+    Option("policy.K", ["2", "4"], ["3"], extra=["collector=offline", "archive={archive}"]),
+    # policy=gnn
+    Option("policy.K", [*COUNTS, "65", "1000"], ["1", "4"]),
+    Option("policy.hidden", ["[0]", "[-1]", "[1.5]", "[abc]", "5", "[100000]"], ["[]", "[4]", "[4,4]"]),
+    Option("policy.activation", ["sigmoid", "''", "1"], ["tanh", "relu", "elu", "gelu", "silu"]),
+    Option("policy.shift", ["max", "''", "1"], ["mean", "sum"]),
+    Option("policy.name", ["global_expert", "foo"], ["gnn"]),
+    Option("expert.name", ["foo", "gnn"], ["global_expert", "local_expert"]),
+    # comms
+    Option("comms.loss", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0", "0.5", "1"]),
+    Option("comms.burst_length", COUNTS, ["1", "5"]),
+    Option("comms.delay", NATURALS, ["0", "2"]),
+    Option("comms.failed_agents", [*NATURALS, "6", "1000"], ["0", "5"]),
+    Option("comms.failure", ["explode", "''", "1"], ["silent", "crash"]),
+    Option("comms.fail_step", [*NATURALS, "4", "1000"], ["0", "3"], extra=["comms.failed_agents=1"]),
+    Option("comms.name", ["foo", "''"], ["ideal"]),
+    # the random flock (the default scenario)
+    _scenario("random_flock", "n_agents", ["2", "1", "0", "-1", "1.5", "abc", str(10**7)], ["3", "8"]),
+    _scenario("random_flock", "radius", [*POSITIVE, "1e7"], ["1", "2.5"]),
+    _scenario("random_flock", "rho", [*POSITIVE, "1e7"], ["null", "0.5"]),
+    _scenario("random_flock", "dt", [*POSITIVE, "100"], ["0.01", "0.1"]),
+    _scenario("random_flock", "u_max", [*POSITIVE, "1e7"], ["1", "100"]),
+    _scenario("random_flock", "max_steps", [*COUNTS, str(10**8)], ["1", "6"]),
+    _scenario("random_flock", "v_init", SPEEDS, ["0", "2"]),
+    _scenario("random_flock", "v_bias", SPEEDS, ["null", "0", "1"]),
+    _scenario("random_flock", "disc_radius", POSITIVE, ["null", "2"]),
+    _scenario("random_flock", "min_distance", ["0", "-1", "1e-9", "5", *NON_FINITE, "abc"], ["0.01", "0.1"]),
+    _scenario("random_flock", "init_method", ["foo", "''", "1"], ["auto", "flock", "agent"]),
+    _scenario("random_flock", "init_max_tries", ["0", "-1", "1.5", "abc"], ["null", "100000"]),
+    _scenario("random_flock", "name", ["leaders", "foo"], ["random_flock"]),
+    # the other scenarios' own parameters
+    _scenario("leaders", "n_leaders", ["-1", "5", "6", "1.5", "abc"], ["0", "2"]),
+    _scenario("grid_radial", "spacing", [*POSITIVE, "1e-9", "1e7"], ["0.8", "2"]),
+    _scenario("grid_radial", "rows", ["0", "-1", "1.5", "abc"], ["1", "3", "20"]),
+    _scenario("grid_radial", "radial_gain", [*NON_FINITE, "1e30", "abc"], ["0", "-0.5", "0.5"]),
+    _scenario("grid_radial", "v_bias", SPEEDS, ["0", "1"]),
+    _scenario("quadrotor_lite", "vehicle", ["car", "''", "1"], ["quadrotor", "point_mass"]),
+    _scenario("quadrotor_lite", "dt_std", ["-1", "1", *NON_FINITE, "abc"], ["0", "0.01"]),
+    _scenario("quadrotor_lite", "attitude_tau", POSITIVE, ["0.2", "1"]),
+    _scenario("quadrotor_lite", "observation_delay", ["-1", "4", "100", "1.5", "abc"], ["0", "2"]),
+    _scenario("quadrotor_lite", "scale", POSITIVE, ["6", "1"]),
+    _scenario("quadrotor_lite", "spacing", [*POSITIVE, "1e-9"], ["4.8", "1"]),
+    _scenario("quadrotor_lite", "v_init", SPEEDS, ["0", "3"]),
+    # groups, unknown keys and options of the other app
+    Option("policy", ["foo"], ["gnn"]),
+    Option("scenario", ["foo"], ["random_flock", "leaders", "grid_radial", "quadrotor_lite"], names=("scenario/foo",)),
+    Option("comms", ["foo"], ["ideal", "lossy", "bursty", "delayed"]),
+    Option("record", ["foo"], ["all", "sweep", "off"]),
+    Option("+foo", ["1"], []),
+    Option("+trainer.foo", ["1"], []),
+    Option("+scenario.foo", ["1"], []),
+    Option("+policy.foo", ["1"], []),
+    Option("+collector.foo", ["1"], []),
+    Option("trainer.foo", ["1"], []),
+    Option("trainer.lr", ["0.01"], [], app="flockrl-eval", extra=["policy=local_expert"]),
+    Option("collector", ["offline"], [], app="flockrl-eval", extra=["policy=local_expert"]),
+    Option("policy", ["gnn"], [], app="flockrl-eval", names=("checkpoint",)),
+    Option("checkpoint", ["/tmp/flockrl-no-such.pt", "''"], [], app="flockrl-eval"),
+    Option("policy", [], ["local_expert", "global_expert"], app="flockrl-eval"),
+]
+
+
+def option(key: str, app: str = "flockrl-train") -> Option:
+    return next(o for o in OPTIONS if o.key == key and o.app == app)
+
+
+@dataclass
+class Outcome:
+    code: int
+    stderr: str
+    stdout: str = ""
+
+    def named(self, names: tuple[str, ...]) -> bool:
+        """A clear refusal naming one of ``names``: one ``flockrl: error:`` line, or Hydra's message."""
+        if self.code != 2 or "Traceback" in self.stderr:
+            return False
+        lines = [line for line in self.stderr.splitlines() if line.strip() and not line.startswith("\r")]
+        errors = [line for line in lines if line.startswith("flockrl: error:")]
+        if errors:
+            return len(errors) == 1 and any(name.lstrip("+") in errors[0] for name in names)
+        return any(re.search(rf"\b{re.escape(name.lstrip('+'))}\b", self.stderr) for name in names)
+
+    def kind(self, names: tuple[str, ...]) -> str:
+        if "Traceback" in self.stderr:
+            return "traceback"
+        if self.code == 0:
+            return "accepted"
+        if self.named(names):
+            return "named"
+        return "unnamed" if self.code == 2 else f"exit {self.code}"
+
+
+def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
+    """Run ``app`` with ``overrides`` in this process, as its console script would."""
+    from flockrl import cli
+
+    argv = sys.argv
+    sys.argv = [app, *overrides, f"hydra.run.dir={out}"]
+    err, out_text = io.StringIO(), io.StringIO()
+    code = 0
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out_text):
+            (cli.train if app == "flockrl-train" else cli.evaluate)()
+    except SystemExit as stop:
+        code = stop.code if isinstance(stop.code, int) else 1
+    finally:
+        sys.argv = argv
+    return Outcome(code, err.getvalue(), out_text.getvalue())
+
+
+def try_value(opt: Option, value: str, out: Path, archive: Path | None = None) -> Outcome:
+    """``opt`` at ``value`` in a tiny job; ``archive`` (:func:`tiny_archive`) where it needs one."""
+    base = TINY if opt.app == "flockrl-train" else TINY_EVAL
+    overrides = [o.replace("{archive}", str(archive)) for o in [*base, *opt.extra, opt.override(value)]]
+    return run_app(opt.app, overrides, out)
+
+
+def tiny_archive(directory: Path) -> Path:
+    """The archive of a tiny recorded training run (two episodes of five agents), made in ``directory``."""
+    outcome = run_app("flockrl-train", [*TINY, "trainer.episodes=2", "record.enabled=true"], directory)
+    assert outcome.code == 0, outcome.stderr
+    return directory / "archive.mcap"
