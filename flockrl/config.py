@@ -217,7 +217,7 @@ class TrainerConfig:
     buffer_capacity: int = MISSING  # env steps kept in the FIFO replay buffer
     eval_every: int = MISSING  # episodes between the quick evaluations shown on the progress bar
     eval_episodes: int = MISSING  # test episodes of a quick evaluation
-    checkpoint_every: int = MISSING  # episodes between checkpoints (and at the end)
+    checkpoint_every: int = MISSING  # episodes between checkpoints (and at the end, and when stopped)
     resume: str | None = MISSING  # a run directory (or its checkpoint.pt) to continue from
 
     def __post_init__(self):

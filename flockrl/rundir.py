@@ -221,7 +221,7 @@ def start_training(directory: Path, config: dict) -> Continuation:
     if own.is_file():
         data = checkpoint.load(directory, "hydra.run.dir")
         changes = _check_continuation(own, data, config)
-        if data["episode"] == config["trainer"]["episodes"] and (directory / RESULTS).is_file():
+        if _trained(data, config) and (directory / RESULTS).is_file():
             return Continuation(data, directory, here=True, done=True)
         own, data = checkpoint.load_training(directory, "hydra.run.dir")
         _say(own, data, config, changes)
@@ -248,7 +248,7 @@ def _check_continuation(path: Path, data: dict, config: dict) -> dict:
             f"set them back, or give a new hydra.run.dir for a new run"
         )
     episodes = config["trainer"]["episodes"]
-    if episodes < data["episode"]:
+    if config["collector"]["name"] != "offline" and episodes < data["episode"]:
         raise BadInput(
             f"trainer.episodes={episodes} is not allowed: expected >= {data['episode']}, the episodes {path} has "
             f"done already"
@@ -256,9 +256,16 @@ def _check_continuation(path: Path, data: dict, config: dict) -> dict:
     return {k: v for k, v in diffs.items() if k != "trainer.resume"}
 
 
+def _trained(data: dict, config: dict) -> bool:
+    """Whether the checkpoint ends the training (an offline run's ends where its archive does:
+    its results are written only then)."""
+    return config["collector"]["name"] == "offline" or data["episode"] == config["trainer"]["episodes"]
+
+
 def _say(path: Path, data: dict, config: dict, changes: dict) -> None:
     applied = f", applying {_listing(changes)}" if changes else ""
-    print(f"flockrl: continuing {path} from episode {data['episode']} of {config['trainer']['episodes']}{applied}")
+    total = "" if config["collector"]["name"] == "offline" else f" of {config['trainer']['episodes']}"
+    print(f"flockrl: continuing {path} from episode {data['episode']}{total}{applied}")
 
 
 def start_evaluation(directory: Path, config: dict) -> bool:
