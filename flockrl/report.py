@@ -9,6 +9,10 @@ default the swept parameter other than policy.K with the most values) and draws 
 controller: the learned policy once per value of the other swept parameters (GNN K = 1, 2, ...)
 and each expert once (experts do not depend on the policy's parameters; jobs that share an x
 value evaluated them on the same flocks, so their means are averaged).
+
+Training seeds are a sweep axis like any other (``flockrl-train -m seed=0,1,2 policy.K=3,4``):
+jobs that differ only in ``seed`` are one setting, and every cell gives the mean ± std across
+the trainings, with the spread over test flocks beside it in brackets.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from flockrl.errors import BadInput
 from flockrl.plots import plt
 
 POLICY_KEYS = ("policy.",)
+#: The training-seed axis: jobs that differ only in it are one setting, trained several times.
+SEED_KEY = "seed"
 # The experts keep green (global) and red (local); learned controllers never wear those.
 LEARNED_COLOURS = ["tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:cyan", "tab:olive", "tab:gray"]
 
@@ -58,6 +64,35 @@ def _order(value) -> tuple:
     return (0, value, "") if isinstance(value, (int, float)) else (1, 0, _label(value))
 
 
+def over_seeds(jobs: list[dict]) -> list[dict]:
+    """Jobs that differ only in ``seed`` merged into one per setting: per controller, the mean and
+    std across trainings of the mean test cost, and the spread over test flocks (the mean of the
+    per-training std); the training time is the mean."""
+    groups: dict[str, list[dict]] = defaultdict(list)
+    for j in jobs:
+        setting = {k: v for k, v in j["params"].items() if k != SEED_KEY}
+        groups[json.dumps(setting, sort_keys=True)].append(j)
+    merged = []
+    for setting, members in groups.items():
+        controllers = {}
+        for name in dict.fromkeys(c for j in members for c in j["results"]["controllers"]):
+            runs = [j["results"]["controllers"][name] for j in members if name in j["results"]["controllers"]]
+            means = [r["cost_mean"] for r in runs]
+            mean = sum(means) / len(means)
+            std = (sum((m - mean) ** 2 for m in means) / (len(means) - 1)) ** 0.5 if len(means) > 1 else 0.0
+            test = sum(r["cost_std"] for r in runs) / len(runs)
+            controllers[name] = {"cost_mean": mean, "cost_std": std, "test_std": test, "seeds": len(runs)}
+        seconds = [j["results"]["train_seconds"] for j in members if j["results"].get("train_seconds") is not None]
+        results = {"controllers": controllers, "train_seconds": sum(seconds) / len(seconds) if seconds else None}
+        merged.append({"dir": members[0]["dir"], "params": json.loads(setting), "results": results})
+    return merged
+
+
+def _cell(r: dict) -> str:
+    cell = f"{r['cost_mean']:.4g} ± {r['cost_std']:.3g}"
+    return cell + f" [{r['test_std']:.3g}]" if "test_std" in r else cell
+
+
 def table(jobs: list[dict], keys: list[str]) -> tuple[list[str], list[list[str]]]:
     controllers = list(dict.fromkeys(c for j in jobs for c in j["results"]["controllers"]))
     header = keys + [f"{c} cost" for c in controllers] + ["train s"]
@@ -65,7 +100,7 @@ def table(jobs: list[dict], keys: list[str]) -> tuple[list[str], list[list[str]]
     for j in sorted(jobs, key=lambda j: [_order(j["params"].get(k)) for k in keys]):
         res = j["results"]["controllers"]
         cells = [_label(j["params"].get(k, "")) for k in keys]
-        cells += [f"{res[c]['cost_mean']:.4g} ± {res[c]['cost_std']:.3g}" if c in res else "" for c in controllers]
+        cells += [_cell(res[c]) if c in res else "" for c in controllers]
         seconds = j["results"].get("train_seconds")
         cells.append("-" if seconds is None else f"{seconds:.0f}")
         rows.append(cells)
@@ -116,7 +151,7 @@ def wide_table(data) -> list[str]:
     return md
 
 
-def figure(data, path: Path, title: str) -> Path:
+def figure(data, path: Path, title: str, seeded: bool = False) -> Path:
     x_key, categories, lines = data
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     learned = iter(LEARNED_COLOURS)
@@ -134,7 +169,8 @@ def figure(data, path: Path, title: str) -> Path:
         ax.set_xticks(range(len(categories)), categories, rotation=20)
     elif all(float(x).is_integer() for points in lines.values() for x in points):
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # K = 1..4, not 1.5
-    ax.set(xlabel=x_key, ylabel="cost (mean over test episodes)", yscale="log", title=title or f"cost against {x_key}")
+    ylabel = "cost (mean over test episodes)" + (", ± std over training seeds" if seeded else "")
+    ax.set(xlabel=x_key, ylabel=ylabel, yscale="log", title=title or f"cost against {x_key}")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -147,12 +183,21 @@ def report(root: Path, x_key: str | None = None, title: str = "") -> dict:
     if not jobs:
         raise BadInput(f"no results.json under {root}: give a flockrl-train or flockrl-eval (multi)run directory")
     keys = swept(jobs)
+    seeds = len({j["params"].get(SEED_KEY) for j in jobs}) if SEED_KEY in keys else 1
+    if seeds > 1:
+        jobs, keys = over_seeds(jobs), [k for k in keys if k != SEED_KEY]
     if x_key is not None and x_key not in keys:
         raise BadInput(f"--x {x_key!r} is not a swept parameter of {root}; swept: {keys or 'none'}")
     header, rows = table(jobs, keys)
     data = series(jobs, keys, x_key)
     # The figure's view first (cost by x, a column per line), then every job with its parameters.
     md = wide_table(data) + [""] if data and len(keys) > 1 else []
+    if seeds > 1:
+        md += [
+            f"Over {seeds} training seeds: mean ± std across trainings of the mean test cost; in brackets, the "
+            "spread over test flocks (the mean of each training's std over test episodes).",
+            "",
+        ]
     md += ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     md += ["| " + " | ".join(r) + " |" for r in rows]
     (root / "report.md").write_text("\n".join(md) + "\n")
@@ -160,10 +205,10 @@ def report(root: Path, x_key: str | None = None, title: str = "") -> dict:
         writer = csv.writer(f)
         writer.writerow(header)
         writer.writerows(rows)
-    fig = figure(data, root / "report.png", title) if data else None
+    fig = figure(data, root / "report.png", title, seeds > 1) if data else None
     print("\n".join(md))
     print(f"\nwrote {root / 'report.md'}, {root / 'report.csv'}" + (f", {fig}" if fig else ""))
-    return {"jobs": len(jobs), "swept": keys, "figure": fig}
+    return {"jobs": len(jobs), "swept": keys, "seeds": seeds, "figure": fig}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,0 +1,32 @@
+"""flockrl-report over training seeds: one row per setting, mean ± std across trainings."""
+
+import json
+
+from tests.cli import run
+
+
+def write_job(root, job, overrides, costs):
+    (root / str(job) / ".hydra").mkdir(parents=True)
+    (root / str(job) / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    controllers = {name: {"cost_mean": mean, "cost_std": std} for name, (mean, std) in costs.items()}
+    results = {"controllers": controllers, "train_seconds": 10.0 * (job + 1)}
+    (root / str(job) / "results.json").write_text(json.dumps(results))
+
+
+def test_training_seeds_are_aggregated(tmp_path):
+    job = 0
+    for k in (3, 4):
+        for seed, gnn in zip((0, 1, 2), (10.0, 12.0, 14.0)):
+            write_job(
+                tmp_path, job, [f"policy.K={k}", f"seed={seed}"], {"gnn": (gnn + k, 3.0), "global_expert": (5.0, 1.0)}
+            )
+            job += 1
+    run("flockrl-report", str(tmp_path))
+    lines = (tmp_path / "report.md").read_text().splitlines()
+    assert lines[0].startswith("Over 3 training seeds")
+    rows = [line for line in lines if line.startswith("| 3") or line.startswith("| 4")]
+    # K = 3: gnn 13, 15, 17 -> mean 15, std 2; test spread 3; the expert the same every time.
+    assert rows[0] == "| 3 | 15 ± 2 [3] | 5 ± 0 [1] | 20 |"
+    assert rows[1] == "| 4 | 16 ± 2 [3] | 5 ± 0 [1] | 50 |"
+    csv = (tmp_path / "report.csv").read_text().splitlines()
+    assert csv[0] == "policy.K,gnn cost,global_expert cost,train s" and len(csv) == 3
