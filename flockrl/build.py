@@ -90,7 +90,8 @@ class Run:
             raise BadInput(
                 f"policy={p.name} has nothing to train: use policy=gnn, or flockrl-eval policy={p.name} to evaluate it"
             )
-        return AggregationGNN(K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift).to(self.cfg.device)
+        gnn = AggregationGNN(K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift, input_norm=p.input_norm)
+        return gnn.to(self.cfg.device)
 
     def learner(self, policy: AggregationGNN) -> ImitationLearner:
         t = self.cfg.trainer

@@ -17,8 +17,9 @@ from flockrl.errors import BadInput
 from flockrl.policy import AggregationGNN
 
 FORMAT = 2
-#: The architecture keys a checkpoint fixes, as the policy config names them.
-ARCH_KEYS = ("K", "shift", "hidden", "activation")
+#: The architecture keys a checkpoint fixes, as the policy config names them, with the value an
+#: architecture that does not mention one has.
+ARCH_KEYS = {"K": None, "shift": None, "hidden": None, "activation": None, "input_norm": "none"}
 
 
 def save(path: Path, policy: AggregationGNN, config: dict, **state) -> None:
@@ -81,11 +82,11 @@ def _asked(policy_cfg, key: str):
 
 def check_architecture(arch: dict, policy_cfg, path, asked: set[str]) -> None:
     """A checkpoint fixes K, shift, hidden and activation: refuse a config that asks for others."""
-    for key in ARCH_KEYS:
-        want = _asked(policy_cfg, key)
-        if key in asked and want != arch[key]:
+    for key, default in ARCH_KEYS.items():
+        want, held = _asked(policy_cfg, key), arch.get(key, default)
+        if key in asked and want != held:
             raise BadInput(
-                f"checkpoint={str(path)!r} was trained with policy.{key}={arch[key]!r} but "
+                f"checkpoint={str(path)!r} was trained with policy.{key}={held!r} but "
                 f"policy.{key}={want!r} was asked: drop the policy.{key} override or use a "
                 f"checkpoint trained with policy.{key}={want!r}"
             )
@@ -101,7 +102,7 @@ def resolve(path: str, policy_cfg, asked: set[str]) -> Path:
     archs = {f: load(f)["policy"]["arch"] for f in found}
 
     def matches(arch: dict) -> bool:
-        return all(_asked(policy_cfg, k) == arch[k] for k in asked & set(arch))
+        return all(_asked(policy_cfg, k) == arch.get(k, ARCH_KEYS[k]) for k in asked & set(ARCH_KEYS))
 
     chosen = [f for f, arch in archs.items() if matches(arch)]
     if len(chosen) != 1:

@@ -66,6 +66,7 @@ class GNNConfig:
     hidden: list[int] = MISSING  # widths of the MLP's hidden layers
     activation: str = MISSING  # tanh, relu, elu, gelu or silu
     shift: str = MISSING  # the graph shift operator: mean (neighbour average) or sum
+    input_norm: str = MISSING  # what is done to z_i before the MLP: none, running (standardized), symlog
 
 
 @dataclass

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
@@ -18,6 +19,48 @@ from flockrl.errors import BadInput, require
 from flockrl.keys import ACTION, HISTORY, N_FEATURES, Aggregation
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
+INPUT_NORMS = ("none", "running", "symlog")
+
+
+class RunningNorm(nn.Module):
+    """Standardizes each input by the mean and std of every input it has observed.
+
+    The statistics are buffers (they travel in the state_dict, so checkpoints, evaluation and the
+    agent-by-agent runtime apply exactly the same map); :meth:`observe` merges a batch of inputs
+    into them (Chan et al.'s parallel update), :meth:`forward` does not change them.
+    """
+
+    def __init__(self, n_inputs: int, eps: float = 1e-6):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("mean", torch.zeros(n_inputs, dtype=torch.float64))
+        self.register_buffer("m2", torch.zeros(n_inputs, dtype=torch.float64))
+
+    @torch.no_grad()
+    def observe(self, inputs: torch.Tensor) -> None:
+        x = inputs.reshape(-1, self.mean.numel()).to(torch.float64)
+        n, mean = x.shape[0], x.mean(0)
+        if n == 0:
+            return
+        total = self.count + n
+        delta = mean - self.mean
+        self.m2 += ((x - mean) ** 2).sum(0) + delta**2 * self.count * n / total
+        self.mean += delta * n / total
+        self.count.copy_(total)
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        if self.count == 0:
+            return inputs
+        std = (self.m2 / self.count + self.eps).sqrt()
+        return (inputs - self.mean.to(inputs.dtype)) / std.to(inputs.dtype)
+
+
+class SymLog(nn.Module):
+    """sign(x) log(1 + |x|): the features' 1/r^3 and 1/r^2 terms span orders of magnitude."""
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return torch.sign(inputs) * torch.log1p(inputs.abs())
 
 
 class AggregationGNN(TensorDictModuleBase):
@@ -28,6 +71,9 @@ class AggregationGNN(TensorDictModuleBase):
         hidden: widths of the hidden layers (the paper: two of 32).
         activation: one of :data:`ACTIVATIONS` (the paper: tanh).
         shift: the graph shift operator the env builds its history with (``"mean"``, ``"sum"``).
+        input_norm: what is done to z_i before the MLP (the paper: ``"none"``): ``"running"``
+            standardizes each input with the statistics of the training data (:class:`RunningNorm`,
+            fed by :meth:`observe`), ``"symlog"`` compresses it (:class:`SymLog`).
     """
 
     def __init__(
@@ -36,6 +82,7 @@ class AggregationGNN(TensorDictModuleBase):
         hidden: Sequence[int] = (32, 32),
         activation: str = "tanh",
         shift: str = "mean",
+        input_norm: str = "none",
         n_actions: int = 2,
         in_key=HISTORY,
         out_key=ACTION,
@@ -45,10 +92,15 @@ class AggregationGNN(TensorDictModuleBase):
         require(activation in ACTIVATIONS, "activation", activation, f"one of {sorted(ACTIVATIONS)}")
         hidden = list(hidden)
         require(all(isinstance(h, int) and h >= 1 for h in hidden), "hidden", hidden, "a list of layer widths >= 1")
-        self.hidden, self.activation = hidden, activation
+        require(input_norm in INPUT_NORMS, "input_norm", input_norm, f"one of {INPUT_NORMS}")
+        self.hidden, self.activation, self.input_norm = hidden, activation, input_norm
         self.in_keys, self.out_keys = [in_key], [out_key]
+        n_inputs = K * N_FEATURES
+        self.preprocess = {"none": nn.Identity, "running": lambda: RunningNorm(n_inputs), "symlog": SymLog}[
+            input_norm
+        ]()
         self.mlp = MLP(
-            in_features=K * N_FEATURES,
+            in_features=n_inputs,
             out_features=n_actions,
             num_cells=self.hidden,
             activation_class=ACTIVATIONS[activation],
@@ -66,8 +118,14 @@ class AggregationGNN(TensorDictModuleBase):
                 f"{tuple(history.shape)} (K={history.shape[-2]}): build the env with "
                 f"aggregation=policy.aggregation"
             )
-        return tensordict.set(self.out_keys[0], self.mlp(history.flatten(-2)))
+        return tensordict.set(self.out_keys[0], self.mlp(self.preprocess(history.flatten(-2))))
+
+    def observe(self, tensordict: TensorDictBase) -> None:
+        """Let the input statistics see training data (a no-op unless ``input_norm="running"``)."""
+        if isinstance(self.preprocess, RunningNorm):
+            self.preprocess.observe(tensordict.get(self.in_keys[0]).flatten(-2))
 
     def config(self) -> dict:
         """What rebuilds this architecture (stored in checkpoints)."""
-        return {**self.aggregation.as_dict(), "hidden": self.hidden, "activation": self.activation}
+        arch = {**self.aggregation.as_dict(), "hidden": self.hidden, "activation": self.activation}
+        return arch | ({"input_norm": self.input_norm} if self.input_norm != "none" else {})

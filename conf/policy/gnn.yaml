@@ -7,3 +7,4 @@ K: 3
 hidden: [32, 32]
 activation: tanh
 shift: mean
+input_norm: none
