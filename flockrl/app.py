@@ -48,7 +48,7 @@ from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate, evaluate_controller
 from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.imitation import ImitationLearner
-from flockrl.keys import ACTION, EXPERT_ACTED, EXPERT_ACTION, HISTORY, LOCAL_EXPERT_ACTION
+from flockrl.keys import ACTION, EXPERT_ACTED, EXPERT_ACTION, HISTORY, LOCAL_EXPERT_ACTION, ObservationSpec
 from flockrl.policy import AggregationGNN
 from flockrl.scenario import Scenario, make_scenario
 
@@ -212,7 +212,7 @@ def asked_policy_keys() -> set[str]:
 
 # ----------------------------------------------------------------------------- recording
 @contextlib.contextmanager
-def recording(cfg: DictConfig, out: Path, K: int):
+def recording(cfg: DictConfig, out: Path, K: int, shift: str):
     """The run's archive (None with ``record.enabled=false``), completed however the run ends."""
     if not cfg.record.enabled:
         yield None
@@ -223,7 +223,8 @@ def recording(cfg: DictConfig, out: Path, K: int):
         "scenario": scenario.name,
         "seed": cfg.seed,
         "n_agents": scenario.n_agents,
-        "history_length": K,
+        "K": K,
+        "shift": shift,
         "dt": scenario.dt,
         "radius": scenario.radius,
         "expert": cfg.expert.name,
@@ -302,8 +303,7 @@ def evaluation_recorder(archive: ArchiveWriter, cfg: DictConfig, scenario: Scena
         source=f"eval/{name}",
         policy=name,
         label_key=EXPERTS[cfg.expert.name][1],
-        history_length=controllers[name][1],
-        shift=shift,
+        observation=ObservationSpec(controllers[name][1], shift),
         episode_steps=steps,
         expert_acts=name in EXPERT_POLICIES,
     )
@@ -346,7 +346,7 @@ def train(cfg: DictConfig) -> dict:
     )
     quick_env = make_env(cfg, cfg.trainer.eval_episodes, policy.K, cfg.policy.shift, seed=cfg.eval.seed)
     offline = offline_source(cfg, policy.K, label_key) if cfg.collector.name == "offline" else None
-    with recording(cfg, out, policy.K) as archive:
+    with recording(cfg, out, policy.K, cfg.policy.shift) as archive:
         source = offline or dagger_source(cfg, policy, learner, expert_cls(), label_key, archive)
         train_seconds = fit(cfg, policy, learner, quick_env, source, out)
         source.close()
@@ -391,8 +391,7 @@ def dagger_source(cfg: DictConfig, policy, learner, expert, label_key, archive: 
             source="dagger",
             policy=f"mixture:{cfg.expert.name}_expert+gnn",
             label_key=label_key,
-            history_length=policy.K,
-            shift=cfg.policy.shift,
+            observation=ObservationSpec(policy.K, cfg.policy.shift),
             episode_steps=env.max_steps,
         )
     collector = DAggerCollector(
@@ -558,7 +557,7 @@ def evaluate_app(cfg: DictConfig) -> dict:
         name, K, shift = "gnn", policy.K, data["policy"]["shift"]
     else:
         name, policy, K, shift = cfg.policy.name, EXPERT_POLICIES[cfg.policy.name](), 1, "mean"
-    with recording(cfg, out, K) as archive:
+    with recording(cfg, out, K, shift) as archive:
         return run_evaluation(cfg, name, policy, K, shift, out, archive)
 
 

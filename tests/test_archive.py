@@ -1,5 +1,6 @@
 """The MCAP archive: bit-exact round trips, generic readers, crash recovery, damage, filters, the apps."""
 
+import io
 import json
 import resource
 import signal
@@ -8,11 +9,15 @@ import sys
 import warnings
 from collections import Counter
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 import torch
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk
 from mcap_protobuf.decoder import DecoderFactory
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
@@ -21,6 +26,8 @@ from flockrl.archive import (
     ArchiveWriter,
     CorruptArchive,
     archive_info,
+    cli,
+    foxglove,
     iter_episodes,
     load_into_buffer,
     read_archive,
@@ -32,7 +39,8 @@ from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate_controller
 from flockrl.experts import GlobalExpert, LocalExpert
-from flockrl.keys import EXPERT_ACTED, EXPERT_ACTION
+from flockrl.keys import EXPERT_ACTED, EXPERT_ACTION, ObservationSpec
+from flockrl.neighbours import pairs_within
 from flockrl.policy import AggregationGNN
 from tests.cli import BIN, run
 
@@ -53,14 +61,12 @@ RECORDED = [
 
 
 def recorder(writer, env, source="rollout", **kwargs):
-    kwargs = {"expert_acts": True, **kwargs}
+    kwargs = {"expert_acts": True, "observation": ObservationSpec(env.history_length, env.shift), **kwargs}
     return writer.recorder(
         env.scenario,
         source=source,
         policy="global_expert",
         label_key=EXPERT_ACTION,
-        history_length=env.history_length,
-        shift=env.shift,
         episode_steps=env.max_steps,
         **kwargs,
     )
@@ -142,7 +148,7 @@ def test_chunked_evaluation_round_trip(tmp_path):
     costs = -td["next", "agents", "reward"][..., 0, 0].double().sum(-1)
     torch.testing.assert_close(costs.float(), result.costs)
     episodes = [json.loads(m.data) for _, _, m in make_reader(open(path, "rb")).iter_messages([schemas.EPISODES_TOPIC])]
-    assert [e["steps"] for e in episodes] == [150, 150] and episodes[0]["history_length"] == 1
+    assert [e["steps"] for e in episodes] == [150, 150] and (episodes[0]["K"], episodes[0]["shift"]) == (1, "mean")
 
 
 # ----------------------------------------------------------------- generic readers
@@ -167,7 +173,8 @@ def test_a_generic_reader_decodes_every_message_from_the_file_alone(archive):
                 assert len(value.data) == 12 * 10
             if channel.topic == schemas.SCENE_TOPIC:
                 assert [e.id for e in value.entities] == ["flock"]
-                assert len(value.entities[0].lines[0].points) == len(value.entities[0].lines[0].colors) == 20
+                velocities = value.entities[0].lines[0]
+                assert len(velocities.points) == len(velocities.colors) == 20
     steps = 3 * 2 * 8
     shown = steps // 2  # at dt = 10 ms, the 50 Hz view shows every other step
     assert decoded == {
@@ -183,7 +190,18 @@ def test_a_generic_reader_decodes_every_message_from_the_file_alone(archive):
         np.asarray(first_step.position), batches[0][0, 0]["agents", "position"].numpy().ravel()
     )
     np.testing.assert_array_equal(np.asarray(first_step.history), batches[0][0, 0]["agents", "history"].numpy().ravel())
-    assert (first_step.n_agents, first_step.history_length, first_step.step) == (10, 2, 0)
+    assert (first_step.n_agents, first_step.K, first_step.step) == (10, 2, 0)
+
+
+def scene_lines(scene):
+    """The velocity segments ``[V, 2, 2]`` and the link pairs of a decoded SceneUpdate."""
+    velocities, *graph = scene.entities[0].lines
+    tips = torch.tensor([(p.x, p.y) for p in velocities.points], dtype=torch.float32).reshape(-1, 2, 2)
+    pairs = set()
+    if graph:
+        indices = list(graph[0].indices)
+        pairs = set(zip(indices[0::2], indices[1::2]))
+    return tips, pairs, graph
 
 
 def test_links_and_velocities_in_the_scene(archive):
@@ -193,16 +211,37 @@ def test_links_and_velocities_in_the_scene(archive):
         _, _, _, scene = next(reader.iter_decoded_messages([schemas.SCENE_TOPIC]))
     position = batches[0][0, 0]["agents", "position"]
     velocity = batches[0][0, 0]["agents", "velocity"]
-    line = scene.entities[0].lines[0]
-    points = torch.tensor([(p.x, p.y) for p in line.points], dtype=torch.float32)
-    assert torch.equal(points[0::2], position)
-    torch.testing.assert_close(points[1::2], position + schemas.VELOCITY_LINE_SECONDS * velocity)
-    indices = list(line.indices)
-    assert indices[:20] == list(range(20))  # the velocity segments (2i, 2i + 1)
-    pairs = {(i // 2, j // 2) for i, j in zip(indices[20::2], indices[21::2])}
+    tips, pairs, graph = scene_lines(scene)
+    assert torch.equal(tips[:, 0], position)
+    torch.testing.assert_close(tips[:, 1], position + foxglove.VELOCITY_LINE_SECONDS * velocity)
+    points = torch.tensor([(p.x, p.y) for p in graph[0].points], dtype=torch.float32)
+    assert torch.equal(points, position)  # the links index every agent's position
     close = torch.cdist(position, position) < 1.0
     expected = {(i, j) for i, j in close.triu(1).nonzero().tolist()}
     assert pairs == expected and len(pairs) > 0
+
+
+def test_a_large_flock_shows_every_agent_and_the_lines_of_a_subset(tmp_path):
+    """Above VIEW_MAX_AGENTS the scene draws every k-th agent's velocity and links; the training topic is whole."""
+    n = 2 * foxglove.VIEW_MAX_AGENTS + 1  # k = 3
+    env = FlockingEnv(num_envs=1, n_agents=n, max_steps=2, history_length=1, seed=0)
+    path = tmp_path / "large.mcap"
+    with ArchiveWriter(path, view_hz=0) as writer:
+        batch = recorder(writer, env)(env.rollout(2, GlobalExpert()))
+    position, velocity = batch[0, 1]["agents", "position"], batch[0, 1]["agents", "velocity"]
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        decoded = list(reader.iter_decoded_messages([schemas.AGENTS_TOPIC, schemas.SCENE_TOPIC]))
+    scene = [m for _, c, _, m in decoded if c.topic == schemas.SCENE_TOPIC][1]
+    cloud = [m for _, c, _, m in decoded if c.topic == schemas.AGENTS_TOPIC][1]
+    assert len(cloud.data) == 12 * n
+    tips, pairs, _ = scene_lines(scene)
+    assert torch.equal(tips[:, 0], position[::3])
+    _, i, j, _ = pairs_within(position, env.radius)
+    every_link = set(zip(i.tolist(), j.tolist()))
+    assert pairs == {(a, b) for a, b in every_link if a % 3 == 0 or b % 3 == 0} and 0 < len(pairs) < len(every_link)
+    td = read_archive(path)
+    assert torch.equal(td["agents", "velocity"][0, 1], velocity)
 
 
 def test_pymcap_cli_doctor_finds_no_errors(archive):
@@ -237,11 +276,11 @@ import sys
 from flockrl.archive import ArchiveWriter
 from flockrl.env import FlockingEnv
 from flockrl.experts import GlobalExpert
-from flockrl.keys import EXPERT_ACTION
+from flockrl.keys import EXPERT_ACTION, ObservationSpec
 env = FlockingEnv(num_envs=2, n_agents=10, max_steps=8, history_length=2, seed=7)
 writer = ArchiveWriter(sys.argv[1])
 record = writer.recorder(env.scenario, source="child", policy="global_expert", label_key=EXPERT_ACTION,
-                         history_length=2, shift="mean", episode_steps=8, expert_acts=True)
+                         observation=ObservationSpec(2, "mean"), episode_steps=8, expert_acts=True)
 rounds = 0
 while True:
     record(env.rollout(8, GlobalExpert()))
@@ -277,61 +316,214 @@ def read_quietly(path):
         return list(iter_episodes(path))
 
 
-def test_truncated_files_give_their_complete_episodes(archive, tmp_path):
-    path, batches = archive
+@dataclass
+class Layout:
+    """Where an intact file's chunks lie and which episodes each holds messages of (read with mcap's own code)."""
+
+    chunks: list[tuple[int, int, set[int]]]  # [start, end), episode numbers
+    summary_start: int
+    size: int
+
+    def intact(self, damaged=(), cut=None) -> set[int]:
+        """The episodes none of whose chunks meet ``damaged`` (``[(lo, hi)]``) or lie past ``cut``.
+
+        Bytes 9..25 of a chunk (its message time range) are not covered by its CRC and not used.
+        Without the summary (cut, or damage in it) the first chunk holds every channel definition.
+        """
+        everything = set().union(*(episodes for *_, episodes in self.chunks))
+        lost, first_lost = set(), False
+        for k, (start, end, episodes) in enumerate(self.chunks):
+            meets = any(lo < end and hi > start and not (start + 9 <= lo and hi <= start + 25) for lo, hi in damaged)
+            if meets or (cut is not None and end > cut):
+                lost |= episodes
+                first_lost |= k == 0
+        forward = cut is not None or any(hi > self.summary_start for _, hi in damaged)
+        return set() if forward and first_lost else everything - lost
+
+
+def layout(path) -> Layout:
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    topics = {c.id: c.topic for c in summary.channels.values()}
+    chunks = []
+    for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        start, end = index.chunk_start_offset, index.chunk_start_offset + index.chunk_length
+        chunk = Chunk.read(ReadDataStream(io.BytesIO(data[start + 9 : end])))
+        episodes = set()
+        for m in breakup_chunk(chunk, validate_crc=True):
+            if isinstance(m, Message) and topics[m.channel_id] == schemas.TRAINING_TOPIC:
+                episodes.add(schemas.WireTrainingStep.FromString(m.data).episode)
+            elif isinstance(m, Message):
+                episodes.add(json.loads(m.data)["episode"])
+        chunks.append((start, end, episodes))
+    summary_start = int.from_bytes(data[-8 - 29 + 9 : -8 - 29 + 17], "little")
+    return Layout(chunks, summary_start, len(data))
+
+
+@pytest.fixture(scope="module")
+def forty(tmp_path_factory):
+    """40 episodes recorded in halves (as the chunked evaluation does) into small chunks: chunks hold
+    parts of one or two episodes. Returns the path, the episodes read back by number, the layout."""
+    path = tmp_path_factory.mktemp("forty") / "forty.mcap"
+    env = FlockingEnv(num_envs=2, n_agents=6, max_steps=6, history_length=2, seed=3)
+    with ArchiveWriter(path, topics="training", chunk_size=1500, config_yaml="seed: 3\n") as writer:
+        record = recorder(writer, env)
+        for _ in range(20):
+            batch = env.rollout(6, GlobalExpert())
+            record(batch[:, :3])
+            record(batch[:, 3:])
+    episodes = {int(e["episode"][0, 0]): e for e in iter_episodes(path)}
+    assert sorted(episodes) == list(range(40))
+    return path, episodes, layout(path)
+
+
+def flipped(data: bytes, *ranges) -> bytes:
+    out = bytearray(data)
+    for lo, hi in ranges:
+        out[lo:hi] = bytes(b ^ 0xFF for b in out[lo:hi])
+    return bytes(out)
+
+
+def assert_recovers_exactly(path, reference: dict, expected: set[int]):
+    """The episodes read from ``path`` are exactly ``expected``, each bit for bit as in ``reference``."""
+    with deadline(30):
+        got = {int(e["episode"][0, 0]): e for e in read_quietly(path)}
+    assert set(got) == expected
+    for number, episode in got.items():
+        want = reference[number]
+        assert set(episode.keys(True, True)) == set(want.keys(True, True))
+        for key in want.keys(True, True):
+            assert torch.equal(episode[key], want[key]), (number, key)
+
+
+def test_damage_anywhere_costs_only_the_chunks_it_touches(forty, tmp_path):
+    path, reference, lay = forty
+    data = path.read_bytes()
+    size, middle = len(data), len(data) // 2
+    data_end = lay.summary_start - 13
+    chunk = lay.chunks[10]
+    cases = {
+        "start": [(0, 64)],
+        "middle": [(middle, middle + 64)],
+        "end of the data": [(data_end - 64, data_end)],
+        "summary": [(lay.summary_start + 40, lay.summary_start + 104)],
+        "footer": [(size - 64, size)],
+        "a byte in a chunk": [((chunk[0] + chunk[1]) // 2, (chunk[0] + chunk[1]) // 2 + 1)],
+        "two places": [(size // 4, size // 4 + 64), (3 * size // 4, 3 * size // 4 + 64)],
+    }
+    bad = tmp_path / "bad.mcap"
+    for name, ranges in cases.items():
+        bad.write_bytes(flipped(data, *ranges))
+        expected = lay.intact(ranges)
+        assert_recovers_exactly(bad, reference, expected)
+        lost = set(range(40)) - expected
+        (info,) = archive_info(bad)
+        assert info.episodes == len(expected) and set(info.damaged) <= lost, name
+        if lost and max(lost) < max(expected):  # a gap in the numbers: each lost episode is named
+            assert set(info.damaged) == lost, name
+            with pytest.warns(ArchiveDamageWarning, match=f"damaged episodes: {len(lost)}: .*{min(lost)} \\("):
+                list(iter_episodes(bad))
+        with pytest.raises(CorruptArchive):
+            list(iter_episodes(bad, strict=True))
+    # what the brief measured: 64 bytes in the middle of a 40-episode archive cost one or two episodes
+    assert len(lay.intact(cases["middle"])) >= 38
+
+
+def test_truncated_files_give_every_episode_before_the_cut(forty, tmp_path):
+    path, reference, lay = forty
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
-    counts = []
-    for size in np.linspace(0, len(data) - 1, 40).astype(int):
+    for size in np.linspace(0, len(data) - 1, 30).astype(int):
         cut.write_bytes(data[:size])
-        with deadline(30):
-            try:
-                episodes = read_quietly(cut)
-            except CorruptArchive as err:
-                assert size < 64 and "is not an MCAP archive" in str(err)
-                continue
-            assert_same_episodes(episodes, batches)
-            counts.append(len(episodes))
-            assert validate_archive(cut)[0].problems
-    assert counts == sorted(counts) and counts[-1] >= 4 and counts[0] == 0
+        try:
+            assert_recovers_exactly(cut, reference, lay.intact(cut=size))
+        except CorruptArchive as err:
+            assert size < 8 and "is not an MCAP archive" in str(err)
+            continue
+        assert validate_archive(cut)[0].problems
+    # cut, and damaged before the cut: the forward scan resynchronises on the next intact chunk
+    size = int(0.7 * len(data))
+    damage = [(len(data) // 3, len(data) // 3 + 64)]
+    cut.write_bytes(flipped(data, *damage)[:size])
+    expected = lay.intact(damage, cut=size)
+    assert_recovers_exactly(cut, reference, expected)
+    assert len(expected) >= 24
 
 
-def test_corrupted_files_give_a_clear_error_or_a_prefix(archive, tmp_path):
-    path, batches = archive
+def test_random_flipped_bytes_cost_only_their_chunk(forty, tmp_path):
+    path, reference, lay = forty
     data = path.read_bytes()
     bad = tmp_path / "bad.mcap"
     rng = np.random.default_rng(0)
-    damaged = []
-    for offset in [*rng.integers(0, len(data), 40), 9, 17]:
-        corrupted = bytearray(data)
-        corrupted[offset] ^= 0xFF
-        bad.write_bytes(bytes(corrupted))
-        with deadline(30):
-            try:
-                episodes = read_quietly(bad)
-            except BadInput as err:
-                assert "not an MCAP archive" in str(err)
-                continue
-            assert_same_episodes(episodes, batches)
-            damaged.append(len(episodes) < 6)
-    assert any(damaged)
-    # A length field claiming far more than the file holds: damage, not a MemoryError.
-    huge = bytearray(data)
-    first_record = 8  # after the magic: opcode (1 byte), then the length (8 bytes)
-    huge[first_record + 1 : first_record + 9] = (2**62).to_bytes(8, "little")
+    for offset in [*rng.integers(0, len(data), 40).tolist(), 9, 17]:
+        bad.write_bytes(flipped(data, (offset, offset + 1)))
+        assert_recovers_exactly(bad, reference, lay.intact([(offset, offset + 1)]))
+
+
+def test_a_length_beyond_the_file_is_damage_not_a_huge_read(forty, tmp_path):
+    path, reference, lay = forty
+    huge = bytearray(path.read_bytes())
+    huge[9:17] = (2**62).to_bytes(8, "little")  # the header record's length
+    bad = tmp_path / "huge.mcap"
     bad.write_bytes(bytes(huge))
-    with deadline(30), pytest.raises(CorruptArchive, match="exceeds limit|needs"):
+    assert_recovers_exactly(bad, reference, set(range(40)))  # through the summary's chunk index
+    with deadline(30), pytest.raises(CorruptArchive, match="its header: a record needs"):
         list(iter_episodes(bad, strict=True))
+    bad.write_bytes(bytes(huge[: lay.summary_start]))  # and front to back: resynchronised after the header
+    assert_recovers_exactly(bad, reference, set(range(40)))
 
 
 def test_not_an_archive(tmp_path):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"hello, this is not mcap at all" * 10)
-    with pytest.raises(CorruptArchive, match="is not an MCAP archive"):
+    with pytest.raises(BadInput, match="is not an MCAP archive"):
+        read_archive(junk, strict=True)
+    with pytest.warns(ArchiveDamageWarning, match="is not an MCAP archive"), pytest.raises(BadInput, match="no intact"):
         read_archive(junk)
     (tmp_path / "empty").mkdir()
     with pytest.raises(BadInput, match="no .mcap file"):
         read_archive(tmp_path / "empty")
+
+
+def archive_cli(capsys, *args) -> tuple[int, str]:
+    """``flockrl-archive ARGS`` in this process: exit status and stdout."""
+    with pytest.raises(SystemExit) as exit:
+        cli.main([str(a) for a in args])
+    return exit.value.code, capsys.readouterr().out
+
+
+def test_a_folder_with_a_bad_file_is_read_file_by_file(forty, tmp_path, capsys):
+    path, reference, lay = forty
+    data = path.read_bytes()
+    (tmp_path / "a_good.mcap").write_bytes(data)
+    (tmp_path / "b_junk.mcap").write_bytes(b"not an archive" * 20)
+    damage = [(len(data) // 2, len(data) // 2 + 64)]
+    (tmp_path / "c_damaged.mcap").write_bytes(flipped(data, *damage))
+    with pytest.warns(ArchiveDamageWarning) as caught:
+        episodes = list(iter_episodes(tmp_path))
+    assert len(episodes) == 40 + len(lay.intact(damage))
+    messages = [str(w.message) for w in caught]
+    assert any("b_junk.mcap: cannot be read" in m for m in messages)
+    assert any("c_damaged.mcap" in m and "damaged episodes" in m for m in messages)
+    code, info = archive_cli(capsys, "info", tmp_path)
+    assert code == 1 and "b_junk.mcap: 0.00 MB, cannot be read" in info
+    assert f"episodes: {len(lay.intact(damage))} (rollout" in info and "damaged episodes" in info
+    assert "total: 3 files" in info and "1 files cannot be read" in info
+    code, valid = archive_cli(capsys, "validate", tmp_path)
+    assert code == 1 and "a_good.mcap: OK (40 episodes)" in valid
+    assert "b_junk.mcap: INVALID" in valid and "c_damaged.mcap: INVALID" in valid
+
+
+def test_validate_finds_damage_that_costs_no_episode(forty, tmp_path):
+    path, reference, lay = forty
+    data = path.read_bytes()
+    end_of_first_chunk = lay.chunks[0][1]
+    bad = tmp_path / "index.mcap"
+    bad.write_bytes(flipped(data, (end_of_first_chunk + 2, end_of_first_chunk + 3)))  # a message index
+    assert_recovers_exactly(bad, reference, set(range(40)))
+    (result,) = validate_archive(bad)
+    assert any("data section's CRC does not check" in p for p in result.problems)
 
 
 # ---------------------------------------------------------------- filters, buffers
@@ -346,17 +538,19 @@ def test_filters_folders_and_replay_buffers(archive, tmp_path):
     assert len(list(iter_episodes(folder, scenario="leaders"))) == 2
     assert len(list(iter_episodes(folder, source=["nothing"]))) == 0
     starts = [
-        json.loads(m.data)["start_ns"]
+        schemas.time_ns(json.loads(m.data)["start_time"])
         for _, _, m in make_reader(open(path, "rb")).iter_messages([schemas.EPISODES_TOPIC])
     ]
     window = read_archive(path, time_range=(starts[2], starts[4]))
     assert window["episode"][:, 0, 0].tolist() == [2, 3]
-    with pytest.raises(BadInput, match="differ in length, N or keys"):
+    with pytest.raises(BadInput, match="of 2 kinds.*scenario='leaders'.*e.g. with scenario="):
         read_archive(folder)  # leaders carry an extra agent key
     buffer = ReplayBuffer(storage=LazyTensorStorage(1000))
     keys = [("agents", "history"), ("agents", "expert_action")]
     assert load_into_buffer(path, buffer, keys=keys, episodes=range(3)) == 24 and len(buffer) == 24
     assert set(buffer.sample(4).keys(True, True)) == set(keys)
+    with pytest.raises(BadInput, match="have no \\[\\('agents', 'local_expert_action'\\)\\]"):
+        read_archive(path, keys=[("agents", "local_expert_action")])
     with pytest.raises(BadInput, match="time_range"):
         read_archive(path, time_range=(5, 1))
 
@@ -388,8 +582,54 @@ def test_recorder_refuses_what_it_cannot_record_exactly(tmp_path):
             recorder(writer, env, expert_acts=None)(batch)
         with pytest.raises(BadInput, match="float32"):
             recorder(writer, env)(batch.apply(lambda t: t.double() if t.is_floating_point() else t))
+        with pytest.raises(BadInput, match="history has 1 slots of 6 features.*K=3"):
+            recorder(writer, env, observation=ObservationSpec(3, "mean"))(batch)
+        with pytest.raises(BadInput, match="observation=3 is not allowed: expected a flockrl.keys.ObservationSpec"):
+            recorder(writer, env, observation=3)
     with pytest.raises(BadInput, match="closed"):
         recorder(writer, env)(batch)
+
+
+def test_json_times_are_exact_in_javascript(archive):
+    """No JSON number in the archive exceeds 2^53 (JavaScript readers round those); times are {sec, nsec}."""
+    path, _ = archive
+
+    def numbers(value):
+        if isinstance(value, dict):
+            return [n for v in value.values() for n in numbers(v)]
+        return [value] if isinstance(value, (int, float)) and not isinstance(value, bool) else []
+
+    first_log_time = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic == schemas.TRAINING_TOPIC:
+                step = schemas.WireTrainingStep.FromString(message.data)
+                first_log_time.setdefault(step.episode, message.log_time)
+            if channel.message_encoding == "json":
+                value = json.loads(message.data)
+                assert all(abs(n) < 2**53 for n in numbers(value)), value
+                assert all(abs(n) < 2**53 for n in numbers(json.loads(schema.data))), schema.name
+                if channel.topic == schemas.EPISODES_TOPIC:
+                    assert set(value["start_time"]) == {"sec", "nsec"} and 0 <= value["start_time"]["nsec"] < 10**9
+                    assert schemas.time_ns(value["start_time"]) == first_log_time[value["episode"]]
+    assert first_log_time[0] > 2**53  # the times this guards are real
+
+
+def test_reading_a_training_run_whole_names_its_kinds_of_episodes(tmp_path):
+    """DAgger episodes at K=3 beside expert test episodes at K=1: a clear error, and the filter to use."""
+    path = tmp_path / "run.mcap"
+    dagger = FlockingEnv(num_envs=2, n_agents=6, max_steps=4, history_length=3, seed=0)
+    expert = FlockingEnv(num_envs=1, n_agents=6, max_steps=4, history_length=1, seed=1)
+    with ArchiveWriter(path, topics="training") as writer:
+        recorder(writer, dagger, source="dagger")(dagger.rollout(4, GlobalExpert()))
+        recorder(writer, expert, source="eval/global_expert")(expert.rollout(4, GlobalExpert()))
+    with pytest.raises(BadInput) as err:
+        read_archive(path)
+    message = str(err.value)
+    assert "of 2 kinds" in message and "e.g. with source='dagger'" in message
+    assert "source='dagger' scenario='random_flock' K=3 N=6 length 4 (2 episodes)" in message
+    assert "source='eval/global_expert' scenario='random_flock' K=1 N=6 length 4 (1 episodes)" in message
+    assert read_archive(path, source="dagger")["agents", "history"].shape == (2, 4, 6, 3, 6)
 
 
 # --------------------------------------------------------------------------- apps

@@ -1,7 +1,9 @@
 """What an archive holds (``archive_info``) and whether it is sound (``validate_archive``).
 
-Both read every file front to back, so they work on files cut short by a killed run too, and
-say what can be recovered from them.
+Both read every file the way the reader does (every intact chunk, whatever the damage), so they
+work on files cut short by a killed run or damaged too, and say what can be recovered from them.
+A folder is checked file by file: a file that cannot be read at all is reported as such, and the
+others are checked.
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ from pathlib import Path
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_protobuf.decoder import DecoderFactory
 
-from flockrl.archive import schemas
-from flockrl.archive.reader import Filters, ScanReport, archive_files, file_episodes, scan
+from flockrl.archive.reader import EpisodeReport, Filters, archive_files, file_episodes
+from flockrl.archive.scan import CorruptArchive, ScanReport, data_section_crc_checks
 
 
 @dataclass
@@ -23,33 +25,42 @@ class FileInfo:
     path: Path
     size: int
     state: str
-    episodes: int = 0
-    steps: int = 0  # env steps of the complete episodes
+    readable: bool = True  # False: not an archive, or no access (``state`` says which)
+    episodes: int = 0  # intact episodes (all their steps and their record read)
+    steps: int = 0  # env steps of the intact episodes
     agent_steps: int = 0
-    partial_steps: int = 0  # steps of episodes cut off before their end
-    sources: Counter = field(default_factory=Counter)  # episodes per source
-    scenarios: Counter = field(default_factory=Counter)  # episodes per scenario
-    topics: Counter = field(default_factory=Counter)  # messages per topic
+    partial_steps: int = 0  # steps of episodes that never ended
+    damaged: dict[int, str] = field(default_factory=dict)  # episode number -> why it cannot be read
+    sources: Counter = field(default_factory=Counter)  # intact episodes per source
+    scenarios: Counter = field(default_factory=Counter)  # intact episodes per scenario
+    topics: Counter = field(default_factory=Counter)  # messages read, per topic
     start_ns: int | None = None
     end_ns: int | None = None
     metadata: dict[str, str] = field(default_factory=dict)
 
 
+def _unreadable(err: Exception) -> str:
+    return f"cannot be read: {err.strerror if isinstance(err, OSError) else err}"
+
+
 def file_info(path: Path) -> FileInfo:
-    report = ScanReport(path, path.stat().st_size)
-    info = FileInfo(path, report.size, "")
-    for topic, message in scan(path, report):
-        if topic == schemas.EPISODES_TOPIC:
-            record = json.loads(message.data)
+    info = FileInfo(path, 0, "")
+    try:
+        report = EpisodeReport(ScanReport(path, path.stat().st_size))
+        info.size = report.scan.size
+        for record, _ in file_episodes(path, Filters(), report, fields=set()):  # counts: no tensor decoded
             info.episodes += 1
             info.steps += record["steps"]
             info.agent_steps += record["steps"] * record["n_agents"]
             info.sources[record["source"]] += 1
             info.scenarios[record["scenario"]] += 1
-    info.state, info.topics = report.state, report.topics
-    info.partial_steps = report.topics[schemas.TRAINING_TOPIC] - info.steps
-    info.start_ns, info.end_ns = report.start_ns, report.end_ns
-    info.metadata = report.metadata.get("flockrl", {})
+    except (CorruptArchive, OSError) as err:
+        info.state, info.readable = _unreadable(err), False
+        return info
+    info.state = report.scan.state
+    info.topics, info.damaged, info.partial_steps = report.scan.topics, report.damaged, report.partial_steps
+    info.start_ns, info.end_ns = report.scan.start_ns, report.scan.end_ns
+    info.metadata = report.scan.metadata.get("flockrl", {})
     return info
 
 
@@ -61,7 +72,7 @@ def archive_info(path: str | Path) -> list[FileInfo]:
 @dataclass
 class Validation:
     path: Path
-    episodes: int = 0  # complete episodes that read back whole
+    episodes: int = 0  # intact episodes, read back whole
     problems: list[str] = field(default_factory=list)
 
 
@@ -96,20 +107,28 @@ class _GenericDecoder:
 
 
 def validate_file(path: Path) -> Validation:
-    report = ScanReport(path, path.stat().st_size)
     result = Validation(path)
-    decode = _GenericDecoder(report)
-    for _ in file_episodes(path, Filters(), report, each_message=decode):
-        result.episodes += 1
+    try:
+        report = EpisodeReport(ScanReport(path, path.stat().st_size))
+        decode = _GenericDecoder(report.scan)
+        for _ in file_episodes(path, Filters(), report, each_message=decode):
+            result.episodes += 1
+        crc = data_section_crc_checks(path, report.scan)
+    except (CorruptArchive, OSError) as err:
+        result.problems.append(_unreadable(err))
+        return result
+    scan = report.scan
     result.problems += decode.problems()
-    if not report.complete:
-        result.problems.append(f"{report.state}; {result.episodes} complete episodes can be recovered")
-    elif report.statistics is not None and report.statistics.message_count != sum(report.topics.values()):
-        counted, held = report.statistics.message_count, sum(report.topics.values())
+    if not report.sound:
+        result.problems.append(f"{report.describe()}: {result.episodes} intact episodes can be recovered")
+    elif scan.statistics is not None and scan.statistics.message_count != sum(scan.topics.values()):
+        counted, held = scan.statistics.message_count, sum(scan.topics.values())
         result.problems.append(f"the summary counts {counted} messages, the file holds {held}")
+    if crc is False and scan.complete:
+        result.problems.append("the data section's CRC does not check: bytes outside the chunks are damaged")
     if report.partial_steps:
         result.problems.append(f"{report.partial_steps} training steps belong to episodes that never ended")
-    if "flockrl" not in report.metadata:
+    if "flockrl" not in scan.metadata:
         result.problems.append("no 'flockrl' metadata record: not written by flockrl")
     return result
 

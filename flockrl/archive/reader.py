@@ -1,10 +1,10 @@
-"""Reading archives back: episodes as TensorDicts, into a replay buffer, summaries, validation.
+"""Reading archives back: episodes as TensorDicts, into a replay buffer, with filters.
 
-Files are read front to back, record by record, never trusting a length field beyond the end of
-the file, with every chunk's CRC checked before any of its messages is used. A file cut short (a
-killed run) or damaged is therefore read up to the first bad byte: the episodes completed before
-it (those with their episode record) are returned, with an :class:`ArchiveDamageWarning` saying
-what was lost, or with ``strict=True`` a :class:`CorruptArchive` error. Nothing is guessed.
+The messages come from :func:`flockrl.archive.scan.scan`, which reads every intact chunk of a
+file wherever it is damaged. An episode is returned when all of its steps and its episode record
+were read intact (bit for bit what was collected); the damaged ones are named, with why, in an
+:class:`ArchiveDamageWarning` or, with ``strict=True``, a :class:`CorruptArchive` error. A folder
+is read file by file: a file that cannot be read is reported and the others are read.
 
 An episode comes back as a TensorDict ``[T]`` laid out like a TorchRL collector's batch:
 ``("agents", "position" | "velocity" | "action" | <label> | "history" | <extra state>)``,
@@ -16,158 +16,56 @@ observation is the history's slot 0.
 from __future__ import annotations
 
 import json
-import struct
 import warnings
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-import zstandard
 from google.protobuf.message import DecodeError
-from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Chunk, DataEnd, Message, Metadata, Schema, Statistics
-from mcap.stream_reader import StreamReader, breakup_chunk
 from tensordict import TensorDict
 
 from flockrl.archive import schemas
+from flockrl.archive.scan import SUMMARY_MISSING, CorruptArchive, ScanReport, scan
 from flockrl.errors import BadInput
+from flockrl.keys import ACTION, GROUP, HISTORY, N_FEATURES, POSITION, REWARD, VELOCITY
 
-#: No chunk this writer makes comes near this; a larger claimed size is corruption, not data.
-MAX_CHUNK_BYTES = 2**30
-#: What a damaged record or message can raise while it is parsed.
-_DAMAGE = (McapError, ValueError, struct.error, zstandard.ZstdError, DecodeError, EOFError, KeyError)
-
-
-SUMMARY_MISSING = "the file ends without its summary"
-
-
-class CorruptArchive(BadInput):
-    """An archive that cannot be read (in ``strict`` mode: one that cannot be read to its end)."""
+__all__ = ["ArchiveDamageWarning", "CorruptArchive", "iter_episodes", "load_into_buffer", "read_archive"]
 
 
 class ArchiveDamageWarning(UserWarning):
-    """An archive read up to damage or a cut: what came before it is returned, the rest is lost."""
-
-
-class _Damage(Exception):
-    def __init__(self, offset: int, what: str):
-        super().__init__(f"{what} (at byte {offset})")
-        self.offset = offset
-
-
-class _BoundedFile:
-    """A file whose reads may not run past its end: a corrupt length fails here, as damage,
-    instead of as a huge allocation."""
-
-    def __init__(self, file, size: int):
-        self.file, self.size, self.position = file, size, 0
-
-    def read(self, n: int) -> bytes:
-        left = self.size - self.position
-        if n > left:
-            raise _Damage(
-                self.position, f"a record needs {n} bytes but only {left} are left" if left else SUMMARY_MISSING
-            )
-        data = self.file.read(n)
-        self.position += len(data)
-        return data
+    """A damaged or cut archive: its intact episodes are returned, the damaged ones named."""
 
 
 @dataclass
-class ScanReport:
-    """What a front-to-back read of one file found, besides its messages."""
+class EpisodeReport:
+    """What reading one file's episodes found, besides the episodes."""
 
-    path: Path
-    size: int
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    attachments: dict[str, bytes] = field(default_factory=dict)
-    topics: Counter = field(default_factory=Counter)
-    schemas: dict[str, Schema] = field(default_factory=dict)  # topic -> schema
-    encodings: dict[str, str] = field(default_factory=dict)  # topic -> message encoding
-    statistics: Statistics | None = None
-    data_end: bool = False  # the data section was read to its end
-    complete: bool = False  # ... and the summary and footer too
-    damage: str | None = None
-    start_ns: int | None = None
-    end_ns: int | None = None
-    partial_steps: int = 0  # training steps of episodes with no episode record (cut off)
+    scan: ScanReport
+    damaged: dict[int, str] = field(default_factory=dict)  # episode number -> why it is not returned
+    lost_unnumbered: int = 0  # episodes the summary counts that were lost whole after the last one seen
+    partial_steps: int = 0  # training steps of episodes that never ended (no damage: the recording stopped)
+    problems: list[str] = field(default_factory=list)  # messages that passed their CRC but do not decode
 
     @property
-    def state(self) -> str:
-        if self.complete:
-            return "complete"
-        if self.data_end:
-            return f"all data read, summary unreadable: {self.damage}"
-        return f"read up to damage or a cut: {self.damage}"
+    def sound(self) -> bool:
+        return self.scan.complete and not self.damaged and not self.lost_unnumbered and not self.problems
+
+    def describe(self) -> str:
+        parts = [self.scan.state] if not self.scan.complete else []
+        if self.damaged:
+            listed = [f"{n} ({why})" for n, why in sorted(self.damaged.items())]
+            more = f", and {len(listed) - 8} more" if len(listed) > 8 else ""
+            parts.append(f"damaged episodes: {len(listed)}: " + ", ".join(listed[:8]) + more)
+        if self.lost_unnumbered:
+            parts.append(f"{self.lost_unnumbered} more episodes lost whole after the last one read")
+        parts += self.problems
+        return f"{self.scan.path}: " + "; ".join(parts) + "; every other episode was read"
 
 
-def _check_chunk(chunk: Chunk) -> None:
-    if chunk.compression not in ("zstd", "lz4", ""):
-        raise McapError(f"chunk with unknown compression {chunk.compression!r}")
-    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
-        raise McapError(f"chunk claims {chunk.uncompressed_size} uncompressed bytes")
-    if chunk.compression == "zstd" and zstandard.frame_content_size(chunk.data) != chunk.uncompressed_size:
-        raise McapError("chunk's zstd frame does not hold the size its header claims")
-
-
-def _describe(err: BaseException) -> str:
-    if isinstance(err, _Damage):
-        return str(err)
-    return f"{type(err).__name__}: {err}"
-
-
-def scan(path: Path, report: ScanReport) -> Iterator[tuple[str, Message]]:
-    """Every readable message of one file as ``(topic, message)``, in file order.
-
-    Stops at the first damage and notes it in ``report``; only a file that is not an MCAP
-    archive at all raises (:class:`CorruptArchive`).
-    """
-    with open(path, "rb") as file:
-        stream = _BoundedFile(file, report.size)
-        reader = StreamReader(stream, emit_chunks=True, validate_crcs=True, record_size_limit=report.size)
-        channels: dict[int, Channel] = {}
-        chunk_schemas: dict[int, Schema] = {}
-        try:
-            for record in reader.records:
-                if report.data_end:  # the summary only repeats what the data section said, and counts it
-                    if isinstance(record, Statistics):
-                        report.statistics = record
-                    continue
-                if isinstance(record, Chunk):
-                    _check_chunk(record)
-                    inner = breakup_chunk(record, validate_crc=True)
-                else:
-                    inner = [record]
-                for r in inner:
-                    if isinstance(r, Schema):
-                        chunk_schemas[r.id] = r
-                    elif isinstance(r, Channel):
-                        channels[r.id] = r
-                        report.encodings[r.topic] = r.message_encoding
-                        report.schemas[r.topic] = chunk_schemas.get(r.schema_id)
-                    elif isinstance(r, Message):
-                        topic = channels[r.channel_id].topic
-                        report.topics[topic] += 1
-                        report.start_ns = r.log_time if report.start_ns is None else min(report.start_ns, r.log_time)
-                        report.end_ns = r.log_time if report.end_ns is None else max(report.end_ns, r.log_time)
-                        yield topic, r
-                    elif isinstance(r, Metadata):
-                        report.metadata[r.name] = dict(r.metadata)
-                    elif isinstance(r, Attachment):
-                        report.attachments[r.name] = r.data
-                    elif isinstance(r, DataEnd):
-                        report.data_end = True
-            report.complete = True  # the reader stops only after the footer and the closing magic
-        except _DAMAGE + (_Damage,) as err:
-            if stream.position <= 8 and not channels:
-                raise CorruptArchive(f"{path} is not an MCAP archive ({_describe(err)})") from None
-            report.damage = _describe(err)
-
-
-# --------------------------------------------------------------------------- episodes
+# ---------------------------------------------------------------------------- filters
 @dataclass
 class Filters:
     """Which episodes to read: any of episode numbers, scenarios, sources, a log-time range (ns)."""
@@ -186,12 +84,18 @@ class Filters:
                 f"time_range={self.time_range!r} is not allowed: expected (start_ns, end_ns) with start <= end"
             )
 
+    def keep_number(self, number: int) -> bool:
+        return self.episodes is None or number in self.episodes
+
     def keep(self, record: dict) -> bool:
         return (
-            (self.episodes is None or record["episode"] in self.episodes)
+            self.keep_number(record["episode"])
             and (self.scenario is None or record["scenario"] in self.scenario)
             and (self.source is None or record["source"] in self.source)
-            and (self.time_range is None or self.time_range[0] <= record["start_ns"] < self.time_range[1])
+            and (
+                self.time_range is None
+                or self.time_range[0] <= schemas.time_ns(record["start_time"]) < self.time_range[1]
+            )
         )
 
 
@@ -212,9 +116,36 @@ def archive_files(path: str | Path) -> list[Path]:
     return [path]
 
 
+# --------------------------------------------------------------------------- decoding
+TENSOR_FIELDS = ("position", "velocity", "action", "label", "history", "reward", "extra")
+_FIELD_OF_KEY = {POSITION: "position", VELOCITY: "velocity", ACTION: "action", HISTORY: "history"}
+_FIELD_OF_KEY[("next", *REWARD)] = "reward"
+
+
+def fields_for(keys) -> set[str] | None:
+    """The wire tensors that the TensorDict ``keys`` need (None: every one)."""
+    if keys is None:
+        return None
+    fields = set()
+    for key in keys:
+        key = (key,) if isinstance(key, str) else tuple(key)
+        if key in _FIELD_OF_KEY:
+            fields.add(_FIELD_OF_KEY[key])
+        elif len(key) == 2 and key[0] == GROUP:  # the label or extra agent state: named by the episode record
+            fields |= {"label", "extra"}
+    return fields
+
+
+def _joined(parts) -> np.ndarray:
+    """The bytes of ``parts`` as one writable buffer (torch shares it: one copy in all)."""
+    return np.frombuffer(bytearray().join(parts), np.uint8)
+
+
 def _floats(messages, name: str, shape: tuple[int, ...]) -> torch.Tensor:
-    data = np.frombuffer(b"".join(getattr(m, name) for m in messages), dtype="<f4")
-    return torch.from_numpy(data.reshape(len(messages), *shape).copy())
+    data = _joined(getattr(m, name) for m in messages).view("<f4")
+    for m in messages:
+        m.ClearField(name)  # what is decoded leaves the message: the episode is held once, not twice
+    return torch.from_numpy(data.reshape(len(messages), *shape))
 
 
 def _extra(messages, name: str, dtype: str, n_agents: int) -> torch.Tensor:
@@ -224,43 +155,40 @@ def _extra(messages, name: str, dtype: str, n_agents: int) -> torch.Tensor:
     shape = tuple(np.frombuffer(tensors[0].shape, "<i4").tolist())
     if dtype == "float32":
         return _floats(tensors, "float32", (n_agents, *shape))
-    data = np.frombuffer(b"".join(t.int32 for t in tensors), "<i4").reshape(len(messages), n_agents, *shape)
-    return torch.from_numpy(data.astype(np.bool_ if dtype == "bool" else np.int32))
+    data = _joined(t.int32 for t in tensors).view("<i4").reshape(len(messages), n_agents, *shape)
+    return torch.from_numpy(data.astype(np.bool_) if dtype == "bool" else data)
 
 
 def _flags(messages, name: str) -> torch.Tensor:
     return torch.tensor([getattr(m, name) for m in messages]).reshape(-1, 1)
 
 
-def episode_tensordict(record: dict, messages: list) -> TensorDict:
-    """One episode ``[T]`` from its record and its training-step messages (wire form)."""
-    N, K, T = record["n_agents"], record["history_length"], len(messages)
-    steps = [m.step for m in messages]
-    expected = list(range(record["first_step"], record["first_step"] + record["steps"]))
-    if steps != expected:
-        raise ValueError(
-            f"episode {record['episode']} has steps {steps[:3]}...{steps[-3:]}, its record says {expected[0]}.."
-        )
-    agents = {
-        "position": _floats(messages, "position", (N, 2)),
-        "velocity": _floats(messages, "velocity", (N, 2)),
-        "action": _floats(messages, "action", (N, 2)),
-        record["label"]: _floats(messages, "label", (N, 2)),
-        "history": _floats(messages, "history", (N, K, 6)),
-    }
-    for name, dtype in record["extra"].items():
-        agents[name] = _extra(messages, name, dtype, N)
+def episode_tensordict(record: dict, messages: list, fields: set[str] | None = None) -> TensorDict:
+    """One episode ``[T]`` from its record and its training-step messages (wire form).
+
+    ``fields``: the wire tensors to decode (None: all); the scalars always are.
+    """
+    N, K, T = record["n_agents"], record["K"], len(messages)
+    wanted = TENSOR_FIELDS if fields is None else fields
+    shapes = {"position": (N, 2), "velocity": (N, 2), "action": (N, 2), "history": (N, K, N_FEATURES)}
+    agents = {name: _floats(messages, name, shape) for name, shape in shapes.items() if name in wanted}
+    if "label" in wanted:
+        agents[record["label"]] = _floats(messages, "label", (N, 2))
+    if "extra" in wanted:
+        for name, dtype in record["extra"].items():
+            agents[name] = _extra(messages, name, dtype, N)
     nxt = {
-        "agents": TensorDict({"reward": _floats(messages, "reward", (N, 1))}, batch_size=[T, N]),
         "done": _flags(messages, "done"),
         "terminated": _flags(messages, "terminated"),
         "truncated": _flags(messages, "truncated"),
         "dt": torch.tensor([m.dt for m in messages], dtype=torch.float32).reshape(-1, 1),
     }
+    if "reward" in wanted:
+        nxt["agents"] = TensorDict({"reward": _floats(messages, "reward", (N, 1))}, batch_size=[T, N])
     return TensorDict(
         {
             "agents": TensorDict(agents, batch_size=[T, N]),
-            "step_count": torch.tensor(steps, dtype=torch.int64).reshape(-1, 1),
+            "step_count": torch.tensor([m.step for m in messages], dtype=torch.int64).reshape(-1, 1),
             "episode": torch.full((T, 1), record["episode"], dtype=torch.int64),
             "beta": torch.tensor([m.beta for m in messages], dtype=torch.float32).reshape(-1, 1),
             "expert_acted": _flags(messages, "expert_acted"),
@@ -270,75 +198,188 @@ def episode_tensordict(record: dict, messages: list) -> TensorDict:
     )
 
 
-def file_episodes(
-    path: Path, filters: Filters, report: ScanReport, each_message: Callable[[str, Message], None] | None = None
-) -> Iterator[tuple[dict, TensorDict]]:
-    """The complete episodes of one file that ``filters`` keep, as ``(record, episode)``.
+def _missing_steps(record: dict, messages: list) -> str | None:
+    """Why the steps read are not the whole episode its record describes (None: they are)."""
+    first, count = record["first_step"], record["steps"]
+    steps = [m.step for m in messages]
+    if steps == list(range(first, first + count)):
+        return None
+    held = set(steps) & set(range(first, first + count))
+    return f"{count - len(held)} of its {count} steps lost"
 
-    ``each_message(topic, message)`` sees every message on the way (validation decodes them).
+
+# -------------------------------------------------------------------------- one file
+def file_episodes(path: Path, filters: Filters, report: EpisodeReport, each_message=None, fields=None):
+    """The intact episodes of one file that ``filters`` keep, as ``(record, episode)``.
+
+    ``each_message(topic, message)`` sees every message on the way (validation decodes them);
+    ``fields`` limits what is decoded (see :func:`episode_tensordict`); steps of episodes the
+    number filter leaves out are dropped as they are read. What was lost goes into ``report``.
     """
     pending: dict[int, list] = {}  # episode -> its steps so far
-    try:
-        for topic, message in scan(path, report):
-            if each_message is not None:
-                each_message(topic, message)
-            if topic == schemas.TRAINING_TOPIC:
+    seen: set[int] = set()  # numbers of episodes with anything read
+    recorded: set[int] = set()  # ... with their episode record read
+    returned: set[int] = set()
+    for topic, message in scan(path, report.scan):
+        if each_message is not None:
+            each_message(topic, message)
+        if topic == schemas.TRAINING_TOPIC:
+            try:
                 step = schemas.WireTrainingStep.FromString(message.data)
+            except DecodeError as err:
+                report.problems.append(f"a training step passed its CRC but does not decode ({err})")
+                continue
+            seen.add(step.episode)
+            if filters.keep_number(step.episode):
+                for name in () if fields is None else set(TENSOR_FIELDS) - fields:
+                    step.ClearField(name)
                 pending.setdefault(step.episode, []).append(step)
-            elif topic == schemas.EPISODES_TOPIC:
+        elif topic == schemas.EPISODES_TOPIC:
+            try:
                 record = json.loads(message.data)
-                steps = pending.pop(record["episode"], [])
-                if filters.keep(record):
-                    yield record, episode_tensordict(record, steps)
-    except CorruptArchive:
-        raise
-    except _DAMAGE as err:  # a message that passed its chunk's CRC but does not decode
-        report.damage = f"undecodable message: {_describe(err)}"
-    report.partial_steps = sum(len(steps) for steps in pending.values())
+                number = record["episode"]
+            except (ValueError, KeyError) as err:
+                report.problems.append(f"an episode record passed its CRC but does not decode ({err})")
+                continue
+            seen.add(number)
+            recorded.add(number)
+            steps = pending.pop(number, [])
+            if not filters.keep(record):
+                continue
+            why = _missing_steps(record, steps)
+            if why is None:
+                try:
+                    episode = episode_tensordict(record, steps, fields)
+                except (ValueError, RuntimeError, KeyError) as err:
+                    why = f"its steps do not decode ({err})"
+            if why is not None:
+                report.damaged[number] = why
+                continue
+            yield record, episode
+            returned.add(number)
+            if filters.episodes is not None and filters.episodes <= returned:
+                return  # every episode asked for is read: the rest of the file is not needed
+    _account_for_the_lost(report, filters, pending, seen, recorded)
 
 
-def iter_episodes(path: str | Path, *, strict: bool = False, **filters) -> Iterator[TensorDict]:
-    """Every complete episode of an archive (a file or a folder of them) that the filters keep.
+def _account_for_the_lost(report: EpisodeReport, filters: Filters, pending: dict, seen: set, recorded: set) -> None:
+    """Name the episodes of which only part, or nothing, was read."""
+    scan_report = report.scan
+    cut_only = all(d.end == scan_report.size for d in scan_report.damage) and (
+        scan_report.summary_problem == SUMMARY_MISSING
+    )
+    damaged = bool(scan_report.damage) and not cut_only
+    for number, steps in pending.items():
+        if damaged:
+            report.damaged[number] = (
+                "its episode record was not read (in the damaged bytes, or the recording ended first)"
+            )
+        else:
+            report.partial_steps += len(steps)  # the recording stopped before it ended
+    every = scan_report.metadata.get("flockrl", {}).get("record_every")
+    if not damaged or not seen or every is None:
+        return  # without the stride of the numbers, a gap is not known to be a loss
+    whole = [n for n in range(0, max(seen) + 1, int(every)) if n not in seen]
+    for number in whole:
+        if filters.keep_number(number):
+            report.damaged[number] = "lost whole in the damaged bytes"
+    expected = scan_report.message_counts.get(schemas.EPISODES_TOPIC)
+    if expected is not None:
+        report.lost_unnumbered = max(0, expected - len(recorded) - len(whole) - len(seen - recorded))
 
-    Filters: ``episodes`` (numbers), ``scenario``, ``source`` (names or lists of names),
-    ``time_range`` (``(start_ns, end_ns)`` on the log time of an episode's first step). Streams:
-    one episode (or, for collections of B side by side, B) in memory at a time.
+
+# ------------------------------------------------------------------------ public API
+def read_files(
+    path: str | Path, *, strict: bool = False, keys=None, **filters
+) -> Iterator[tuple[Path, dict, TensorDict]]:
+    """Every intact episode of an archive that the filters keep: ``(file, record, episode)``.
+
+    See :func:`iter_episodes`; this also gives each episode's record (source, K, radius, ...).
     """
     keep = Filters(**filters)
+    fields = fields_for(keys)
     for file in archive_files(path):
-        report = ScanReport(file, file.stat().st_size)
-        yield from (episode for _, episode in file_episodes(file, keep, report))
-        if report.damage is not None:
-            message = f"{file}: {report.state}; the episodes before it were read, any after it are lost"
+        try:
+            report = EpisodeReport(ScanReport(file, file.stat().st_size))
+            for record, episode in file_episodes(file, keep, report, fields=fields):
+                yield file, record, _select(episode, keys, file)
+        except (CorruptArchive, OSError) as err:
+            message = f"{file}: cannot be read, skipped ({err.strerror if isinstance(err, OSError) else err})"
             if strict:
-                raise CorruptArchive(message)
-            warnings.warn(message, ArchiveDamageWarning, stacklevel=2)
+                raise CorruptArchive(message) from None
+            warnings.warn(message, ArchiveDamageWarning, stacklevel=3)
+            continue
+        if not report.sound:
+            if strict:
+                raise CorruptArchive(report.describe())
+            warnings.warn(report.describe(), ArchiveDamageWarning, stacklevel=3)
 
 
-def read_archive(path: str | Path, *, strict: bool = False, **filters) -> TensorDict:
-    """The selected episodes stacked, ``[E, T]``; they must share N, K, T and keys (filter them so)."""
-    episodes = list(iter_episodes(path, strict=strict, **filters))
-    if not episodes:
-        raise BadInput(f"archive={str(path)!r} holds no complete episode that matches {Filters(**filters)}")
-    shapes = Counter(
-        (tuple(e.batch_size), tuple(e["agents"].batch_size), tuple(sorted(map(str, e.keys(True))))) for e in episodes
+def _select(episode: TensorDict, keys, path: Path) -> TensorDict:
+    if keys is None:
+        return episode
+    missing = [key for key in keys if key not in episode.keys(True)]
+    if missing:
+        held = sorted(map(str, episode.keys(True, True)))
+        raise BadInput(f"archive {str(path)!r}: its episodes have no {missing}; they hold {held}")
+    return episode.select(*keys)
+
+
+def iter_episodes(path: str | Path, *, strict: bool = False, keys=None, **filters) -> Iterator[TensorDict]:
+    """Every intact episode of an archive (a file or a folder of them) that the filters keep.
+
+    Filters: ``episodes`` (numbers), ``scenario``, ``source`` (names or lists of names),
+    ``time_range`` (``(start_ns, end_ns)`` on the log time of an episode's first step).
+    ``keys``: only these keys (the others are not even decoded). Streams: what is held is one
+    chunk and the episodes in progress (only the selected numbers' with ``episodes``).
+    Damage is reported by an :class:`ArchiveDamageWarning` per file (``strict``: an error).
+    """
+    for _, _, episode in read_files(path, strict=strict, keys=keys, **filters):
+        yield episode
+
+
+def _kind(record: dict, episode: TensorDict) -> tuple:
+    shapes = tuple(sorted((str(k), tuple(v.shape), str(v.dtype)) for k, v in episode.items(True, True)))
+    return record["source"], record["scenario"], record["K"], record["n_agents"], episode.batch_size[0], shapes
+
+
+def read_archive(path: str | Path, *, strict: bool = False, keys=None, **filters) -> TensorDict:
+    """The selected episodes stacked, ``[E, T]``; they must be of one kind (N, K, T, keys): filter them so."""
+    read = [(record, episode) for _, record, episode in read_files(path, strict=strict, keys=keys, **filters)]
+    if not read:
+        raise BadInput(f"archive={str(path)!r} holds no intact episode that matches {Filters(**filters)}")
+    kinds = Counter(_kind(record, episode) for record, episode in read)
+    if len(kinds) > 1:
+        raise BadInput(f"archive={str(path)!r}: {_kinds_message(kinds)}")
+    return torch.stack([episode for _, episode in read])
+
+
+def _kinds_message(kinds: Counter) -> str:
+    """What the episodes are, and the filter that picks one kind."""
+    listed = "; ".join(
+        f"source={source!r} scenario={scenario!r} K={K} N={N} length {T} ({n} episodes)"
+        for (source, scenario, K, N, T, _), n in kinds.most_common()
     )
-    if len(shapes) > 1:
-        raise BadInput(
-            f"archive={str(path)!r}: the selected episodes differ in length, N or keys ({len(shapes)} kinds): "
-            f"select one kind with source=, scenario= or episodes=, or use iter_episodes"
-        )
-    return torch.stack(episodes)
+    top = kinds.most_common(1)[0][0]
+    hint = "episodes=[...]"
+    for position, name in ((0, "source"), (1, "scenario")):
+        if sum(kind[position] == top[position] for kind in kinds) == 1:
+            hint = f"{name}={top[position]!r}"
+            break
+    return (
+        f"the selected episodes are of {len(kinds)} kinds, which do not stack into one TensorDict: {listed}. "
+        f"Select one kind, e.g. with {hint}, or read them one by one with iter_episodes"
+    )
 
 
 def load_into_buffer(path: str | Path, buffer, *, keys=None, strict: bool = False, **filters) -> int:
     """Extend a TorchRL replay buffer with every step of the selected episodes; returns the steps.
 
-    ``keys`` selects what is stored (e.g. the history and the label), as
-    ``ImitationLearner.add`` does.
+    ``keys`` selects what is stored (e.g. the history and the label), as ``ImitationLearner.add``
+    does; the rest is not decoded.
     """
     total = 0
-    for episode in iter_episodes(path, strict=strict, **filters):
-        buffer.extend(episode if keys is None else episode.select(*keys))
+    for episode in iter_episodes(path, strict=strict, keys=keys, **filters):
+        buffer.extend(episode)
         total += episode.batch_size[0]
     return total

@@ -1,5 +1,5 @@
-"""What the archive's messages are: topic names, the training-step protobuf schema, JSON schemas
-and fast encoders of the Foxglove messages.
+"""What the archive's messages are: topic names, the training-step protobuf schema and the JSON
+schemas (the Foxglove messages are encoded in :mod:`flockrl.archive.foxglove`).
 
 The training step is declared once, as a table, and built into two protobuf files with the same
 field numbers. The public one (``flockrl.TrainingStep``) declares every float tensor as a proto3
@@ -9,20 +9,15 @@ decodes the file alone. The wire twin (``flockrl_wire.TrainingStep``) declares t
 it with ``ndarray.tobytes()`` and the reader gets it back with ``np.frombuffer``, with no
 per-element work in Python. Scalars use fixed-width types (``sfixed32``, ``float``) so that both
 views agree on them too.
+
+Times in JSON are ``{"sec", "nsec"}`` objects, as Foxglove's ``Time``: nanoseconds since the epoch
+exceed 2^53, which JavaScript readers (Foxglove among them) would round as JSON numbers.
 """
 
 from __future__ import annotations
 
 import json
 
-import numpy as np
-from foxglove_schemas_protobuf.Color_pb2 import Color
-from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
-from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
-from foxglove_schemas_protobuf.Point3_pb2 import Point3
-from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
-from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
-from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 TRAINING_TOPIC = "/flockrl/training"
@@ -34,7 +29,6 @@ METRICS_TOPIC = "/flockrl/metrics"
 TRAINING_TOPICS = (TRAINING_TOPIC, EPISODES_TOPIC)
 #: What a person looks at in Foxglove.
 VIEW_TOPICS = (AGENTS_TOPIC, SCENE_TOPIC, METRICS_TOPIC)
-FRAME_ID = "world"
 
 _F = descriptor_pb2.FieldDescriptorProto
 # (name, number, type, repeated). Repeated numeric fields are packed tensors (bytes on the wire).
@@ -49,7 +43,7 @@ _STEP_FIELDS = [
     ("episode", 1, _F.TYPE_SFIXED32, False),  # the archive's episode number
     ("step", 2, _F.TYPE_SFIXED32, False),  # steps since the episode's reset
     ("n_agents", 3, _F.TYPE_SFIXED32, False),
-    ("history_length", 4, _F.TYPE_SFIXED32, False),  # K
+    ("K", 4, _F.TYPE_SFIXED32, False),  # the history's slots
     ("beta", 5, _F.TYPE_FLOAT, False),  # the probability that the expert acts
     ("expert_acted", 6, _F.TYPE_BOOL, False),  # which policy acted: the expert, or the learner
     ("dt", 7, _F.TYPE_FLOAT, False),  # the length of this step (s)
@@ -60,7 +54,7 @@ _STEP_FIELDS = [
     ("velocity", 12, _F.TYPE_FLOAT, True),  # [N, 2]
     ("action", 13, _F.TYPE_FLOAT, True),  # [N, 2], the executed command
     ("label", 14, _F.TYPE_FLOAT, True),  # [N, 2], the expert's action (the imitation label)
-    ("history", 15, _F.TYPE_FLOAT, True),  # [N, K, 6], the aggregation sequence; slot 0 = x_i
+    ("history", 15, _F.TYPE_FLOAT, True),  # [N, K, N_FEATURES], the aggregation sequence; slot 0 = x_i
     ("reward", 16, _F.TYPE_FLOAT, True),  # [N], after the step
 ]
 _NUMERIC = (_F.TYPE_FLOAT, _F.TYPE_SFIXED32)
@@ -107,6 +101,27 @@ def training_schema() -> bytes:
 
 
 # ------------------------------------------------------------------------- JSON topics
+#: Foxglove's ``Time``: both parts fit in a JavaScript number.
+TIME_SCHEMA = {
+    "type": "object",
+    "title": "time",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+    },
+}
+
+
+def json_time(ns: int) -> dict[str, int]:
+    """Nanoseconds since the epoch as a JSON ``{sec, nsec}`` (exact in any JSON reader)."""
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def time_ns(time: dict) -> int:
+    """The nanoseconds of a JSON ``{sec, nsec}``."""
+    return int(time["sec"]) * 1_000_000_000 + int(time["nsec"])
+
+
 EPISODE_SCHEMA = {
     "title": "flockrl.Episode",
     "description": "One complete episode, written after its last step: its steps are all in the file before it.",
@@ -117,14 +132,15 @@ EPISODE_SCHEMA = {
         "policy": {"type": "string", "description": "the controller(s) that acted"},
         "scenario": {"type": "string"},
         "n_agents": {"type": "integer"},
-        "history_length": {"type": "integer"},
-        "shift": {"type": "string"},
+        "radius": {"type": "number", "description": "the communication radius R (m)"},
+        "K": {"type": "integer", "description": "the history's slots (K - 1 neighbour exchanges)"},
+        "shift": {"type": "string", "description": "the graph shift operator: mean or sum"},
         "label": {"type": "string", "description": "the agent key the labels came from"},
         "extra": {"type": "object", "description": "extra agent state: name -> dtype"},
         "steps": {"type": "integer"},
         "first_step": {"type": "integer"},
         "cost": {"type": "number", "description": "the sum over the steps of the velocity variance"},
-        "start_ns": {"type": "integer", "description": "log time of the first step"},
+        "start_time": {**TIME_SCHEMA, "description": "log time of the first step"},
     },
 }
 METRICS_SCHEMA = {
@@ -145,90 +161,3 @@ METRICS_SCHEMA = {
 
 def json_schema(schema: dict) -> bytes:
     return json.dumps(schema).encode()
-
-
-# --------------------------------------------------------------------- Foxglove topics
-_POINT_FIELDS = [
-    PackedElementField(name=n, offset=4 * k, type=PackedElementField.FLOAT32) for k, n in enumerate(("x", "y", "speed"))
-]
-
-
-def point_cloud(timestamp_ns: int, position: np.ndarray, velocity: np.ndarray) -> bytes:
-    """The agents as a ``foxglove.PointCloud`` of (x, y, speed) float32 points."""
-    speed = np.sqrt((velocity * velocity).sum(-1, keepdims=True))
-    data = np.concatenate([position, speed], -1).astype(np.float32, copy=False)
-    cloud = PointCloud(frame_id=FRAME_ID, point_stride=12, fields=_POINT_FIELDS, data=data.tobytes())
-    cloud.timestamp.FromNanoseconds(timestamp_ns)
-    cloud.pose.orientation.w = 1.0
-    return cloud.SerializeToString()
-
-
-def _tag(field: int, wire_type: int) -> int:
-    return field << 3 | wire_type
-
-
-def _varint(value: int) -> bytes:
-    out = bytearray()
-    while value > 0x7F:
-        out.append(value & 0x7F | 0x80)
-        value >>= 7
-    out.append(value)
-    return bytes(out)
-
-
-def _repeated_doubles(field: int, message, values: np.ndarray) -> bytes:
-    """A repeated field of ``message`` (Point3, Color: doubles only) for ``values`` ``[M, k]``, as wire bytes.
-
-    Encoded for all M elements at once: per element, the field's tag, its length, then each of the
-    message's first k fields as its tag and a double; fields left out (Point3's z) are proto3's 0.
-    """
-    fields = message.DESCRIPTOR.fields[: values.shape[1]]
-    layout = [("tag", "u1"), ("length", "u1")]
-    for f in fields:
-        layout += [(f"{f.name}_tag", "u1"), (f.name, "<f8")]
-    out = np.empty(len(values), np.dtype(layout))
-    out["tag"], out["length"] = _tag(field, 2), 9 * len(fields)
-    for k, f in enumerate(fields):
-        out[f"{f.name}_tag"], out[f.name] = _tag(f.number, 1), values[:, k]
-    return out.tobytes()
-
-
-def _embedded(field: int, payload: bytes) -> bytes:
-    """A length-delimited field: how a message nests another one (or packs numbers) on the wire."""
-    return _varint(_tag(field, 2)) + _varint(len(payload)) + payload
-
-
-#: Velocity lines show where each agent would be after this many seconds at its velocity.
-VELOCITY_LINE_SECONDS = 0.2
-#: Vertex colours: the agent's end of a line grey, the velocity's tip blue (links stay grey).
-_AGENT_END, _TIP = (0.6, 0.6, 0.6, 0.6), (0.1, 0.4, 0.9, 1.0)
-_LINE_FIELDS = LinePrimitive.DESCRIPTOR.fields_by_name
-_LINES = SceneEntity.DESCRIPTOR.fields_by_name["lines"].number
-_ENTITIES = SceneUpdate.DESCRIPTOR.fields_by_name["entities"].number
-
-
-def scene_update(timestamp_ns: int, position: np.ndarray, velocity: np.ndarray, links: np.ndarray) -> bytes:
-    """Velocities and communication links (``links``: ``[L, 2]`` agent pairs) as a ``foxglove.SceneUpdate``.
-
-    One LINE_LIST over the points r_0, tip_0, r_1, tip_1, ...: segments (2i, 2i + 1) are the
-    velocities, segments (2i, 2j) the links, so the agents' points are stored once. The header
-    fields come from protobuf, the points, colours and indices from numpy: fields may follow one
-    another in any order on the wire, so the parts are simply concatenated.
-    """
-    points = np.stack([position, position + VELOCITY_LINE_SECONDS * velocity], 1).reshape(-1, 2)
-    colors = np.tile(np.array([_AGENT_END, _TIP]), (len(position), 1))
-    indices = np.concatenate([np.arange(len(points)), 2 * links.reshape(-1)]).astype("<u4")
-    line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=1.5, scale_invariant=True)
-    line.pose.orientation.w = 1.0
-    line_bytes = (
-        line.SerializeToString()
-        + _repeated_doubles(_LINE_FIELDS["points"].number, Point3, points)
-        + _repeated_doubles(_LINE_FIELDS["colors"].number, Color, colors)
-        + _embedded(_LINE_FIELDS["indices"].number, indices.tobytes())
-    )
-    entity = SceneEntity(frame_id=FRAME_ID, id="flock")
-    entity.timestamp.FromNanoseconds(timestamp_ns)
-    return _embedded(_ENTITIES, entity.SerializeToString() + _embedded(_LINES, line_bytes))
-
-
-FOXGLOVE_MESSAGES = {AGENTS_TOPIC: PointCloud, SCENE_TOPIC: SceneUpdate}
