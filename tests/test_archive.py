@@ -449,6 +449,12 @@ def test_truncated_files_give_every_episode_before_the_cut(forty, tmp_path):
     expected = lay.intact(damage, cut=size)
     assert_recovers_exactly(cut, reference, expected)
     assert len(expected) >= 24
+    # with neither the summary nor the first chunk, no channel is defined: nothing can be read, and it says so
+    first = [(lay.chunks[0][0] + 100, lay.chunks[0][0] + 101)]
+    cut.write_bytes(flipped(data, *first)[:size])
+    assert lay.intact(first, cut=size) == set()
+    assert_recovers_exactly(cut, reference, set())
+    assert "messages of channels defined in the damaged bytes cannot be read" in archive_info(cut)[0].state
 
 
 def test_random_flipped_bytes_cost_only_their_chunk(forty, tmp_path):

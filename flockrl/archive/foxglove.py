@@ -157,14 +157,19 @@ def scene_update(
     return _embedded(_ENTITIES, entity.SerializeToString() + lines)
 
 
-def step_metrics(episode: int, step: int, reward: float, velocity: np.ndarray, action: np.ndarray, beta, expert_acted):
+def mean_norm(vectors: np.ndarray) -> np.ndarray:
+    """The mean over agents of the vectors' norms: ``[T, N, 2] -> [T]`` (mean speed, mean command)."""
+    return np.sqrt((vectors * vectors).sum(-1)).mean(-1)
+
+
+def step_metrics(episode: int, step: int, reward: float, speed: float, command: float, beta, expert_acted) -> dict:
     """The ``/flockrl/metrics`` record of one step (JSON)."""
     return {
         "episode": episode,
         "step": step,
         "velocity_variance": -reward,
-        "mean_speed": float(np.sqrt((velocity * velocity).sum(-1)).mean()),
-        "mean_command": float(np.sqrt((action * action).sum(-1)).mean()),
+        "mean_speed": speed,
+        "mean_command": command,
         "beta": beta,
         "expert_acted": expert_acted,
     }

@@ -47,7 +47,7 @@ class EpisodeReport:
     damaged: dict[int, str] = field(default_factory=dict)  # episode number -> why it is not returned
     lost_unnumbered: int = 0  # episodes the summary counts that were lost whole after the last one seen
     partial_steps: int = 0  # training steps of episodes that never ended (no damage: the recording stopped)
-    problems: list[str] = field(default_factory=list)  # messages that passed their CRC but do not decode
+    problems: Counter = field(default_factory=Counter)  # messages that passed their CRC but cannot be used
 
     @property
     def sound(self) -> bool:
@@ -61,7 +61,7 @@ class EpisodeReport:
             parts.append(f"damaged episodes: {len(listed)}: " + ", ".join(listed[:8]) + more)
         if self.lost_unnumbered:
             parts.append(f"{self.lost_unnumbered} more episodes lost whole after the last one read")
-        parts += self.problems
+        parts += [what + (f" ({n} messages)" if n > 1 else "") for what, n in self.problems.items()]
         return f"{self.scan.path}: " + "; ".join(parts) + "; every other episode was read"
 
 
@@ -136,75 +136,110 @@ def fields_for(keys) -> set[str] | None:
     return fields
 
 
-def _joined(parts) -> np.ndarray:
-    """The bytes of ``parts`` as one writable buffer (torch shares it: one copy in all)."""
-    return np.frombuffer(bytearray().join(parts), np.uint8)
+@dataclass(slots=True)
+class Step:
+    """One training step as read: its scalars and the wire bytes of the tensors wanted.
+
+    Copied out of the protobuf message, which is then dropped: protobuf keeps a message's bytes
+    in an arena that clearing a field does not free, so holding messages would hold every tensor.
+    """
+
+    step: int
+    beta: float
+    expert_acted: bool
+    dt: float
+    done: bool
+    terminated: bool
+    truncated: bool
+    tensors: dict[str, bytes]
+    extra: dict[str, tuple[str, bytes, bytes]]  # name -> dtype, shape, data
+
+    @classmethod
+    def of(cls, message, fields: set[str] | None) -> Step:
+        wanted = TENSOR_FIELDS if fields is None else fields
+        extra = {}
+        if "extra" in wanted:
+            extra = {t.name: (t.dtype, t.shape, t.float32 if t.dtype == "float32" else t.int32) for t in message.extra}
+        return cls(
+            message.step,
+            message.beta,
+            message.expert_acted,
+            message.dt,
+            message.done,
+            message.terminated,
+            message.truncated,
+            {name: getattr(message, name) for name in TENSOR_FIELDS if name in wanted and name != "extra"},
+            extra,
+        )
 
 
-def _floats(messages, name: str, shape: tuple[int, ...]) -> torch.Tensor:
-    data = _joined(getattr(m, name) for m in messages).view("<f4")
-    for m in messages:
-        m.ClearField(name)  # what is decoded leaves the message: the episode is held once, not twice
-    return torch.from_numpy(data.reshape(len(messages), *shape))
+def _joined(parts: list[bytes], dtype: str, shape: tuple[int, ...]) -> torch.Tensor:
+    """The bytes of ``parts`` as one tensor ``[len(parts), *shape]`` (one copy: torch shares the buffer)."""
+    data = np.frombuffer(bytearray().join(parts), dtype).reshape(len(parts), *shape)
+    return torch.from_numpy(data)
 
 
-def _extra(messages, name: str, dtype: str, n_agents: int) -> torch.Tensor:
-    tensors = [next((t for t in m.extra if t.name == name), None) for m in messages]
-    if None in tensors:
+def _floats(steps: list[Step], name: str, shape: tuple[int, ...]) -> torch.Tensor:
+    tensor = _joined([s.tensors[name] for s in steps], "<f4", shape)
+    for s in steps:
+        del s.tensors[name]  # decoded: the episode is held once, not twice
+    return tensor
+
+
+def _extra(steps: list[Step], name: str, dtype: str, n_agents: int) -> torch.Tensor:
+    if any(name not in s.extra for s in steps):
         raise ValueError(f"a step lacks the extra agent state {name!r} its episode record lists")
-    shape = tuple(np.frombuffer(tensors[0].shape, "<i4").tolist())
-    if dtype == "float32":
-        return _floats(tensors, "float32", (n_agents, *shape))
-    data = _joined(t.int32 for t in tensors).view("<i4").reshape(len(messages), n_agents, *shape)
-    return torch.from_numpy(data.astype(np.bool_) if dtype == "bool" else data)
+    shape = (n_agents, *np.frombuffer(steps[0].extra[name][1], "<i4").tolist())
+    tensor = _joined([s.extra.pop(name)[2] for s in steps], "<f4" if dtype == "float32" else "<i4", shape)
+    return tensor.bool() if dtype == "bool" else tensor
 
 
-def _flags(messages, name: str) -> torch.Tensor:
-    return torch.tensor([getattr(m, name) for m in messages]).reshape(-1, 1)
+def _flags(steps, name: str) -> torch.Tensor:
+    return torch.tensor([getattr(s, name) for s in steps]).reshape(-1, 1)
 
 
-def episode_tensordict(record: dict, messages: list, fields: set[str] | None = None) -> TensorDict:
-    """One episode ``[T]`` from its record and its training-step messages (wire form).
+def episode_tensordict(record: dict, steps: list, fields: set[str] | None = None) -> TensorDict:
+    """One episode ``[T]`` from its record and its training steps as read.
 
     ``fields``: the wire tensors to decode (None: all); the scalars always are.
     """
-    N, K, T = record["n_agents"], record["K"], len(messages)
+    N, K, T = record["n_agents"], record["K"], len(steps)
     wanted = TENSOR_FIELDS if fields is None else fields
     shapes = {"position": (N, 2), "velocity": (N, 2), "action": (N, 2), "history": (N, K, N_FEATURES)}
-    agents = {name: _floats(messages, name, shape) for name, shape in shapes.items() if name in wanted}
+    agents = {name: _floats(steps, name, shape) for name, shape in shapes.items() if name in wanted}
     if "label" in wanted:
-        agents[record["label"]] = _floats(messages, "label", (N, 2))
+        agents[record["label"]] = _floats(steps, "label", (N, 2))
     if "extra" in wanted:
         for name, dtype in record["extra"].items():
-            agents[name] = _extra(messages, name, dtype, N)
+            agents[name] = _extra(steps, name, dtype, N)
     nxt = {
-        "done": _flags(messages, "done"),
-        "terminated": _flags(messages, "terminated"),
-        "truncated": _flags(messages, "truncated"),
-        "dt": torch.tensor([m.dt for m in messages], dtype=torch.float32).reshape(-1, 1),
+        "done": _flags(steps, "done"),
+        "terminated": _flags(steps, "terminated"),
+        "truncated": _flags(steps, "truncated"),
+        "dt": torch.tensor([s.dt for s in steps], dtype=torch.float32).reshape(-1, 1),
     }
     if "reward" in wanted:
-        nxt["agents"] = TensorDict({"reward": _floats(messages, "reward", (N, 1))}, batch_size=[T, N])
+        nxt["agents"] = TensorDict({"reward": _floats(steps, "reward", (N, 1))}, batch_size=[T, N])
     return TensorDict(
         {
             "agents": TensorDict(agents, batch_size=[T, N]),
-            "step_count": torch.tensor([m.step for m in messages], dtype=torch.int64).reshape(-1, 1),
+            "step_count": torch.tensor([s.step for s in steps], dtype=torch.int64).reshape(-1, 1),
             "episode": torch.full((T, 1), record["episode"], dtype=torch.int64),
-            "beta": torch.tensor([m.beta for m in messages], dtype=torch.float32).reshape(-1, 1),
-            "expert_acted": _flags(messages, "expert_acted"),
+            "beta": torch.tensor([s.beta for s in steps], dtype=torch.float32).reshape(-1, 1),
+            "expert_acted": _flags(steps, "expert_acted"),
             "next": TensorDict(nxt, batch_size=[T]),
         },
         batch_size=[T],
     )
 
 
-def _missing_steps(record: dict, messages: list) -> str | None:
+def _missing_steps(record: dict, steps: list) -> str | None:
     """Why the steps read are not the whole episode its record describes (None: they are)."""
     first, count = record["first_step"], record["steps"]
-    steps = [m.step for m in messages]
-    if steps == list(range(first, first + count)):
+    numbers = [s.step for s in steps]
+    if numbers == list(range(first, first + count)):
         return None
-    held = set(steps) & set(range(first, first + count))
+    held = set(numbers) & set(range(first, first + count))
     return f"{count - len(held)} of its {count} steps lost"
 
 
@@ -227,20 +262,22 @@ def file_episodes(path: Path, filters: Filters, report: EpisodeReport, each_mess
             try:
                 step = schemas.WireTrainingStep.FromString(message.data)
             except DecodeError as err:
-                report.problems.append(f"a training step passed its CRC but does not decode ({err})")
+                report.problems[f"a training step passed its CRC but does not decode ({err})"] += 1
                 continue
             seen.add(step.episode)
             if filters.keep_number(step.episode):
-                for name in () if fields is None else set(TENSOR_FIELDS) - fields:
-                    step.ClearField(name)
-                pending.setdefault(step.episode, []).append(step)
+                pending.setdefault(step.episode, []).append(Step.of(step, fields))
         elif topic == schemas.EPISODES_TOPIC:
             try:
                 record = json.loads(message.data)
-                number = record["episode"]
-            except (ValueError, KeyError) as err:
-                report.problems.append(f"an episode record passed its CRC but does not decode ({err})")
+            except ValueError as err:
+                report.problems[f"an episode record passed its CRC but does not decode ({err})"] += 1
                 continue
+            lacks = sorted(set(schemas.EPISODE_SCHEMA["properties"]) - set(record))
+            if lacks:
+                report.problems[f"episode records lack {lacks} (written by another flockrl version?)"] += 1
+                continue
+            number = record["episode"]
             seen.add(number)
             recorded.add(number)
             steps = pending.pop(number, [])
@@ -276,8 +313,8 @@ def _account_for_the_lost(report: EpisodeReport, filters: Filters, pending: dict
             )
         else:
             report.partial_steps += len(steps)  # the recording stopped before it ended
-    every = scan_report.metadata.get("flockrl", {}).get("record_every")
-    if not damaged or not seen or every is None:
+    every = scan_report.metadata.get("flockrl", {}).get("record_every", "")
+    if not damaged or not seen or not every.isdigit() or int(every) < 1:
         return  # without the stride of the numbers, a gap is not known to be a loss
     whole = [n for n in range(0, max(seen) + 1, int(every)) if n not in seen]
     for number in whole:

@@ -212,9 +212,7 @@ class Recorder:
         info = self.episode_info
         rows = {name: array[env, start:stop] for name, array in c.tensors.items()}
         extra = {name: array[env, start:stop] for name, array in c.extra.items()}
-        steps = c.step[env, start:stop]
-        shown = np.flatnonzero(steps % self.view_every == 0) if self.writer.views else np.zeros(0, int)
-        links = foxglove.communication_links(rows["position"][shown], self.scenario.config.radius)
+        view = self._piece_view(rows, c.step[env, start:stop]) if self.writer.views else None
         for t in range(stop - start):
             s = start + t
             step = int(c.step[env, s])
@@ -234,22 +232,38 @@ class Recorder:
                 **{name: array[t].tobytes() for name, array in rows.items()},
             )
             self.writer.write(schemas.TRAINING_TOPIC, log_time, message.SerializeToString(), step)
-            if self.writer.views:
-                drawn = foxglove.shown_links(next(links), self.view_stride) if step % self.view_every == 0 else None
-                self._write_view(log_time, episode.number, step, rows, t, drawn, message)
+            if view is not None:
+                self._write_view(log_time, episode.number, step, rows, t, view, message)
         episode.steps += stop - start
         episode.cost += float(-rows["reward"][:, 0].astype(np.float64).sum())  # the flock shares its reward
 
-    def _write_view(self, log_time: int, episode: int, step: int, rows, t: int, links, message) -> None:
+    def _piece_view(self, rows: dict[str, np.ndarray], steps: np.ndarray) -> dict:
+        """What the Foxglove topics show of a piece: the links of its shown steps (found as they are
+        written, a block at a time) and the per-step means."""
+        shown = steps % self.view_every == 0
+        return {
+            "shown": shown,
+            "links": foxglove.communication_links(rows["position"][shown], self.scenario.config.radius),
+            "mean_speed": foxglove.mean_norm(rows["velocity"]),
+            "mean_command": foxglove.mean_norm(rows["action"]),
+        }
+
+    def _write_view(self, log_time: int, episode: int, step: int, rows, t: int, view: dict, message) -> None:
         """Step ``t`` of a piece on the Foxglove topics: metrics, and if shown, agents, velocities and links."""
-        position, velocity = rows["position"][t], rows["velocity"][t]
-        if links is not None:
+        if view["shown"][t]:
+            position, velocity = rows["position"][t], rows["velocity"][t]
+            links = foxglove.shown_links(next(view["links"]), self.view_stride)
             self.writer.write(schemas.AGENTS_TOPIC, log_time, foxglove.point_cloud(log_time, position, velocity))
             scene = foxglove.scene_update(log_time, position, velocity, links, self.view_stride)
             self.writer.write(schemas.SCENE_TOPIC, log_time, scene)
-        reward = float(rows["reward"][t, 0])
         metrics = foxglove.step_metrics(
-            episode, step, reward, velocity, rows["action"][t], message.beta, message.expert_acted
+            episode,
+            step,
+            float(rows["reward"][t, 0]),
+            float(view["mean_speed"][t]),
+            float(view["mean_command"][t]),
+            message.beta,
+            message.expert_acted,
         )
         self.writer.write(schemas.METRICS_TOPIC, log_time, json.dumps(metrics).encode())
 

@@ -90,11 +90,11 @@ def render_episode(
     half = max(float(np.abs(position[frames] - centre[frames, None]).max()) * 1.05, 1.0)
     fig = Figure(figsize=(size, size), dpi=dpi)
     canvas = FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.08, 0.06, 0.88, 0.86))
+    ax = fig.add_axes((0.12, 0.09, 0.84, 0.84))
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    width_points = 0.88 * size * 72
+    width_points = 0.84 * size * 72
     marker = float(np.clip((0.5 * width_points / math.sqrt(N)) ** 2, 0.3, 30.0))  # area in points^2
     draw_links = radius is not None and (links if links is not None else N <= MAX_LINKS_AGENTS)
     graph = LineCollection([], colors="0.75", linewidths=0.5, zorder=1)

@@ -115,6 +115,7 @@ class ScanReport:
     message_counts: dict[str, int] = field(default_factory=dict)  # per topic, as the summary counts them
     summary_problem: str | None = None  # why the summary was not used (None: it was)
     damage: list[Damage] = field(default_factory=list)
+    orphans: int = 0  # messages whose channel was defined in damaged bytes: unreadable
     data_end: int | None = None  # offset of the DataEnd record, where it was found
     data_section_crc: int = 0  # what the DataEnd record says (0: not computed by the writer)
     start_ns: int | None = None
@@ -132,6 +133,8 @@ class ScanReport:
         if self.damage:
             shown = "; ".join(map(str, self.damage[:3])) + ("; ..." if len(self.damage) > 3 else "")
             parts.append(f"damaged regions: {len(self.damage)} ({shown})")
+        if self.orphans:
+            parts.append(f"{self.orphans} messages of channels defined in the damaged bytes cannot be read")
         return ", ".join(parts)
 
 
@@ -287,7 +290,8 @@ class _Channels:
             if isinstance(record, Message):
                 topic = self.topics.get(record.channel_id)
                 if topic is None:
-                    continue  # its channel was defined in damaged bytes: it cannot be read
+                    self.report.orphans += 1  # its channel was defined in damaged bytes
+                    continue
                 _note_message(self.report, topic, record)
                 yield topic, record
             else:
