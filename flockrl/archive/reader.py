@@ -62,7 +62,8 @@ class EpisodeReport:
         if self.lost_unnumbered:
             parts.append(f"{self.lost_unnumbered} more episodes lost whole after the last one read")
         parts += [what + (f" ({n} messages)" if n > 1 else "") for what, n in self.problems.items()]
-        return f"{self.scan.path}: " + "; ".join(parts) + "; every other episode was read"
+        lost = self.damaged or self.lost_unnumbered
+        return f"{self.scan.path}: " + "; ".join(parts) + ("; every other episode was read" if lost else "")
 
 
 # ---------------------------------------------------------------------------- filters
