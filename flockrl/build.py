@@ -32,7 +32,7 @@ from flockrl.experts import EXPERTS, Expert
 from flockrl.imitation import ImitationLearner
 from flockrl.keys import ACTION, HISTORY, Aggregation
 from flockrl.offline import OfflineCollector
-from flockrl.policy import ACTIVATIONS, AggregationGNN
+from flockrl.policy import ACTIVATIONS, INPUT_NORMS, AggregationGNN
 from flockrl.scenario import Scenario, available_scenarios, load_scenario_class
 
 
@@ -59,6 +59,7 @@ class Run:
         p = cfg.policy
         if p.name == "gnn":
             require(p.activation in ACTIVATIONS, "policy.activation", p.activation, f"one of {sorted(ACTIVATIONS)}")
+            require(p.input_norm in INPUT_NORMS, "policy.input_norm", p.input_norm, f"one of {INPUT_NORMS}")
         else:
             require(p.name in EXPERTS, "policy.name", p.name, f"gnn or an expert of {sorted(EXPERTS)}")
         for baseline in cfg.eval.baselines:
@@ -180,7 +181,8 @@ class Run:
             raise BadInput(
                 f"policy={p.name} has nothing to train: use policy=gnn, or flockrl-eval policy={p.name} to evaluate it"
             )
-        return AggregationGNN(K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift).to(self.cfg.device)
+        gnn = AggregationGNN(K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift, input_norm=p.input_norm)
+        return gnn.to(self.cfg.device)
 
     def learner(self, policy: AggregationGNN) -> ImitationLearner:
         t = self.cfg.trainer
@@ -230,8 +232,7 @@ class Run:
                 source="dagger",
                 policy=f"mixture:{self.cfg.expert.name}+gnn",
                 label_key=self.expert_cls.label_key,
-                history_length=aggregation.K,
-                shift=aggregation.shift,
+                aggregation=aggregation,
                 episode_steps=self.scenario.config.max_steps,
             )
         env = (
@@ -278,7 +279,8 @@ class Run:
             "scenario": s.name,
             "seed": self.cfg.seed,
             "n_agents": s.n_agents,
-            "history_length": aggregation.K,
+            "K": aggregation.K,
+            "shift": aggregation.shift,
             "dt": s.dt,
             "radius": s.radius,
             "expert": self.cfg.expert.name,
@@ -334,8 +336,7 @@ class Run:
                 source=f"eval/{controller}",
                 policy=controller,
                 label_key=self.expert_cls.label_key,
-                history_length=aggregation.K,
-                shift=aggregation.shift,
+                aggregation=aggregation,
                 episode_steps=steps,
                 expert_acts=isinstance(controllers[controller], Expert),
             )

@@ -4,7 +4,7 @@ and the training state a resume needs, as one unit; loading, checking and choosi
 A run directory's checkpoint is ``checkpoint.pt`` and the replay files it names:
 
 * ``checkpoint.pt``, a ``torch.save``'d dict: ``flockrl_checkpoint`` (the format), ``policy``
-  (``arch``: K, shift, hidden, activation; ``state_dict``), ``config`` (the run's resolved
+  (``arch``: K, shift, hidden, activation, input_norm; ``state_dict``), ``config`` (the run's resolved
   config), ``episode``, and the training state: ``learner`` (Adam, the batches' random stream),
   ``collector`` (the beta schedule, every random stream, the pending initial flocks),
   ``torch_rng`` (torch's global stream), ``elapsed_s`` and ``replay`` (the files below);
@@ -34,8 +34,9 @@ from flockrl.policy import AggregationGNN
 FORMAT = 3
 #: Formats whose policy this flockrl reads (format 2 checkpoints evaluate, but do not resume).
 READABLE = (2, 3)
-#: The architecture keys a checkpoint fixes, as the policy config names them.
-ARCH_KEYS = ("K", "shift", "hidden", "activation")
+#: The architecture keys a checkpoint fixes, as the policy config names them, with the value an
+#: architecture that does not mention one has.
+ARCH_KEYS = {"K": None, "shift": None, "hidden": None, "activation": None, "input_norm": "none"}
 NAME = "checkpoint.pt"
 REPLAY = "replay"
 
@@ -242,12 +243,12 @@ def _asked(policy_cfg, key: str):
 
 
 def check_architecture(arch: dict, policy_cfg, path, asked: set[str]) -> None:
-    """A checkpoint fixes K, shift, hidden and activation: refuse a config that asks for others."""
-    for key in ARCH_KEYS:
-        want = _asked(policy_cfg, key)
-        if key in asked and want != arch[key]:
+    """A checkpoint fixes K, shift, hidden, activation and input_norm: refuse a config that asks for others."""
+    for key, default in ARCH_KEYS.items():
+        want, held = _asked(policy_cfg, key), arch.get(key, default)
+        if key in asked and want != held:
             raise BadInput(
-                f"checkpoint={str(path)!r} was trained with policy.{key}={arch[key]!r} but "
+                f"checkpoint={str(path)!r} was trained with policy.{key}={held!r} but "
                 f"policy.{key}={want!r} was asked: drop the policy.{key} override or use a "
                 f"checkpoint trained with policy.{key}={want!r}"
             )
@@ -264,7 +265,7 @@ def resolve(path: str, policy_cfg, asked: set[str]) -> Path:
     archs = {f: load(f)["policy"]["arch"] for f in found}
 
     def matches(arch: dict) -> bool:
-        return all(_asked(policy_cfg, k) == arch[k] for k in asked & set(arch))
+        return all(_asked(policy_cfg, k) == arch.get(k, ARCH_KEYS[k]) for k in asked & set(ARCH_KEYS))
 
     chosen = [f for f, arch in archs.items() if matches(arch)]
     if len(chosen) != 1:

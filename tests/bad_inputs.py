@@ -125,6 +125,7 @@ OPTIONS = [
     Option("policy.hidden", ["[0]", "[-1]", "[1.5]", "[abc]", "5", "[100000]"], ["[]", "[4]", "[4,4]"]),
     Option("policy.activation", ["sigmoid", "''", "1"], ["tanh", "relu", "elu", "gelu", "silu"]),
     Option("policy.shift", ["max", "''", "1"], ["mean", "sum"]),
+    Option("policy.input_norm", ["batch", "''", "1"], ["none", "running", "symlog"]),
     Option("policy.name", ["global_expert", "foo"], ["gnn"]),
     Option("expert.name", ["foo", "gnn"], ["global_expert", "local_expert"]),
     # comms

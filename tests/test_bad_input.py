@@ -145,8 +145,7 @@ def test_nothing_non_finite_enters_the_replay_buffer(tmp_path):
             source="dagger",
             policy="global_expert",
             label_key=EXPERT_ACTION,
-            history_length=3,
-            shift="mean",
+            aggregation=Aggregation(K=3),
             episode_steps=4,
             expert_acts=True,
         )(batch)
