@@ -214,9 +214,11 @@ class Outcome:
 
 def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
     """Run ``app`` with ``overrides`` in this process, as its console script would."""
+    import torch
+
     from flockrl import cli
 
-    argv = sys.argv
+    argv, threads = sys.argv, torch.get_num_threads()  # a run's threads= must not outlive it here
     sys.argv = [app, *overrides, f"hydra.run.dir={out}"]
     err, out_text = io.StringIO(), io.StringIO()
     code = 0
@@ -227,6 +229,7 @@ def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
         code = stop.code if isinstance(stop.code, int) else 1
     finally:
         sys.argv = argv
+        torch.set_num_threads(threads)
     return Outcome(code, err.getvalue(), out_text.getvalue())
 
 
