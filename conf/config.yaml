@@ -9,8 +9,10 @@ defaults:
   - comms: ideal
   - collector: dagger
   - record: all
+  - logger: none
   - _self_
   - experiment: null
+  - override hydra/help: flockrl
 
 seed: 0
 device: cpu

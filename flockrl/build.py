@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from flockrl import checkpoint, results
+from flockrl import checkpoint, loggers, results
 from flockrl.comms import bytes_per_packet
 from flockrl.config import AppConfig
 from flockrl.dagger import BetaSchedule, DAggerCollector
@@ -204,6 +204,12 @@ class Run:
             yield writer
         print(f"archive: {path}" + (f" (incomplete: {writer.failure})" if writer.failure else ""))
 
+    # ---------------------------------------------------------------------- tracking
+    def tracking(self):
+        """The experiment tracker of ``logger=`` (a TorchRL logger; None with logger=none), as a
+        context: it is closed however the run ends."""
+        return loggers.tracker(self.cfg.logger, self.out, self.config_dict())
+
     def config_yaml(self) -> str:
         from omegaconf import OmegaConf
 
@@ -281,8 +287,10 @@ class Run:
 def evaluate_checkpoint(run: Run) -> dict:
     """flockrl-eval: the controller under test and the baselines on the same test flocks."""
     name, policy = run.controller()
-    with run.archive(policy.aggregation) as archive:
-        return run.evaluate(name, policy, archive)
+    with run.archive(policy.aggregation) as archive, run.tracking() as tracker:
+        summary = run.evaluate(name, policy, archive)
+        loggers.log_evaluation(tracker, summary, step=0)
+        return summary
 
 
 def configure_torch(cfg: AppConfig, jobs: int | None) -> None:

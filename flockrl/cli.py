@@ -9,7 +9,9 @@
     flockrl-train collector=offline archive=outputs/runs/.../archive.mcap   # from archived data alone
 
 Bad input ends an app with a one-line ``flockrl: error: ...`` and exit status 2. The heavy
-modules (torch, TorchRL) are imported only once the config has been read.
+modules (torch, TorchRL) are imported only once the config has been read; a command that only
+reads the config (--help, --cfg, --info, tab completion) imports none of them, taking the
+scenario plugins' config schemas from their cache (flockrl.plugins).
 """
 
 from __future__ import annotations
@@ -19,15 +21,27 @@ import sys
 from pathlib import Path
 
 import hydra
+from hydra._internal.utils import get_args_parser
+from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from flockrl.config import register_configs
 from flockrl.errors import BadInput
 
+# Hydra 1.3 deep-copies its config repository, and with it the ConfigStore singleton and every
+# node stored there, for each config group it lists: about 85 copies for one --help, twice the
+# time of everything else. The deep copy of a singleton is the singleton itself (which is what
+# Hydra's upstream fix, reading ConfigStore.instance() on each use, amounts to); ConfigStore.load
+# still copies each node it hands out.
+ConfigStore.__deepcopy__ = lambda self, memo: self
+
 
 def _run(cfg: DictConfig):
     """The typed config of this job as a Run."""
+    from flockrl import loggers
+
+    loggers.check(cfg.logger)  # a tracker that cannot be had fails before the run's modules load
     from flockrl.build import Run
 
     hydra_cfg = HydraConfig.get()
@@ -39,7 +53,7 @@ def _run(cfg: DictConfig):
     return Run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), asked, jobs)
 
 
-def _app(task: str):
+def _app(task: str, config_name: str) -> None:
     def main(cfg: DictConfig):
         try:
             run = _run(cfg)
@@ -55,16 +69,35 @@ def _app(task: str):
             sys.exit(2)
 
     main.__name__ = task
-    return hydra.main(config_path="pkg://flockrl_conf", config_name="config", version_base="1.3")(main)
+    register_configs(cached=_reads_config_only(sys.argv[1:]))
+    try:
+        hydra.main(config_path="pkg://flockrl_conf", config_name=config_name, version_base="1.3")(main)()
+    except BrokenPipeError:  # `flockrl-train --help | head`: the reader has gone, nothing is wrong
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(1)
+
+
+def _reads_config_only(argv: list[str]) -> bool:
+    """Whether Hydra only reads the config for these arguments (--help, --hydra-help, --cfg,
+    --info, --shell-completion), as Hydra's own argument parser reads them."""
+
+    def refuse(message: str):
+        raise ValueError(message)
+
+    parser = get_args_parser()
+    parser.error = refuse  # bad arguments: Hydra says so itself, after a full registration
+    try:
+        args, _ = parser.parse_known_args(argv)
+    except ValueError:
+        return False
+    return bool(args.help or args.hydra_help or args.cfg or args.info or args.shell_completion)
 
 
 def train() -> None:
     """Console script ``flockrl-train``: DAgger (or offline) training, then the evaluation."""
-    register_configs()
-    _app("train")()
+    _app("train", "train")
 
 
 def evaluate() -> None:
     """Console script ``flockrl-eval``: a checkpoint or an expert against the baselines."""
-    register_configs()
-    _app("evaluate")()
+    _app("evaluate", "eval")

@@ -111,6 +111,8 @@ class EnvConfig:
 
 @dataclass
 class TrainerConfig:
+    """The learner: Adam on a FIFO replay buffer, quick evaluations and checkpoints."""
+
     episodes: int = MISSING  # training episodes (a multiple of the episodes per DAgger round)
     lr: float = MISSING  # Adam's learning rate
     updates_per_episode: int = MISSING  # Adam updates after each episode
@@ -124,6 +126,8 @@ class TrainerConfig:
 
 @dataclass
 class EvalConfig:
+    """The evaluation at the end: the controller and the baselines on the same test flocks."""
+
     episodes: int = MISSING  # test episodes (the same flocks for every controller)
     steps: int | None = MISSING  # steps per test episode; null: the scenario's episode length
     seed: int = MISSING  # the test flocks' seed
@@ -146,6 +150,35 @@ class RecordConfig:
 
 
 @dataclass
+class LoggerConfig:
+    """Experiment tracking through TorchRL's loggers (flockrl.loggers); csv and tensorboard write
+    into the run directory (csv/, tensorboard/)."""
+
+    name: str = MISSING  # none, csv, tensorboard, wandb or mlflow
+
+
+@dataclass
+class WandbConfig(LoggerConfig):
+    """logger=wandb: a Weights & Biases run (pip install 'flockrl[wandb]')."""
+
+    experiment: str | None = MISSING  # the run's name; null: the run directory's last two parts
+    project: str = MISSING  # the W&B project
+    entity: str | None = MISSING  # the W&B team or user; null: your default entity
+    group: str | None = MISSING  # a group of runs, e.g. one sweep's
+    tags: list[str] = MISSING
+    offline: bool = MISSING  # keep the run on disk (<run dir>/wandb) for a later `wandb sync`
+
+
+@dataclass
+class MLflowConfig(LoggerConfig):
+    """logger=mlflow: an MLflow run (pip install 'flockrl[mlflow]')."""
+
+    experiment: str | None = MISSING  # the run's name; null: the run directory's last two parts
+    project: str = MISSING  # the MLflow experiment the runs are grouped in
+    tracking_uri: str | None = MISSING  # null: MLflow's default ($MLFLOW_TRACKING_URI, else its local store)
+
+
+@dataclass
 class AppConfig:
     """The primary config of flockrl-train and flockrl-eval (conf/config.yaml)."""
 
@@ -155,6 +188,7 @@ class AppConfig:
     comms: CommsConfig = MISSING  # the radio between neighbours
     collector: Any = MISSING  # where training data comes from
     record: RecordConfig = MISSING
+    logger: Any = MISSING  # experiment tracking: none, csv, tensorboard, wandb or mlflow
     env: EnvConfig = MISSING
     trainer: TrainerConfig = MISSING
     eval: EvalConfig = MISSING
@@ -171,33 +205,47 @@ SCHEMAS = {
     "collector": {"dagger": DAggerConfig, "offline": OfflineConfig},
     "record": {name: RecordConfig for name in ("all", "sweep", "off")},
     "comms": {name: CommsConfig for name in ("ideal", "lossy", "bursty", "delayed", "failures", "crash")},
+    "logger": {name: LoggerConfig for name in ("none", "csv", "tensorboard")}
+    | {"wandb": WandbConfig, "mlflow": MLflowConfig},
 }
 
 
-def register_configs() -> dict[str, str]:
+def register_configs(cached: bool = False) -> dict[str, str]:
     """Store every schema and every installed scenario's config; returns the broken plugins.
 
-    A scenario plugin that fails to import is reported on stderr and stored as a bare node, so
-    that the other scenarios keep working and selecting the broken one fails with its error.
+    With ``cached``, for a command that only reads the config (--help, --cfg, tab completion),
+    the scenarios' configs come from the plugin schema cache (see flockrl.plugins) and no
+    plugin is imported. A scenario plugin that fails to import is reported on stderr and stored
+    as a bare node, so that the other scenarios keep working and selecting the broken one fails
+    with its error.
     """
-    from flockrl.scenario import load_scenario_class, scenario_entry_points
+    from omegaconf import OmegaConf
 
+    from flockrl import help, plugins
+
+    OmegaConf.register_new_resolver(help.RESOLVER, help.options, replace=True)
     cs = ConfigStore.instance()
     cs.store(name="app_schema", node=AppConfig)
     for group, options in SCHEMAS.items():
         for name, schema in options.items():
             cs.store(name=f"{group}_{name}_schema", node=schema)  # not a group: kept out of --help
-    broken = {}
-    for name, ep in sorted(scenario_entry_points().items()):
-        try:
-            config = load_scenario_class(name).Config
-        except Exception as err:  # noqa: BLE001 - one bad plugin must not take the others down
-            broken[name] = str(err)
-            print(f"flockrl: {err}", file=sys.stderr)
-            cs.store(group="scenario", name=name, node={"name": name})
-            continue
+    configs, broken = plugins.scenario_configs(_load_scenario_class, cached)
+    for name, err in broken.items():
+        print(f"flockrl: {err}", file=sys.stderr)
+        cs.store(group="scenario", name=name, node={"name": name})
+    for name, config in configs.items():
         if not (dataclasses.is_dataclass(config) and "name" in {f.name for f in dataclasses.fields(config)}):
+            ep = plugins.scenario_entry_points()[name]
             raise BadInput(f"scenario plugin {name!r} ({ep.value}): its Config must be a ScenarioConfig dataclass")
         # The entry point's name is the scenario's one name: the config node carries it.
         cs.store(group="scenario", name=name, node=dataclasses.replace(config(), name=name))
     return broken
+
+
+def _load_scenario_class(name: str) -> type:
+    from flockrl import plugins
+
+    plugins.load_plugin(name)  # the plugin alone first: one that cannot be imported costs no torch
+    from flockrl.scenario import load_scenario_class
+
+    return load_scenario_class(name)

@@ -13,16 +13,15 @@ A scenario decides, and only decides:
 
 The env does everything else: neighbours, features, experts, history, cost, specs, resets.
 
-Scenarios are found through the Python entry-point group ``flockrl.scenarios`` (name -> class);
-the built-in ones in ``scenarios/`` are registered exactly that way, in flockrl's own
-``pyproject.toml``.
+Scenarios are found through the Python entry-point group ``flockrl.scenarios`` (name -> class;
+the registry and its config schema cache are in :mod:`flockrl.plugins`); the built-in ones in
+``scenarios/`` are registered exactly that way, in flockrl's own ``pyproject.toml``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from importlib.metadata import EntryPoint, entry_points
 from typing import Any, ClassVar
 
 import torch
@@ -30,8 +29,16 @@ from torch import Tensor
 
 from flockrl.errors import BadInput, PluginError, require
 from flockrl.flocking import point_mass_step
+from flockrl.plugins import available_scenarios, load_plugin, scenario_entry_points
 
-ENTRY_POINT_GROUP = "flockrl.scenarios"
+__all__ = [
+    "Scenario",
+    "ScenarioConfig",
+    "available_scenarios",
+    "load_scenario_class",
+    "make_scenario",
+    "scenario_entry_points",
+]
 
 
 @dataclass
@@ -39,7 +46,7 @@ class ScenarioConfig:
     """The parameters every scenario has. A scenario's ``Config`` subclasses this."""
 
     name: str | None = None  # the scenario's entry-point name (set when it is built by name)
-    n_agents: int = 100
+    n_agents: int = 100  # N: agents per flock
     radius: float = 1.0  # R: communication and sensing radius (m)
     rho: float | None = None  # cut-off of the collision potential; None means rho = R
     dt: float = 0.01  # sampling time T_s (s)
@@ -106,30 +113,12 @@ class Scenario:
         return {"position": position, "velocity": velocity}
 
 
-def scenario_entry_points() -> dict[str, EntryPoint]:
-    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
-
-
-def available_scenarios() -> list[str]:
-    """Names of every installed scenario plugin (whether or not it imports)."""
-    return sorted(scenario_entry_points())
-
-
 def load_scenario_class(name: str) -> type[Scenario]:
     """The scenario class registered as ``name``, with a clear error when it cannot be had."""
-    eps = scenario_entry_points()
-    if name not in eps:
-        raise BadInput(f"unknown scenario {name!r}; available scenarios: {', '.join(sorted(eps)) or 'none'}")
-    ep = eps[name]
-    try:
-        cls = ep.load()
-    except Exception as err:  # a broken plugin must not look like a flockrl bug
-        raise PluginError(
-            f"scenario plugin {name!r} (entry point '{ep.value}' in group {ENTRY_POINT_GROUP!r}) "
-            f"failed to import: {type(err).__name__}: {err}"
-        ) from err
+    cls = load_plugin(name)
     if not (isinstance(cls, type) and issubclass(cls, Scenario)):
-        raise PluginError(f"entry point {name!r} = '{ep.value}' is not a flockrl.scenario.Scenario subclass")
+        value = scenario_entry_points()[name].value
+        raise PluginError(f"entry point {name!r} = '{value}' is not a flockrl.scenario.Scenario subclass")
     return cls
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from flockrl import checkpoint
+from flockrl import checkpoint, loggers
 from flockrl.build import Run
 from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate_controller
@@ -30,7 +30,7 @@ def train(run: Run) -> dict:
     policy = run.gnn()
     learner = run.learner(policy)
     quick_env = run.env(t.eval_episodes, policy.aggregation, seed=cfg.eval.seed)
-    with run.archive(policy.aggregation) as archive:
+    with run.archive(policy.aggregation) as archive, run.tracking() as tracker:
         collector = run.collector(policy, archive)
         if t.resume:
             resume(run, t.resume, policy, learner, collector)
@@ -64,6 +64,7 @@ def train(run: Run) -> dict:
                 row["elapsed_s"] = time.perf_counter() - start
                 metrics.write(json.dumps(row) + "\n")
                 metrics.flush()
+                loggers.log_round(tracker, row)
                 bar.update(episode - bar.n)
                 bar.set_postfix(beta=f"{row['beta']:.3f}", loss=f"{loss:.3g}", eval_cost=f"{eval_cost:.4g}")
                 if episode % t.checkpoint_every < B or last:
@@ -77,6 +78,7 @@ def train(run: Run) -> dict:
         train_seconds = time.perf_counter() - start
         print(f"trained in {train_seconds:.1f} s; checkpoint: {out / 'checkpoint.pt'}")
         summary = run.evaluate("gnn", policy, archive)
+        loggers.log_evaluation(tracker, summary, step=collector.episodes)
     summary["train_seconds"] = train_seconds
     (out / "results.json").write_text(json.dumps(summary, indent=1))
     return summary

@@ -1,0 +1,8 @@
+# MLflow (pip install 'flockrl[mlflow]'):  flockrl-train logger=mlflow logger.tracking_uri=http://host:5000
+defaults:
+  - /logger_mlflow_schema@_here_
+  - _self_
+name: mlflow
+experiment: null
+project: flockrl
+tracking_uri: null

@@ -1,0 +1,11 @@
+# Weights & Biases (pip install 'flockrl[wandb]'):  flockrl-train logger=wandb logger.project=swarms
+defaults:
+  - /logger_wandb_schema@_here_
+  - _self_
+name: wandb
+experiment: null
+project: flockrl
+entity: null
+group: null
+tags: []
+offline: false

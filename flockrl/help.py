@@ -1,0 +1,128 @@
+"""``flockrl-train --help`` and ``flockrl-eval --help``: every option, grouped by config group,
+with its current value (the command line's overrides applied) and its description.
+
+A field's description is its ``metadata["doc"]`` where it has one, else the comment after it
+in the source of the nearest class (in the method resolution order) that declares it with a
+comment: ``radius: float = 1.0  # R: communication and sensing radius (m)``. A group's
+description is its option's dataclass docstring. The options list is the resolver
+``${flockrl.options:}`` of the help template (``conf/hydra/help/flockrl.yaml``), so Hydra's
+own help machinery ($APP_CONFIG_GROUPS, ``hydra.help.*`` overrides) keeps working.
+
+Torch-free: --help reads only the config.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import io
+import textwrap
+import tokenize
+from typing import Any
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+RESOLVER = "flockrl.options"
+KEY_WIDTH = 34  # the value column: descriptions start here, or after a longer key=value
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """Each field of the dataclass ``cls``: its description ('' where it has none)."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):  # the subclass's comment wins, the base's is kept otherwise
+        docs.update((_source_docs(klass) or ("", {}))[1])
+    fields = dataclasses.fields(cls)
+    docs.update({f.name: f.metadata["doc"] for f in fields if "doc" in f.metadata})
+    return {f.name: docs.get(f.name, "") for f in fields}
+
+
+def class_doc(cls: type) -> str:
+    """The first line of the docstring written in ``cls``'s source ('' without one; a dataclass's
+    generated signature does not count); for a class without source, of its ``__doc__``."""
+    found = _source_docs(cls)
+    return (cls.__doc__ or "").strip().split("\n", 1)[0] if found is None else found[0]
+
+
+@functools.cache
+def _source_docs(cls: type) -> tuple[str, dict[str, str]] | None:
+    """``cls``'s own docstring (first line) and the comment after each field it declares; None
+    for a class without source (a builtin, or one made at run time)."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return None
+    tree = ast.parse(source).body[0]
+    if not isinstance(tree, ast.ClassDef):
+        return "", {}
+    comments: dict[int, str] = {}
+    for token in tokenize.generate_tokens(io.StringIO(source).readline):
+        if token.type == tokenize.COMMENT:
+            comments[token.start[0]] = token.string.lstrip("#").strip()
+    docs = {}
+    for stmt in tree.body:
+        if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
+            said = [comments[line] for line in range(stmt.lineno, stmt.end_lineno + 1) if line in comments]
+            if said:
+                docs[stmt.target.id] = " ".join(said)
+    docstring = ast.get_docstring(tree) or ""
+    return docstring.strip().split("\n", 1)[0], docs
+
+
+def options(*, _root_: DictConfig) -> str:
+    """The resolver ``${flockrl.options:}``: the app config's options as help text."""
+    from flockrl.config import AppConfig
+
+    choices = {k: v for k, v in _root_.hydra.runtime.choices.items() if not k.startswith("hydra/")}
+    about = field_docs(AppConfig)
+    sections, loose = [], []
+    for key in _root_:
+        schema = _dataclass(_root_._get_node(key))
+        if key == "hydra":
+            continue
+        if schema is None:
+            loose.append(_line(key, _value(_root_, key), about.get(key, "")))
+            continue
+        title = f"{key}={choices[key]}" if key in choices else key
+        doc = class_doc(schema).removeprefix(f"{title}:").strip() or about.get(key, "")
+        docs = field_docs(schema)
+        node = _root_[key]
+        lines = [f"{title}: {doc}" if doc else title]
+        lines += [_line(f"{key}.{field}", _value(node, field), docs.get(field, "")) for field in node]
+        sections.append("\n".join(lines))
+    sections.append("\n".join(["top level:", *loose]))
+    # Hydra's help template is a string.Template: a '$' of ours must not start a placeholder.
+    return "\n\n".join(sections).replace("$", "$$")
+
+
+def _dataclass(node: Any) -> type | None:
+    kind = OmegaConf.get_type(node) if isinstance(node, DictConfig) else None
+    return kind if dataclasses.is_dataclass(kind) else None
+
+
+def _line(key: str, value: str, doc: str) -> str:
+    setting = f"  {key}={value}"
+    return f"{setting:<{KEY_WIDTH}}  {doc}" if doc else setting
+
+
+def _value(parent: DictConfig, key: str) -> str:
+    """A value as it is written on the command line (null, true, [32, 32], ???), unresolved."""
+    if OmegaConf.is_missing(parent, key):
+        return "???"
+    node = parent._get_node(key)
+    if isinstance(node, (DictConfig, ListConfig)):
+        return _flow(OmegaConf.to_container(node, resolve=False))
+    return _flow(node._value())
+
+
+def _flow(value: Any) -> str:
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_flow(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list):
+        return "[" + ", ".join(_flow(v) for v in value) + "]"
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    return str(value)
