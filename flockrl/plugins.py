@@ -83,6 +83,7 @@ def scenario_configs(load: Callable[[str], type], cached: bool) -> tuple[dict[st
             configs[name] = load(name).Config
         except Exception as err:  # noqa: BLE001 - one bad plugin must not take the others down
             broken[name] = str(err)
+            fresh.pop(name, None)  # never cached: a plugin that cannot be imported is tried each time
             continue
         if name not in fresh:
             fresh[name] = _describe(ep, configs[name])
@@ -112,7 +113,7 @@ def _describe(ep: EntryPoint, config: type) -> dict | None:
             for f in dataclasses.fields(config)
         ]
         json.dumps(fields)
-    except (TypeError, ValueError, NameError):  # a type or default JSON cannot hold
+    except Exception:  # noqa: BLE001 - a type or default the cache cannot hold: imported each time
         return None
     packages = {_top(ep.module)} | {_top(c.__module__) for c in config.__mro__ if c is not object}
     return {
