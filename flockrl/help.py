@@ -22,7 +22,7 @@ import textwrap
 import tokenize
 from typing import Any
 
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 RESOLVER = "flockrl.options"
 KEY_WIDTH = 34  # the value column: descriptions start here, or after a longer key=value
@@ -76,29 +76,24 @@ def options(*, _root_: DictConfig) -> str:
 
     choices = {k: v for k, v in _root_.hydra.runtime.choices.items() if not k.startswith("hydra/")}
     about = field_docs(AppConfig)
+    written = OmegaConf.to_container(_root_, resolve=False)  # values as written: ???, ${...}
     sections, loose = [], []
-    for key in _root_:
-        schema = _dataclass(_root_._get_node(key))
+    for key, value in written.items():
+        schema = OmegaConf.get_type(_root_, key)
         if key == "hydra":
             continue
-        if schema is None:
-            loose.append(_line(key, _value(_root_, key), about.get(key, "")))
+        if not dataclasses.is_dataclass(schema):
+            loose.append(_line(key, _flow(value), about.get(key, "")))
             continue
         title = f"{key}={choices[key]}" if key in choices else key
         doc = class_doc(schema).removeprefix(f"{title}:").strip() or about.get(key, "")
         docs = field_docs(schema)
-        node = _root_[key]
         lines = [f"{title}: {doc}" if doc else title]
-        lines += [_line(f"{key}.{field}", _value(node, field), docs.get(field, "")) for field in node]
+        lines += [_line(f"{key}.{field}", _flow(v), docs.get(field, "")) for field, v in value.items()]
         sections.append("\n".join(lines))
     sections.append("\n".join(["top level:", *loose]))
     # Hydra's help template is a string.Template: a '$' of ours must not start a placeholder.
     return "\n\n".join(sections).replace("$", "$$")
-
-
-def _dataclass(node: Any) -> type | None:
-    kind = OmegaConf.get_type(node) if isinstance(node, DictConfig) else None
-    return kind if dataclasses.is_dataclass(kind) else None
 
 
 def _line(key: str, value: str, doc: str) -> str:
@@ -106,17 +101,8 @@ def _line(key: str, value: str, doc: str) -> str:
     return f"{setting:<{KEY_WIDTH}}  {doc}" if doc else setting
 
 
-def _value(parent: DictConfig, key: str) -> str:
-    """A value as it is written on the command line (null, true, [32, 32], ???), unresolved."""
-    if OmegaConf.is_missing(parent, key):
-        return "???"
-    node = parent._get_node(key)
-    if isinstance(node, (DictConfig, ListConfig)):
-        return _flow(OmegaConf.to_container(node, resolve=False))
-    return _flow(node._value())
-
-
 def _flow(value: Any) -> str:
+    """A value as it is written on the command line: null, true, [32, 32], {v_init: 1}."""
     if isinstance(value, dict):
         return "{" + ", ".join(f"{k}: {_flow(v)}" for k, v in value.items()) + "}"
     if isinstance(value, list):
