@@ -39,15 +39,16 @@ def field_docs(cls: type) -> dict[str, str]:
 
 
 def class_doc(cls: type) -> str:
-    """The first line of the docstring written in ``cls``'s source ('' without one; a dataclass's
-    generated signature does not count); for a class without source, of its ``__doc__``."""
+    """The first paragraph, on one line, of the docstring written in ``cls``'s source ('' without
+    one; a dataclass's generated signature does not count); for a class without source, of its
+    ``__doc__``."""
     found = _source_docs(cls)
-    return (cls.__doc__ or "").strip().split("\n", 1)[0] if found is None else found[0]
+    return _first_paragraph(cls.__doc__ or "") if found is None else found[0]
 
 
 @functools.cache
 def _source_docs(cls: type) -> tuple[str, dict[str, str]] | None:
-    """``cls``'s own docstring (first line) and the comment after each field it declares; None
+    """``cls``'s own docstring (its first paragraph) and the comment after each field it declares; None
     for a class without source (a builtin, or one made at run time)."""
     try:
         source = textwrap.dedent(inspect.getsource(cls))
@@ -66,8 +67,11 @@ def _source_docs(cls: type) -> tuple[str, dict[str, str]] | None:
             said = [comments[line] for line in range(stmt.lineno, stmt.end_lineno + 1) if line in comments]
             if said:
                 docs[stmt.target.id] = " ".join(said)
-    docstring = ast.get_docstring(tree) or ""
-    return docstring.strip().split("\n", 1)[0], docs
+    return _first_paragraph(ast.get_docstring(tree) or ""), docs
+
+
+def _first_paragraph(docstring: str) -> str:
+    return " ".join(docstring.strip().split("\n\n", 1)[0].split())
 
 
 def options(*, _root_: DictConfig) -> str:

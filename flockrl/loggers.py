@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,7 @@ from typing import Any
 from flockrl.errors import BadInput, require
 
 KINDS = ("none", "csv", "tensorboard", "wandb", "mlflow")
+log = logging.getLogger(__name__)
 PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}  # logger -> the package it needs
 
 
@@ -55,9 +57,9 @@ def make(cfg, out: Path, config: dict):
 
     name = getattr(cfg, "experiment", None) or "/".join(out.parts[-2:])
     if cfg.name == "csv":
-        logger = CSVLogger(exp_name="csv", log_dir=str(out))
+        logger, where = CSVLogger(exp_name="csv", log_dir=str(out)), out / "csv"
     elif cfg.name == "tensorboard":
-        logger = TensorboardLogger(exp_name="tensorboard", log_dir=str(out))
+        logger, where = TensorboardLogger(exp_name="tensorboard", log_dir=str(out)), out / "tensorboard"
     elif cfg.name == "wandb":
         logger = WandbLogger(
             exp_name=name,
@@ -68,12 +70,16 @@ def make(cfg, out: Path, config: dict):
             group=cfg.group,
             tags=list(cfg.tags) or None,
         )
+        where = f"project {cfg.project}, run {name}" + (f" (offline, in {out / 'wandb'})" if cfg.offline else "")
     else:
         import mlflow
 
-        logger = MLFlowLogger(exp_name=cfg.project, tracking_uri=cfg.tracking_uri or mlflow.get_tracking_uri())
+        uri = cfg.tracking_uri or mlflow.get_tracking_uri()
+        logger = MLFlowLogger(exp_name=cfg.project, tracking_uri=uri)
         mlflow.set_tag("mlflow.runName", name)  # TorchRL names the MLflow experiment, not the run
+        where = f"{uri}, experiment {cfg.project}, run {name}"
     logger.log_hparams(hyperparameters(config))
+    log.info("logger=%s: %s", cfg.name, where)
     return logger
 
 

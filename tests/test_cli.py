@@ -188,7 +188,11 @@ def _tensorboard_scalars(out):
 @pytest.mark.parametrize("logger, read", [("csv", _csv_scalars), ("tensorboard", _tensorboard_scalars)])
 def test_training_is_tracked_and_logged_under_the_apps_name(tmp_path, logger, read):
     run("flockrl-train", *TINY, f"logger={logger}", f"hydra.run.dir={tmp_path}")
-    assert (tmp_path / "flockrl-train.log").is_file() and not (tmp_path / "cli.log").exists()
+    assert not (tmp_path / "cli.log").exists()
+    assert (
+        f"[flockrl.loggers][INFO] - logger={logger}: {tmp_path / logger}"
+        in (tmp_path / "flockrl-train.log").read_text()
+    )
     scalars = read(tmp_path)
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["episode"] for r in rows] == [2, 4]
@@ -251,6 +255,19 @@ def test_evaluation_is_tracked_by_an_offline_wandb_run(tmp_path):
     for controller in ("global_expert", "local_expert"):
         assert history[f"eval/{controller}/cost_mean"] == pytest.approx(results[controller]["cost_mean"])
     assert config["scenario.n_agents"] == 10 and config["policy.name"] == "global_expert"
+
+
+def test_evaluation_is_tracked_by_an_mlflow_run(tmp_path):
+    mlflow = pytest.importorskip("mlflow")  # not in [dev]: pip install 'flockrl[mlflow]'
+    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    out = tmp_path / "run"
+    run("flockrl-eval", *EXPERT_EVAL, "logger=mlflow", f"logger.tracking_uri={store}", f"hydra.run.dir={out}")
+    mlflow.set_tracking_uri(store)
+    (tracked,) = mlflow.search_runs(experiment_names=["flockrl"], output_format="list")
+    assert tracked.info.run_name == f"{tmp_path.name}/run" and tracked.data.params["scenario.n_agents"] == "10"
+    results = json.loads((out / "results.json").read_text())["controllers"]
+    for controller in ("global_expert", "local_expert"):
+        assert tracked.data.metrics[f"eval/{controller}/cost_mean"] == pytest.approx(results[controller]["cost_mean"])
 
 
 def test_a_tracker_that_cannot_be_had_is_a_one_line_error(tmp_path):
