@@ -143,8 +143,7 @@ class Run:
                 source="dagger",
                 policy=f"mixture:{self.cfg.expert.name}+gnn",
                 label_key=self.expert_cls.label_key,
-                history_length=aggregation.K,
-                shift=aggregation.shift,
+                aggregation=aggregation,
                 episode_steps=self.scenario.config.max_steps,
             )
         env = (
@@ -181,7 +180,8 @@ class Run:
             "scenario": s.name,
             "seed": self.cfg.seed,
             "n_agents": s.n_agents,
-            "history_length": aggregation.K,
+            "K": aggregation.K,
+            "shift": aggregation.shift,
             "dt": s.dt,
             "radius": s.radius,
             "expert": self.cfg.expert.name,
@@ -241,8 +241,7 @@ class Run:
                 source=f"eval/{controller}",
                 policy=controller,
                 label_key=self.expert_cls.label_key,
-                history_length=aggregation.K,
-                shift=aggregation.shift,
+                aggregation=aggregation,
                 episode_steps=steps,
                 expert_acts=isinstance(controllers[controller], Expert),
             )
