@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from flockrl import checkpoint, results, rundir
+from flockrl import checkpoint, loggers, results, rundir
 from flockrl.comms import bytes_per_packet
 from flockrl.config import AppConfig
 from flockrl.dagger import BetaSchedule, DAggerCollector
@@ -306,6 +306,12 @@ class Run:
             yield writer
         print(f"archive: {path}" + (f" (incomplete: {writer.failure})" if writer.failure else ""))
 
+    # ---------------------------------------------------------------------- tracking
+    def tracking(self):
+        """The experiment tracker of ``logger=`` (a TorchRL logger; None with logger=none), as a
+        context: it is closed however the run ends."""
+        return loggers.tracker(self.cfg.logger, self.out, self.config_dict())
+
     def config_yaml(self) -> str:
         from omegaconf import OmegaConf
 
@@ -396,8 +402,10 @@ def evaluate_checkpoint(run: Run) -> dict:
             return json.loads((run.out / rundir.RESULTS).read_text())
         name, policy = run.controller()
         try:
-            with run.archive(policy.aggregation, continuing=bool(held)) as archive:
-                return run.evaluate(name, policy, archive)
+            with run.archive(policy.aggregation, continuing=bool(held)) as archive, run.tracking() as tracker:
+                summary = run.evaluate(name, policy, archive)
+                loggers.log_evaluation(tracker, summary, step=0)
+                return summary
         except rundir.Stop as stopped:
             print(f"flockrl: stopped by {stopped.args[0]}; run the same command again to evaluate", file=sys.stderr)
             raise SystemExit(128 + stopped.signum) from None

@@ -49,13 +49,14 @@ MAY_CHANGE = (
     "collector.beta_min",
     "eval",
     "record",
+    "logger",
     "env",
     "device",
     "threads",
     "checkpoint",
 )
 #: What an evaluation's results do not depend on: a finished one with other values of these is done.
-EVAL_IGNORES = ("trainer", "collector", "archive", "record", "env", "device", "threads")
+EVAL_IGNORES = ("trainer", "collector", "archive", "record", "logger", "env", "device", "threads")
 
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)

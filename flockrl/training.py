@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from flockrl import checkpoint, results, rundir
+from flockrl import checkpoint, loggers, results, rundir
 from flockrl.build import Run
 from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate_controller
@@ -70,7 +70,10 @@ def _train(run: Run, start: rundir.Continuation, stop: rundir.StopSignals) -> di
     data, elapsed = start.data, 0.0
     if start.here:
         rundir.continue_metrics(out, start.episode)
-    with run.archive(policy.aggregation, first_episode=start.episode, continuing=start.here) as archive:
+    with (
+        run.archive(policy.aggregation, first_episode=start.episode, continuing=start.here) as archive,
+        run.tracking() as tracker,
+    ):
         collector = run.collector(policy, archive)
         if data is not None:
             restore(run, data, start.source, policy, learner, collector, replay)
@@ -119,6 +122,7 @@ def _train(run: Run, start: rundir.Continuation, stop: rundir.StopSignals) -> di
                 row["elapsed_s"] = time.perf_counter() - clock
                 metrics.write(json.dumps(row, allow_nan=False) + "\n")
                 metrics.flush()
+                loggers.log_round(tracker, row)
                 bar.update(episode - bar.n)
                 bar.set_postfix(beta=f"{row['beta']:.3f}", loss=f"{loss:.3g}", eval_cost=f"{eval_cost:.4g}")
                 if episode % t.checkpoint_every < B or last or stop.received:
@@ -137,6 +141,7 @@ def _train(run: Run, start: rundir.Continuation, stop: rundir.StopSignals) -> di
         train_seconds = time.perf_counter() - clock
         print(f"trained in {train_seconds:.1f} s; checkpoint: {out / checkpoint.NAME}")
         summary = run.evaluate("gnn", policy, archive)
+        loggers.log_evaluation(tracker, summary, step=collector.episodes)
     summary["train_seconds"] = train_seconds
     results.write(out, summary)
     return summary

@@ -168,6 +168,7 @@ OPTIONS = [
     Option("scenario", ["foo"], ["random_flock", "leaders", "grid_radial", "quadrotor_lite"], names=("scenario/foo",)),
     Option("comms", ["foo"], ["ideal", "lossy", "bursty", "delayed"]),
     Option("record", ["foo"], ["all", "sweep", "off"]),
+    Option("logger", ["foo"], ["none", "csv"]),
     Option("+foo", ["1"], []),
     Option("+trainer.foo", ["1"], []),
     Option("+scenario.foo", ["1"], []),
