@@ -9,6 +9,7 @@ it was read); :func:`flockrl.training.train` and :func:`evaluate_checkpoint` use
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import functools
 import importlib.util
@@ -317,10 +318,15 @@ class Run:
 
         return OmegaConf.to_yaml(OmegaConf.structured(self.cfg))
 
-    def config_dict(self) -> dict:
+    @functools.cached_property
+    def _config_dict(self) -> dict:
         from omegaconf import OmegaConf
 
         return OmegaConf.to_container(OmegaConf.structured(self.cfg), resolve=True)
+
+    def config_dict(self) -> dict:
+        """The resolved config as plain values (made once: every checkpoint stores it)."""
+        return copy.deepcopy(self._config_dict)
 
     # -------------------------------------------------------------------- evaluation
     def evaluate(self, name: str, policy, archive=None) -> dict:
