@@ -32,6 +32,12 @@ from flockrl.offline import OfflineCollector
 from flockrl.policy import AggregationGNN
 from flockrl.scenario import Scenario, load_scenario_class
 
+#: Flock-steps of DAgger collection (episodes x steps) from which compiling the env's transition
+#: (``env.compile``) pays: the fast rollout's steps at N = 100 take about 4x less time compiled,
+#: and the one-off compilation costs 3 s with a warm inductor cache, 15-45 s without
+#: (benchmarks/bench_collect.py); below, the collection stays eager (``make demo``: 20,000).
+COMPILE_PAYS_AFTER = 100_000
+
 
 class Run:
     """One flockrl-train or flockrl-eval run: ``cfg`` read into objects, writing into ``out``.
@@ -146,14 +152,18 @@ class Run:
                 shift=aggregation.shift,
                 episode_steps=self.scenario.config.max_steps,
             )
-        env = (
-            functools.partial(self.worker_env, c.num_envs, aggregation) if remote else self.env(c.num_envs, aggregation)
-        )
+        steps = self.scenario.config.max_steps
+        if remote:
+            env = functools.partial(self.worker_env, c.num_envs, aggregation)
+        else:
+            env = self.env(c.num_envs, aggregation)
+            if episodes * steps < COMPILE_PAYS_AFTER:  # compile only where it pays
+                env.eager()
         return DAggerCollector(
             env,
             self.expert_cls(),
             policy,
-            episode_length=self.scenario.config.max_steps,
+            episode_length=steps,
             schedule=BetaSchedule(c.beta_start, c.beta_decay, c.beta_min),
             total_episodes=episodes,
             action_key=ACTION,

@@ -43,8 +43,10 @@ class FlockingEnv(EnvBase):
             K slots, the shift operator; by default K = 3, the neighbours' mean); build it from
             the policy's, ``policy.aggregation``.
         neighbours: neighbour back-end, ``"auto"``, ``"dense"`` or ``"cell_list"``.
-        compile: ``torch.compile`` the dense step (about 10x faster at B = 64, N = 100 on CPU,
-            after a one-off compilation of ~20 s per shape). The cell list does not compile.
+        compile: TorchRL's constructor flag (``True`` or a dict of :meth:`compile` arguments):
+            ``torch.compile`` the dense transition (about 4x faster per step at N = 100 on CPU,
+            after a one-off compilation per shape of a few seconds with a warm inductor cache and
+            15-45 s without). The cell list does not compile.
         comms: the radio between neighbours (:class:`~flockrl.comms.CommsConfig`: loss, delay,
             failures); None is the ideal channel.
         device: where the flocks live. seed: the env's own random stream.
@@ -61,7 +63,6 @@ class FlockingEnv(EnvBase):
         num_envs: int = 1,
         aggregation: Aggregation | None = None,
         neighbours: str = "auto",
-        compile: bool = False,
         comms: CommsConfig | None = None,
         device: str | torch.device = "cpu",
         seed: int | None = None,
@@ -88,17 +89,49 @@ class FlockingEnv(EnvBase):
         self.channel = None if comms is None else Channel(comms)
         d = scenario.observation_delay
         self.observation_delay = DelayLine(d) if d else None  # the true (position, velocity) d steps ago
-        # Steps have one shape, [B, N]; resets of a few flocks stay eager rather than recompile.
-        compiled = compile and self.backend == "dense"
-        if compiled:
-            # One graph per (B, N, K): a sweep builds a few envs per job (training, quick and full
-            # evaluation), more than dynamo's default of 8 graphs per function before it gives up.
-            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-        self._transition_step = torch.compile(self._transition, dynamic=False) if compiled else self._transition
+        self._compiled_transition, self._compile_after = None, 0
+        self.transitions = 0  # steps made so far (compile's warm-up counts them)
         self.rng = torch.Generator(device=self.device)
         self.comms_rng = torch.Generator(device=self.device)  # keeps the channel off the env's stream
         self._set_seed(int(torch.randint(0, 2**62, ())) if seed is None else seed)
         self._make_specs()
+
+    # ---------------------------------------------------------------------- compiling
+    def compile(self, *, warmup: int | None = None, **kwargs) -> FlockingEnv:
+        """``torch.compile`` the dense transition, the tensor math of a step; returns the env.
+
+        TorchRL's ``compile=`` constructor flag calls this (``FlockingEnv(compile=True)``, or a
+        dict of these arguments) in place of EnvBase's, which would compile the TensorDict
+        plumbing of ``step_and_maybe_reset`` around an eager transition. ``warmup`` steps run
+        eagerly first (as EnvBase's ``warmup``); ``kwargs`` go to ``torch.compile``. Steps have one
+        shape, ``[B, N]``; resets of a few flocks stay eager rather than recompile. The cell list
+        does not compile.
+        """
+        if self.backend == "dense":
+            # One graph per (B, N, K): a sweep builds a few envs per job (training, quick and full
+            # evaluation), more than dynamo's default of 8 graphs per function before it gives up.
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+            self._compiled_transition = torch.compile(self._transition, dynamic=False, **kwargs)
+            self._compile_after = self.transitions + (warmup or 0)
+        return self
+
+    def eager(self) -> FlockingEnv:
+        """Undo :meth:`compile`."""
+        self._compiled_transition = None
+        return self
+
+    def _transition_step(self, *args):
+        self.transitions += 1
+        if self._compiled_transition is not None and self.transitions > self._compile_after:
+            return self._compiled_transition(*args)
+        return self._transition(*args)
+
+    def get_extra_state(self) -> dict:
+        """The step count, in ``state_dict()``: a resumed env compiles where the first one did."""
+        return {"transitions": self.transitions}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.transitions = state["transitions"]
 
     @property
     def group_map(self) -> dict[str, list[str]]:
@@ -265,34 +298,43 @@ class FlockingEnv(EnvBase):
         state = self._state_of(tensordict)
         agents = state["agents"]
         carried = {key: agents[key] for key in agents.keys()}
-        action = tensordict["agents", "action"]
+        flock = {key: state[key] for key in state.keys() if key != GROUP}
+        return self._output(*self.transition(carried, flock, tensordict["agents", "action"]))
+
+    def transition(
+        self, carried: dict[str, Tensor], flock: dict[str, Tensor], action: Tensor
+    ) -> tuple[dict, dict, dict, Tensor, Tensor]:
+        """One step on plain tensors: what :meth:`step` does, without the TensorDicts.
+
+        ``carried`` and ``flock`` are the carried state's per-agent and per-flock entries (as
+        under ``("state", "agents")`` and ``"state"``), ``action`` ``[B, N, 2]``. Draws dt from
+        the env's stream, checks that the action and the new state are finite, and returns the
+        new carried entries, the observations (with ``"reward"``), the new per-flock entries,
+        dt and truncated (``[B, 1]``): what :meth:`_output` assembles.
+        """
         dt = self.scenario.draw_dt(self.batch_size[0], self.rng, self.device)
-        key = state["comms_key"].squeeze(-1) if self.channel is not None else None
-        step = state["step"]
+        key = flock["comms_key"].squeeze(-1) if self.channel is not None else None
+        step = flock["step"]
         with torch.no_grad():  # one grad mode: a compiled step would recompile on the other
             carried, observed, finite = self._transition_step(carried, action, dt, key, step.squeeze(-1))
         if not finite:
             self._check_finite("action", action=action)
             self._check_finite("state", position=carried["position"], velocity=carried["velocity"])
         step = step + 1
-        truncated = step >= self.max_steps
-        flock = {"step": step}
-        if key is not None:
-            flock["comms_key"] = state["comms_key"]
-        return self._output(carried, observed, flock, dt.unsqueeze(-1), truncated)
+        return carried, observed, {**flock, "step": step}, dt.unsqueeze(-1), step >= self.max_steps
 
     def _output(self, carried: dict, observed: dict, flock: dict, dt: Tensor, truncated: Tensor) -> TensorDict:
-        """The tensordict of one step (or reset): observations, carried state, done flags."""
-        n_flocks = truncated.shape[0]
-        for name in ("position", "velocity", *self.scenario.extra_state):
-            observed[name] = carried[name]
-        agents_shape, device = (n_flocks, self.n_agents), self.device
+        """The tensordict of one step or reset (or of a stack of them, ``truncated`` ``[*batch, 1]``):
+        observations, carried state, done flags; the observations the state carries are its tensors."""
+        batch = truncated.shape[:-1]
+        observed = observed | {name: carried[name] for name in ("position", "velocity", *self.scenario.extra_state)}
+        agents_shape, device = (*batch, self.n_agents), self.device
         return TensorDict(
             {
                 GROUP: TensorDict(observed, batch_size=agents_shape, device=device),
                 "state": TensorDict(
                     {GROUP: TensorDict(carried, batch_size=agents_shape, device=device), **flock},
-                    batch_size=(n_flocks,),
+                    batch_size=batch,
                     device=device,
                 ),
                 "step_count": flock["step"],
@@ -301,7 +343,7 @@ class FlockingEnv(EnvBase):
                 "terminated": torch.zeros_like(truncated),
                 "truncated": truncated,
             },
-            batch_size=(n_flocks,),
+            batch_size=batch,
             device=device,
         )
 

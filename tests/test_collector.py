@@ -1,0 +1,165 @@
+"""DAggerCollector on FlockingEnv: the fast rollout gives the generic path's batches bit for bit;
+remote backends collect without TorchRL's frame-count warning."""
+
+import functools
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from flockrl.comms import CommsConfig
+from flockrl.dagger import TRAJ_IDS, BetaSchedule, DAggerCollector
+from flockrl.env import FlockingEnv
+from flockrl.errors import BadInput
+from flockrl.experts import GlobalExpert, LocalExpert
+from flockrl.keys import ACTION, BETA, LOCAL_EXPERT_ACTION, Aggregation
+from flockrl.policy import AggregationGNN
+from tests.linear_env import LinearSystemEnv, expert_module
+
+STEPS = 8
+# Low betas, so that the learner acts at most steps of most flocks.
+SCHEDULE = BetaSchedule(start=0.7, decay=0.8, minimum=0.2)
+
+
+def assert_identical(a: TensorDictBase, b: TensorDictBase) -> None:
+    """The same keys, nested batch sizes, devices, dtypes and values, bit for bit."""
+    assert a.batch_size == b.batch_size and a.device == b.device
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True):
+        x, y = a.get(key), b.get(key)
+        if isinstance(x, TensorDictBase):
+            assert x.batch_size == y.batch_size, key
+        else:
+            assert x.dtype == y.dtype and x.shape == y.shape, key
+            assert torch.equal(x, y), f"{key} differs"
+
+
+def collectors(scenario="random_flock", *, expert=GlobalExpert, comms=None, label_key=None, **params):
+    """A generic and a fast DAggerCollector on identical envs and identical GNNs."""
+    made = []
+    for fast in (False, True):
+        torch.manual_seed(0)
+        env = FlockingEnv(
+            scenario,
+            num_envs=3,
+            n_agents=12,
+            max_steps=STEPS,
+            aggregation=Aggregation(K=3),
+            comms=comms,
+            seed=7,
+            **params,
+        )
+        made.append(
+            DAggerCollector(
+                env,
+                expert(),
+                AggregationGNN(K=3),
+                episode_length=STEPS,
+                schedule=SCHEDULE,
+                action_key=ACTION,
+                label_key=label_key,
+                seed=5,
+                fast_path=fast,
+            )  # fmt: skip
+        )
+    generic, fast = made
+    assert generic._fast is None and fast._fast is not None
+    return generic, fast
+
+
+SCENARIOS = {
+    "random_flock": {},
+    "leaders": {"scenario": "leaders", "n_leaders": 3},  # extra state, agents that ignore commands
+    "quadrotor": {"scenario": "quadrotor_lite"},  # stochastic dt, attitude state, observations a step late
+    "faulty_radio": {"comms": CommsConfig(loss=0.3, delay=2, failed_agents=2, failure="crash", fail_step=3)},
+    "local_expert": {"expert": LocalExpert, "label_key": LOCAL_EXPERT_ACTION},
+}
+
+
+@pytest.mark.parametrize("case", sorted(SCENARIOS))
+def test_the_fast_rollout_gives_the_generic_batches_bit_for_bit(case):
+    generic, fast = collectors(**SCENARIOS[case])
+    for _ in range(3):  # three rounds: the carrier, trajectory ids and schedule carry over
+        assert_identical(next(generic), next(fast))
+    a, b = generic.state_dict(), fast.state_dict()
+    assert a["carrier"].keys() == b["carrier"].keys()
+    for name, value in a["carrier"].items():
+        assert (
+            torch.equal(value, b["carrier"][name])
+            if torch.is_tensor(value)
+            else value.keys() == b["carrier"][name].keys()
+        )
+    for part in ("env_streams", "mixture", "traj_pool"):
+        for name, value in a[part].items():
+            assert torch.equal(value, b[part][name]) if torch.is_tensor(value) else value == b[part][name], (part, name)
+    assert generic.episodes == fast.episodes == 9
+
+
+def test_the_learner_acted_and_beta_follows_the_schedule():
+    _, fast = collectors()
+    batch = next(fast)
+    assert not batch["expert_acted"].all()  # the learner was in the loop
+    assert batch[BETA][:, :, 0].tolist() == [[torch.tensor(SCHEDULE.value(b)).item()] * STEPS for b in range(3)]
+    assert batch[TRAJ_IDS].tolist() == [[b] * STEPS for b in range(3)]
+
+
+def test_fast_and_generic_batches_follow_one_another():
+    """A state saved by one path resumes in the other: their carriers and states are the same."""
+    generic, fast = collectors()
+    next(generic), next(fast)
+    fast.load_state_dict(generic.state_dict())
+    assert_identical(next(generic), next(fast))
+
+
+@pytest.mark.slow
+def test_the_fast_rollout_matches_bit_for_bit_with_a_compiled_env():
+    generic, fast = collectors()
+    for c in (generic, fast):
+        c.collector.env.compile()
+    for _ in range(2):
+        assert_identical(next(generic), next(fast))
+
+
+def test_the_fast_rollout_applies_to_bare_flocking_envs_only():
+    from torchrl.envs import StepCounter, TransformedEnv
+
+    gnn, expert = AggregationGNN(K=3), GlobalExpert()
+    env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, seed=0)
+    assert DAggerCollector(env, expert, gnn, episode_length=5, action_key=ACTION)._fast is not None
+    with pytest.raises(BadInput, match="episode_length=4 is not the env's episode length, 5"):
+        DAggerCollector(env, expert, gnn, episode_length=4, action_key=ACTION, fast_path=True)
+    wrapped = TransformedEnv(FlockingEnv(num_envs=2, n_agents=10, max_steps=5, seed=0), StepCounter())
+    with pytest.raises(BadInput, match="not a bare FlockingEnv"):
+        DAggerCollector(wrapped, expert, gnn, episode_length=5, action_key=ACTION, fast_path=True)
+    assert next(DAggerCollector(wrapped, expert, gnn, episode_length=5, action_key=ACTION)).shape == (2, 5)
+    reads_positions = TensorDictModule(nn.Linear(2, 2), in_keys=[("agents", "position")], out_keys=[ACTION])
+    assert DAggerCollector(env, expert, reads_positions, episode_length=5, action_key=ACTION)._fast is not None
+    reads_state = TensorDictModule(nn.Linear(2, 2), in_keys=[("state", "agents", "position")], out_keys=[ACTION])
+    with pytest.raises(BadInput, match="does not hand them"):
+        DAggerCollector(env, expert, reads_state, episode_length=5, action_key=ACTION, fast_path=True)
+
+
+def test_process_workers_share_the_schedule_without_warnings():
+    """Worker w's k-th episode flies with the schedule's (k * workers + w)-th beta, and TorchRL
+    warns about nothing (the endless bound is a multiple of the batch)."""
+    schedule = BetaSchedule(start=1.0, decay=0.9, minimum=0.0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        collector = DAggerCollector(
+            functools.partial(_linear_env, 2), expert_module(), expert_module(), episode_length=5,
+            schedule=schedule, backend="process", num_workers=2,
+        )  # fmt: skip
+        batches = [next(collector) for _ in range(2)]
+        collector.shutdown()
+    assert not [w for w in caught if "divisible" in str(w.message)], [str(w.message) for w in caught]
+    assert [b.shape for b in batches] == [torch.Size([4, 5])] * 2
+    betas = sorted(round(float(beta), 6) for b in batches for beta in b[BETA][:, 0, 0])
+    assert betas == sorted(round(float(torch.tensor(schedule.value(k))), 6) for k in range(8))
+    assert collector.episodes == 8
+
+
+def _linear_env(num_envs: int, worker: int) -> LinearSystemEnv:
+    return LinearSystemEnv(num_envs=num_envs, episode_length=5, seed=worker)
