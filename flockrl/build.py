@@ -96,7 +96,8 @@ class Run:
             raise BadInput(
                 f"policy={p.name} has nothing to train: use policy=gnn, or flockrl-eval policy={p.name} to evaluate it"
             )
-        return AggregationGNN(K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift).to(self.cfg.device)
+        gnn = AggregationGNN(K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift, input_norm=p.input_norm)
+        return gnn.to(self.cfg.device)
 
     def learner(self, policy: AggregationGNN) -> ImitationLearner:
         t = self.cfg.trainer
@@ -148,8 +149,7 @@ class Run:
                 source="dagger",
                 policy=f"mixture:{self.cfg.expert.name}+gnn",
                 label_key=self.expert_cls.label_key,
-                history_length=aggregation.K,
-                shift=aggregation.shift,
+                aggregation=aggregation,
                 episode_steps=self.scenario.config.max_steps,
             )
         steps = self.scenario.config.max_steps
@@ -190,7 +190,8 @@ class Run:
             "scenario": s.name,
             "seed": self.cfg.seed,
             "n_agents": s.n_agents,
-            "history_length": aggregation.K,
+            "K": aggregation.K,
+            "shift": aggregation.shift,
             "dt": s.dt,
             "radius": s.radius,
             "expert": self.cfg.expert.name,
@@ -244,8 +245,7 @@ class Run:
                 source=f"eval/{controller}",
                 policy=controller,
                 label_key=self.expert_cls.label_key,
-                history_length=aggregation.K,
-                shift=aggregation.shift,
+                aggregation=aggregation,
                 episode_steps=steps,
                 expert_acts=isinstance(controllers[controller], Expert),
             )
