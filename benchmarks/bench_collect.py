@@ -84,6 +84,8 @@ def main():
             print(f"{B:>3} {name:>8} {first[name]:14.2f} {rate:14.3g} {best / a.steps * 1e6:12.0f}", flush=True)
         rates = {name: 1 / min(s) for name, s in seconds.items()}
         print(f"{B:>3} fast/generic = {rates['fast'] / rates['generic']:.1f}x (best of {a.batches} batches each)")
+        if not a.eager:  # the generic path's first batch compiles the transition both envs share
+            print(f"{B:>3} one-off compilation and warm-up: {first['generic'] - min(seconds['generic']):.1f} s")
         for source in paths.values():
             source.shutdown()
 

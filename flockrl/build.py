@@ -33,9 +33,9 @@ from flockrl.policy import AggregationGNN
 from flockrl.scenario import Scenario, load_scenario_class
 
 #: Flock-steps of DAgger collection (episodes x steps) from which compiling the env's transition
-#: (``env.compile``) pays: the fast rollout's steps at N = 100 take about 4x less time compiled,
-#: and the one-off compilation costs 3 s with a warm inductor cache, 15-45 s without
-#: (benchmarks/bench_collect.py); below, the collection stays eager (``make demo``: 20,000).
+#: (``env.compile``) pays: at N = 100 the transition runs about 4x faster compiled,
+#: and its one-off compilation costs 3-7 s per shape with a warm inductor cache, 15-50 s without
+#: (measured on a shared 2-core machine); below, the collection stays eager (``make demo``: 20,000).
 COMPILE_PAYS_AFTER = 100_000
 
 

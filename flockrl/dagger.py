@@ -87,8 +87,9 @@ class MixturePolicy(TensorDictModuleBase):
         self.expert, self.learner = expert, learner
         self.action_key, self.label_key, self.batch_dims = action_key, label_key, batch_dims
         self.schedule, self.action_bounds, self.stride, self.offset = schedule, action_bounds, stride, offset
-        # Plain tensors, not buffers: the weights sent to remote workers are the learner's alone.
-        self.beta = torch.as_tensor(beta, dtype=torch.float32).clone()
+        # A plain tensor (on the CPU, with the coins' generator), not a buffer: the weights sent to
+        # remote workers are the learner's alone.
+        self.beta = torch.as_tensor(beta, dtype=torch.float32, device="cpu").clone()
         self.rng = torch.Generator().manual_seed(seed)
         self.episodes = 0  # episodes begun under the schedule
         self.trajectories = None  # [*batch]: the trajectory each env was on at the last step
@@ -97,11 +98,11 @@ class MixturePolicy(TensorDictModuleBase):
         self.out_keys = [action_key, EXPERT_ACTED, BETA] + ([label_key] if label_key is not None else [])
 
     def set_beta(self, beta: float | torch.Tensor) -> None:
-        self.beta = torch.as_tensor(beta, dtype=torch.float32, device=self.beta.device).clone()
+        self.beta = torch.as_tensor(beta, dtype=torch.float32, device="cpu").clone()
 
     def begin_episodes(self, trajectories: torch.Tensor, batch: torch.Size) -> None:
         """Envs on a new trajectory take the next betas of the schedule, in env order."""
-        trajectories = trajectories.reshape(batch)
+        trajectories = trajectories.reshape(batch).to(self.beta.device)
         begun = (
             trajectories != self.trajectories
             if self.trajectories is not None
@@ -134,9 +135,8 @@ class MixturePolicy(TensorDictModuleBase):
     def act(self, batch: torch.Size, expert_action: Callable, learner_action: Callable) -> list[torch.Tensor]:
         """The mixture's outputs, in ``out_keys``' order, from the policies' actions (thunks: the
         learner runs only when it acts somewhere)."""
-        coin = torch.rand(batch, generator=self.rng).to(self.beta.device)
-        use_expert = coin < self.beta
         expert = expert_action()
+        use_expert = (torch.rand(batch, generator=self.rng) < self.beta).to(expert.device)
         if use_expert.all():
             action = expert
         else:
@@ -145,7 +145,8 @@ class MixturePolicy(TensorDictModuleBase):
                 learner = learner.clamp(*self.action_bounds)
             mask = use_expert.reshape(*batch, *([1] * (expert.ndim - len(batch))))
             action = torch.where(mask, expert, learner)
-        outputs = [action, use_expert.unsqueeze(-1), self.beta.expand(batch).unsqueeze(-1).clone()]
+        beta = self.beta.expand(batch).unsqueeze(-1).to(expert.device, copy=True)
+        outputs = [action, use_expert.unsqueeze(-1), beta]
         return outputs + ([expert] if self.label_key is not None else [])
 
     def get_extra_state(self) -> dict:
@@ -348,15 +349,19 @@ class DAggerCollector(BaseCollector):
 
     # ----------------------------------------------------------- TorchRL's collector API
     def _maybe_fallback_update(self, policy_or_weights=None, *, model_id=None) -> None:
-        """:meth:`update_policy_weights_`: ``policy_or_weights`` (the learner, or its weights) into
-        the mixture's learner, then, with a remote backend, the learner's weights to the workers."""
+        """:meth:`update_policy_weights_`: ``policy_or_weights`` (a module like the learner, its
+        weights as a TensorDict or a state_dict; the learner itself or None: nothing to copy) into the
+        mixture's learner, then, with a remote backend, the learner's weights to the workers."""
         if model_id not in (None, "policy"):
             raise BadInput(f"model_id={model_id!r}: a DAggerCollector has one model, 'policy' (the learner)")
         learner = self.mixture.learner
         if policy_or_weights is not None and policy_or_weights is not learner:
             if isinstance(policy_or_weights, nn.Module):
                 policy_or_weights = TensorDict.from_module(policy_or_weights)
-            TensorDict(policy_or_weights).to_module(learner, inplace=True)
+            if isinstance(policy_or_weights, TensorDictBase):
+                policy_or_weights.to_module(learner, inplace=True)
+            else:  # a state_dict
+                learner.load_state_dict(policy_or_weights)
         if self.remote:
             self.collector.update_policy_weights_(TensorDict.from_module(self.mixture))
 

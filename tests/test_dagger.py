@@ -114,6 +114,8 @@ def test_collector_sees_the_learners_current_weights():
     collector.update_policy_weights_(TensorDict({"module": {"weight": torch.full((1, 2), -2.0)}}))  # TorchRL's API
     batch = next(collector)
     torch.testing.assert_close(batch["action"], batch["observation"].sum(-1, keepdim=True) * -2.0)
+    collector.update_policy_weights_({"module.weight": torch.full((1, 2), 1.5)})  # a state_dict
+    torch.testing.assert_close(net.weight.detach(), torch.full((1, 2), 1.5))
     collector.shutdown()
 
 
