@@ -55,7 +55,8 @@ class FlockRollout:
 
     def __init__(self, env: FlockingEnv, mixture: MixturePolicy, collector: Collector, steps: int):
         self.env, self.mixture, self.collector, self.steps = env, mixture, collector, steps
-        self.inputs = [(key, _source(key, env)) for key in mixture.in_keys if key != TRAJ_IDS]
+        reads = sorted(set(mixture.expert.in_keys) | set(mixture.learner.in_keys), key=str)
+        self.inputs = [(key, _source(key, env)) for key in reads]
 
     @staticmethod
     def unsupported(env, mixture: MixturePolicy, steps: int) -> str | None:
@@ -91,13 +92,13 @@ class FlockRollout:
         if mixture.schedule is not None:
             mixture.begin_episodes(trajectories, torch.Size([B]))  # trajectories change at resets only
         policy_input = TensorDict(batch_size=[B])  # each policy reads its keys and writes the action
-        key = mixture.action_key
+        action_key = mixture.action_key
 
         def expert_action():
-            return mixture.expert(policy_input).get(key)
+            return mixture.expert(policy_input).get(action_key)
 
         def learner_action():
-            return mixture.learner(policy_input).get(key)
+            return mixture.learner(policy_input).get(action_key)
 
         for _ in range(T):
             for name, source in self.inputs:
