@@ -49,6 +49,7 @@ from flockrl.evaluate import evaluate, evaluate_controller
 from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.imitation import ImitationLearner
 from flockrl.keys import ACTION, EXPERT_ACTED, EXPERT_ACTION, HISTORY, LOCAL_EXPERT_ACTION
+from flockrl.memory import check_run
 from flockrl.policy import AggregationGNN
 from flockrl.scenario import Scenario, make_scenario
 
@@ -325,6 +326,7 @@ def print_table(summary: dict) -> None:
 def train(cfg: DictConfig) -> dict:
     setup_torch(cfg)
     scenario_from(cfg)
+    check_run(cfg, "train", cfg.policy.K)  # a size that cannot fit fails here, not in the OOM killer
     out = output_dir()
     if cfg.policy.name != "gnn":
         raise BadInput(
@@ -558,6 +560,7 @@ def evaluate_app(cfg: DictConfig) -> dict:
         name, K, shift = "gnn", policy.K, data["policy"]["shift"]
     else:
         name, policy, K, shift = cfg.policy.name, EXPERT_POLICIES[cfg.policy.name](), 1, "mean"
+    check_run(cfg, "eval", K)  # a size that cannot fit fails here, not in the OOM killer
     with recording(cfg, out, K) as archive:
         return run_evaluation(cfg, name, policy, K, shift, out, archive)
 

@@ -16,6 +16,7 @@ per-pair weights).
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import Literal
 
@@ -33,6 +34,10 @@ BACKENDS = ("auto", "dense", "cell_list")
 #: ``backend="auto"`` uses the dense back-end up to this many agents per flock (the crossover
 #: measured by ``benchmarks/bench_env.py``), the cell list above it.
 DENSE_MAX_AGENTS = 256
+#: The cell list examines candidate pairs in blocks of about this many: its temporaries (about
+#: 50 bytes per candidate) stay near 200 MB however many candidates a dense flock has.
+CANDIDATE_BLOCK = 1 << 18
+QUERY_BLOCK = 1 << 15  # agents whose runs are gathered at once
 
 
 class DensePairs:
@@ -105,30 +110,41 @@ class CellStructure:
         self.rank = torch.empty_like(self.order)
         self.rank[self.order] = torch.arange(n_nodes, device=device)
         x, y = flat[:, 0].index_select(0, self.order), flat[:, 1].index_select(0, self.order)
-        if queries is None:
-            query_key, query_rank = sorted_key, None
-        else:
-            query_key, query_rank = key.index_select(0, queries), self.rank.index_select(0, queries)
-        n_queries = query_key.numel()
+        query_rank = None if queries is None else self.rank.index_select(0, queries)
 
-        # For every query agent and each of the 9 surrounding cells (in increasing key order, so
-        # that columns come sorted): the run of that cell's agents in the sorted order. Then
-        # enumerate exactly those candidates, without padding.
-        offsets = torch.tensor([-1, 0, 1], device=device)
-        stencil = (offsets[:, None] * height + offsets[None, :]).reshape(-1)
-        target = query_key[:, None] + stencil[None, :]
-        start = torch.searchsorted(sorted_key, target)
-        count = torch.searchsorted(sorted_key, target, right=True) - start
-        per_query = count.sum(-1)
-        count, start = count.reshape(-1), start.reshape(-1)
-        shift = (start - (torch.cumsum(count, 0) - count)).repeat_interleave(count)
-        col = torch.arange(shift.numel(), device=device) + shift
-        row = torch.arange(n_queries, device=device).repeat_interleave(per_query)
-        row_rank = row if query_rank is None else query_rank.index_select(0, row)
-        dx = x.index_select(0, row_rank) - x.index_select(0, col)
-        dy = y.index_select(0, row_rank) - y.index_select(0, col)
-        keep = ((dx * dx + dy * dy < cutoff * cutoff) & (row_rank != col)).nonzero().squeeze(-1)
-        self.row, self.col = row.index_select(0, keep), col.index_select(0, keep)
+        # The 3 x 3 cells around a cell are 3 runs of the sorted order: each column's three cells
+        # (cy - 1, cy, cy + 1) have consecutive keys. The runs are found once per occupied cell,
+        # and every query agent takes its cell's: 3 runs (in increasing key order, so that columns
+        # come sorted). Then exactly those candidates are enumerated, without padding, a block of
+        # queries at a time so that the temporaries stay bounded whatever the density.
+        cell_key, per_cell = torch.unique_consecutive(sorted_key, return_counts=True)
+        cell_of = torch.arange(cell_key.numel(), device=device).repeat_interleave(per_cell)  # per rank
+        column = torch.tensor([-height, 0, height], device=device)
+        run_start = torch.searchsorted(sorted_key, cell_key[:, None] + column - 1)
+        run_count = torch.searchsorted(sorted_key, cell_key[:, None] + column + 1, right=True) - run_start
+        query_cell = cell_of if query_rank is None else cell_of.index_select(0, query_rank)
+        n_queries = query_cell.numel()
+        rows, cols = [], []
+        for first in range(0, n_queries, QUERY_BLOCK):
+            cells = query_cell[first : first + QUERY_BLOCK]
+            start, count = run_start.index_select(0, cells), run_count.index_select(0, cells)
+            per_query = count.sum(-1)
+            # Pieces of about CANDIDATE_BLOCK candidates: query q joins piece (candidates before q) // block.
+            piece = torch.div(torch.cumsum(per_query, 0) - per_query, CANDIDATE_BLOCK, rounding_mode="floor")
+            lo = 0
+            for size in torch.unique_consecutive(piece, return_counts=True)[1].tolist():
+                hi = lo + size
+                row, col = _candidates(first + lo, start[lo:hi], count[lo:hi], per_query[lo:hi])
+                row_rank = row if query_rank is None else query_rank.index_select(0, row)
+                dx = x.index_select(0, row_rank) - x.index_select(0, col)
+                dy = y.index_select(0, row_rank) - y.index_select(0, col)
+                keep = ((dx * dx + dy * dy < cutoff * cutoff) & (row_rank != col)).nonzero().squeeze(-1)
+                rows.append(row.index_select(0, keep))
+                cols.append(col.index_select(0, keep))
+                lo = hi
+        empty = torch.zeros(0, dtype=torch.int64, device=device)
+        self.row = torch.cat(rows) if rows else empty
+        self.col = torch.cat(cols) if cols else empty
         self.queries, self.query_rank = queries, query_rank
         self.n_rows = n_nodes if queries is None else n_queries
         self.cutoff = cutoff
@@ -137,29 +153,55 @@ class CellStructure:
         self.crow = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
 
 
+def _candidates(first: int, start: Tensor, count: Tensor, per_query: Tensor) -> tuple[Tensor, Tensor]:
+    """(query, rank) of every agent in the runs (``start``, ``count``) of queries ``first, ...``."""
+    count, start = count.reshape(-1), start.reshape(-1)
+    shift = (start - (torch.cumsum(count, 0) - count)).repeat_interleave(count)
+    col = torch.arange(shift.numel(), device=start.device) + shift
+    row = torch.arange(first, first + per_query.numel(), device=start.device).repeat_interleave(per_query)
+    return row, col
+
+
 class NeighbourList:
     """A Verlet list on top of the cell list: candidates within ``cutoff + skin``, reused while
     no agent has moved more than ``skin / 2`` relative to its flock's mean displacement (so no
-    pair can have come ``skin`` closer). Results do not depend on when it was rebuilt."""
+    pair can have come ``skin`` closer). Results do not depend on when it was rebuilt.
+
+    Where agents move so fast that a list would not outlast two steps (more than ``skin / 4`` per
+    step), the skin only adds candidates: the list is then rebuilt every step without one, until
+    they slow down.
+    """
 
     def __init__(self, cutoff: float, skin: float):
         self.cutoff, self.skin = cutoff, skin
         self.structure: CellStructure | None = None
         self.rebuilds = 0
+        self._skin = skin  # the current list's
+        self._steps = 0  # calls since it was built
 
     def pairs(self, positions: Tensor) -> CellListPairs:
         flat = positions.reshape(-1, 2)
         n = positions.shape[-2]
         s = self.structure
-        if s is None or s.positions.shape != flat.shape or s.positions.device != flat.device or self._moved(flat, s, n):
-            s = self.structure = CellStructure(flat, n, self.cutoff + self.skin)
-            self.rebuilds += 1
-        return CellListPairs(positions, self.cutoff, structure=s)
+        self._steps += 1
+        if s is None or s.positions.shape != flat.shape or s.positions.device != flat.device:
+            self._build(flat, n, self.skin)
+        elif (moved := self._moved(flat, s, n)) > self._skin / 2:
+            self._build(flat, n, self.skin if moved / self._steps < self.skin / 4 else 0.0)
+        return CellListPairs(positions, self.cutoff, structure=self.structure)
 
-    def _moved(self, flat: Tensor, s: CellStructure, n: int) -> bool:
+    def _build(self, flat: Tensor, n: int, skin: float) -> None:
+        self.structure = CellStructure(flat, n, self.cutoff + skin)
+        self._skin, self._steps = skin, 0
+        self.rebuilds += 1
+
+    @staticmethod
+    def _moved(flat: Tensor, s: CellStructure, n: int) -> float:
+        """The largest displacement of an agent since the build, relative to its flock's (inf if not finite)."""
         moved = (flat - s.positions).view(-1, n, 2)
         moved = moved - moved.mean(1, keepdim=True)
-        return bool(moved.square().sum(-1).amax() > (self.skin / 2) ** 2) or not torch.isfinite(moved).all()
+        largest = float(moved.square().sum(-1).amax().sqrt())
+        return largest if math.isfinite(largest) else math.inf
 
 
 class CellListPairs:

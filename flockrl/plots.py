@@ -11,6 +11,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 COLORS = {"global_expert": "tab:green", "local_expert": "tab:red"}
+#: A snapshot draws every agent but at most this many velocity arrows (every k-th agent's), so
+#: that a flock of 100,000 stays a picture, drawn in seconds.
+MAX_ARROWS = 1000
 
 
 def _color(name: str, k: int):
@@ -56,24 +59,34 @@ def plot_snapshots(results: dict, names: list[str], path: Path) -> Path | None:
         return None
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4.6), squeeze=False)
     for ax, name in zip(axes[0], names):
-        for k, (step, (r, v)) in enumerate(sorted(results[name].snapshots.items())):
+        snapshots = results[name].snapshots
+        n = next(iter(snapshots.values()))[0].shape[0]
+        every = -(-n // MAX_ARROWS)  # arrows of every `every`-th agent
+        size = 6 / every  # marker area: the flock's ink stays about that of MAX_ARROWS agents
+        for k, (step, (r, v)) in enumerate(sorted(snapshots.items())):
+            color = plt.get_cmap("viridis")(k / max(1, len(snapshots) - 1))
+            big = every > 1  # thousands of dots: no edges, one raster image
             ax.scatter(
                 r[:, 0],
                 r[:, 1],
-                s=6,
-                color=plt.get_cmap("viridis")(k / max(1, len(results[name].snapshots) - 1)),
+                s=size,
+                linewidths=0 if big else None,
+                color=color,
                 label=f"n = {step}",
+                rasterized=big,
             )
+            p, u = r[::every], v[::every]
             ax.quiver(
-                r[:, 0], r[:, 1], v[:, 0], v[:, 1], angles="xy", scale_units="xy", scale=4, width=0.002, alpha=0.6
+                p[:, 0], p[:, 1], u[:, 0], u[:, 1], angles="xy", scale_units="xy", scale=4, width=0.002, alpha=0.6
             )
+        arrows = f" (arrows: 1 agent in {every})" if every > 1 else ""
         ax.set(
-            title=f"{name}: flock at n = {', '.join(map(str, sorted(results[name].snapshots)))}",
+            title=f"{name}: flock at n = {', '.join(map(str, sorted(snapshots)))}{arrows}",
             xlabel="x (m)",
             ylabel="y (m)",
             aspect="equal",
         )
-        ax.legend(loc="best", fontsize=8)
+        ax.legend(loc="best", fontsize=8, markerscale=(6 / size) ** 0.5)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

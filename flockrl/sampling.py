@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from flockrl.errors import BadInput
-from flockrl.neighbours import CellListPairs, find_pairs
+from flockrl.neighbours import CellListPairs, find_pairs, pairs_within
 
 #: Above this flock size ``method="auto"`` redraws offending agents instead of whole flocks: at
 #: N = 160 and R = 1 whole-flock acceptance is about 1 in 10^4, and it falls ~10x per 15 agents.
@@ -37,6 +37,7 @@ _CANDIDATE_BUDGET_MIN = 200_000
 _CANDIDATE_BUDGET_PER_FLOCK = 50_000
 _AGENT_ROUNDS = 1_000
 _SWEEP_WINDOW = 8
+_DENSE_BLOCK = 1 << 22  # pairs compared at once
 
 
 def uniform_disc(shape: tuple[int, ...], radius: float, generator, device) -> Tensor:
@@ -73,8 +74,8 @@ def _has_close_pair(position: Tensor, min_distance: float) -> Tensor:
     if window < position.shape[-2] - 1:
         crowded &= ((x[:, window:] - x[:, :-window]) < min_distance).any(-1)
     if crowded.any():
-        sq = find_pairs(position[crowded], min_distance, "dense").sq_dist
-        close[crowded] = (sq < limit).flatten(1).any(-1)
+        flock = pairs_within(position[crowded], min_distance)[0]
+        close[crowded] = torch.bincount(flock, minlength=int(crowded.sum())) > 0
     return close
 
 
@@ -98,8 +99,10 @@ def _whole_flocks(n_flocks, n_agents, disc_radius, radius, min_distance, generat
         candidates = uniform_disc((chunk, n_agents), disc_radius, generator, device)
         drawn += chunk
         candidates = candidates[~_has_close_pair(candidates, min_distance)]
-        if len(candidates):
-            candidates = candidates[~offending_agents(candidates, radius, min_distance, "dense").any(-1)]
+        # The full test on the survivors, a block at a time: [block, N, N] pairs up to DENSE_MAX_AGENTS.
+        block = max(1, _DENSE_BLOCK // (n_agents * n_agents))
+        good = [~offending_agents(c, radius, min_distance).any(-1) for c in candidates.split(block)]
+        candidates = candidates[torch.cat(good)] if good else candidates
         accepted.append(candidates)
         n_accepted += len(candidates)
     return torch.cat(accepted)[:n_flocks]
