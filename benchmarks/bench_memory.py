@@ -50,8 +50,8 @@ def densities(n_agents: int, wanted: list[str]) -> list[tuple[str, float | None]
     return out
 
 
-def run_child(command: list[str], env: dict | None = None) -> tuple[float, float, str]:
-    """Run ``command``; its wall seconds, its peak RSS in GB (ru_maxrss) and its output."""
+def run_child(command: list[str], env: dict | None = None) -> tuple[float, float, float, str]:
+    """Run ``command``; its wall seconds, CPU seconds, peak RSS in GB (ru_maxrss) and its output."""
     start = time.perf_counter()
     with tempfile.TemporaryFile("w+") as log:
         proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
@@ -61,7 +61,7 @@ def run_child(command: list[str], env: dict | None = None) -> tuple[float, float
         output = log.read()
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"{' '.join(command)} failed:\n{output[-3000:]}")
-    return seconds, usage.ru_maxrss / 2**20, output
+    return seconds, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 2**20, output
 
 
 # ----------------------------------------------------------------------------- children
@@ -154,7 +154,7 @@ def main():
         f"{available_bytes() / GB:.1f} GB available; peak RSS = ru_maxrss of each case's own process"
     )
     print(
-        f"{'case':<7} {'N':>7} {'density':>9} {'disc m':>7} {'steps':>5} {'wall s':>8} {'peak GB':>8} "
+        f"{'case':<7} {'N':>7} {'density':>9} {'disc m':>7} {'steps':>5} {'wall s':>8} {'CPU s':>8} {'peak GB':>8} "
         f"{'estimate GB':>11} {'est/peak':>8}  notes"
     )
     work = Path(tempfile.mkdtemp(prefix="bench_memory_"))
@@ -199,7 +199,7 @@ def main():
                         f"hydra.run.dir={out}",
                     ]
                     estimate = app_estimate(overrides, "eval", 3)
-                seconds, peak, output = run_child(command)
+                seconds, cpu, peak, output = run_child(command)
                 notes = ""
                 if case == "step":
                     r = json.loads(output.strip().splitlines()[-1])
@@ -208,7 +208,7 @@ def main():
                     notes = f"archive {Path(f'{out}.mcap').stat().st_size / 2**20:,.0f} MB"
                     Path(f"{out}.mcap").unlink()
                 print(
-                    f"{case:<7} {n:>7} {density:>9} {shown:7.1f} {steps:>5} {seconds:8.1f} {peak:8.2f} "
+                    f"{case:<7} {n:>7} {density:>9} {shown:7.1f} {steps:>5} {seconds:8.1f} {cpu:8.1f} {peak:8.2f} "
                     f"{estimate:11.2f} {estimate / peak:8.2f}  {notes}",
                     flush=True,
                 )
@@ -227,7 +227,7 @@ def main():
             "record.enabled=false",
             f"threads={threads}",
         ]
-        seconds, peak, _ = run_child([str(BIN / "flockrl-train"), *overrides, f"hydra.run.dir={out}"])
+        seconds, cpu, peak, _ = run_child([str(BIN / "flockrl-train"), *overrides, f"hydra.run.dir={out}"])
         rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
         collect, update = [r["collect_s"] for r in rows], [r["update_s"] for r in rows]
         print(
@@ -237,7 +237,7 @@ def main():
             f"{', '.join(f'{u:.2f}' for u in update)}\n"
             f"        replay buffer (buffer.pt) {(out / 'buffer.pt').stat().st_size / 2**20:,.0f} MB; capacity x N x "
             f"(6K + 2) x 4 = {buffer_bytes(10_000, n, 3) / 2**20:,.0f} MB (10,000 steps, K = 3)\n"
-            f"        flockrl-train: {seconds:.0f} s, peak RSS {peak:.2f} GB, "
+            f"        flockrl-train: {seconds:.0f} s wall, {cpu:.0f} s CPU, peak RSS {peak:.2f} GB, "
             f"estimate {app_estimate(overrides, 'train', 3):.2f} GB"
         )
 

@@ -112,35 +112,48 @@ class CellStructure:
         x, y = flat[:, 0].index_select(0, self.order), flat[:, 1].index_select(0, self.order)
         query_rank = None if queries is None else self.rank.index_select(0, queries)
 
-        # The 3 x 3 cells around a cell are 3 runs of the sorted order: each column's three cells
-        # (cy - 1, cy, cy + 1) have consecutive keys. The runs are found once per occupied cell,
-        # and every query agent takes its cell's: 3 runs (in increasing key order, so that columns
-        # come sorted). Then exactly those candidates are enumerated, without padding, a block of
-        # queries at a time so that the temporaries stay bounded whatever the density.
-        cell_key, per_cell = torch.unique_consecutive(sorted_key, return_counts=True)
-        cell_of = torch.arange(cell_key.numel(), device=device).repeat_interleave(per_cell)  # per rank
+        # The 3 x 3 cells around an agent's are 3 runs of the sorted order: each column's three
+        # cells (cy - 1, cy, cy + 1) have consecutive keys, (key - 1 .. key + 1) + dx * height. A
+        # run's bounds are counts of agents with smaller keys: read from a table of the whole
+        # grid where it is not much larger than the flocks, else found by binary search. Then
+        # exactly the runs' candidates are enumerated (in increasing key order, so that columns
+        # come sorted), a block of queries at a time so that the temporaries stay bounded.
+        grid = n_flocks * width * height
+        if grid <= 4 * n_nodes + (1 << 20):
+            below = torch.zeros(grid + 1, dtype=torch.int64, device=device)
+            torch.cumsum(torch.bincount(key, minlength=grid), 0, out=below[1:])
+
+            def agents_below(k: Tensor) -> Tensor:
+                return below.index_select(0, k.reshape(-1)).reshape(k.shape)
+        else:
+
+            def agents_below(k: Tensor) -> Tensor:
+                return torch.searchsorted(sorted_key, k)
+
+        index = torch.int32 if n_nodes < 2**31 else torch.int64  # candidates' indices: int32 is faster
+        query_key = sorted_key if query_rank is None else sorted_key.index_select(0, query_rank)
+        query_rank_i = None if query_rank is None else query_rank.to(index)
         column = torch.tensor([-height, 0, height], device=device)
-        run_start = torch.searchsorted(sorted_key, cell_key[:, None] + column - 1)
-        run_count = torch.searchsorted(sorted_key, cell_key[:, None] + column + 1, right=True) - run_start
-        query_cell = cell_of if query_rank is None else cell_of.index_select(0, query_rank)
-        n_queries = query_cell.numel()
+        n_queries = query_key.numel()
         rows, cols = [], []
         for first in range(0, n_queries, QUERY_BLOCK):
-            cells = query_cell[first : first + QUERY_BLOCK]
-            start, count = run_start.index_select(0, cells), run_count.index_select(0, cells)
-            per_query = count.sum(-1)
+            keys = query_key[first : first + QUERY_BLOCK, None] + column
+            start = agents_below(keys - 1)
+            count = (agents_below(keys + 2) - start).to(index)
+            start = start.to(index)
+            per_query = count.sum(-1, dtype=index)
             # Pieces of about CANDIDATE_BLOCK candidates: query q joins piece (candidates before q) // block.
             piece = torch.div(torch.cumsum(per_query, 0) - per_query, CANDIDATE_BLOCK, rounding_mode="floor")
             lo = 0
             for size in torch.unique_consecutive(piece, return_counts=True)[1].tolist():
                 hi = lo + size
                 row, col = _candidates(first + lo, start[lo:hi], count[lo:hi], per_query[lo:hi])
-                row_rank = row if query_rank is None else query_rank.index_select(0, row)
+                row_rank = row if query_rank is None else query_rank_i.index_select(0, row)
                 dx = x.index_select(0, row_rank) - x.index_select(0, col)
                 dy = y.index_select(0, row_rank) - y.index_select(0, col)
                 keep = ((dx * dx + dy * dy < cutoff * cutoff) & (row_rank != col)).nonzero().squeeze(-1)
-                rows.append(row.index_select(0, keep))
-                cols.append(col.index_select(0, keep))
+                rows.append(row.index_select(0, keep).long())
+                cols.append(col.index_select(0, keep).long())
                 lo = hi
         empty = torch.zeros(0, dtype=torch.int64, device=device)
         self.row = torch.cat(rows) if rows else empty
@@ -156,9 +169,10 @@ class CellStructure:
 def _candidates(first: int, start: Tensor, count: Tensor, per_query: Tensor) -> tuple[Tensor, Tensor]:
     """(query, rank) of every agent in the runs (``start``, ``count``) of queries ``first, ...``."""
     count, start = count.reshape(-1), start.reshape(-1)
-    shift = (start - (torch.cumsum(count, 0) - count)).repeat_interleave(count)
-    col = torch.arange(shift.numel(), device=start.device) + shift
-    row = torch.arange(first, first + per_query.numel(), device=start.device).repeat_interleave(per_query)
+    index, device = start.dtype, start.device
+    shift = (start - (torch.cumsum(count, 0, dtype=index) - count)).repeat_interleave(count)
+    col = torch.arange(shift.numel(), device=device, dtype=index) + shift
+    row = torch.arange(first, first + per_query.numel(), device=device, dtype=index).repeat_interleave(per_query)
     return row, col
 
 

@@ -15,7 +15,7 @@ from flockrl.evaluate import ControllerResult, evaluate_controller
 from flockrl.experts import LocalExpert
 from flockrl.measures import nearest_neighbour_distance, velocity_difference
 from flockrl.memory import Estimate, buffer_bytes, bytes_per_agent_step, chunk_steps, require_fits
-from flockrl.neighbours import CellListPairs, CellStructure, NeighbourList
+from flockrl.neighbours import CellListPairs, CellStructure, DensePairs, NeighbourList
 from flockrl.sampling import uniform_disc
 from tests.cli import run
 
@@ -83,6 +83,16 @@ def test_cell_list_blocks_change_nothing(monkeypatch):
     for a, b in zip(whole, blocked):
         assert a.row.numel() > 0
         assert torch.equal(a.row, b.row) and torch.equal(a.col, b.col) and torch.equal(a.crow, b.crow)
+
+
+def test_cell_list_on_a_wide_grid_agrees_with_all_pairs():
+    # Agents kilometres apart: more cells than a table of the grid is kept for, so runs come
+    # from a binary search; pairs must still be exactly the dense back-end's.
+    g = torch.Generator().manual_seed(2)
+    position = torch.cat([uniform_disc((2, 300), 1500.0, g, "cpu"), uniform_disc((2, 300), 2.0, g, "cpu")], 1)
+    cells, dense = CellListPairs(position, 1.0), DensePairs(position, 1.0)
+    assert int((cells.sq_dist < 1.0).sum()) > 0
+    assert torch.equal(cells.adjacency((cells.sq_dist < 1.0).float()), (dense.sq_dist < 1.0).float())
 
 
 def test_verlet_list_without_skin_for_fast_agents_gives_the_same_pairs():
