@@ -101,13 +101,13 @@ def app_estimate(overrides: list[str], app: str, K: int) -> float:
 
 
 def step_estimate(n_agents: int, disc: float | None) -> float:
-    from flockrl.memory import CANDIDATE_BYTES, GB, env_bytes, initial_density, pairs_per_agent
+    from flockrl.memory import CANDIDATE_BYTES, GB, env_bytes, pairs_per_agent
     from flockrl.neighbours import DENSE_MAX_AGENTS
     from flockrl.scenario import make_scenario
 
     scenario = make_scenario("random_flock", n_agents=n_agents, disc_radius=disc)
     dense = n_agents <= DENSE_MAX_AGENTS
-    pairs = 0.0 if dense else pairs_per_agent(n_agents, initial_density(scenario), 1.0)
+    pairs = 0.0 if dense else pairs_per_agent(scenario)
     bare = 0.31 * GB  # python with torch and TorchRL, without Hydra and matplotlib
     return (bare + env_bytes(1, n_agents, 3, pairs, dense) + (0 if dense else CANDIDATE_BYTES)) / GB
 

@@ -22,6 +22,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from flockrl.env import NEIGHBOUR_SKIN
 from flockrl.errors import BadInput
 from flockrl.neighbours import CANDIDATE_BLOCK, DENSE_MAX_AGENTS
 
@@ -36,8 +37,6 @@ DENSE_PAIR_BYTES = 44
 AGENT_BYTES = 500
 #: The cell list's candidate blocks (flockrl.neighbours.CANDIDATE_BLOCK, ~32 bytes each), once.
 CANDIDATE_BYTES = CANDIDATE_BLOCK * 32
-#: The neighbour list's cut-off grows by this skin (flockrl.env.NEIGHBOUR_SKIN).
-SKIN = 0.25
 #: An evaluation's collector batch holds at most about this much; the collector keeps
 #: ``BATCH_COPIES`` of a batch (its per-step list, its buffer, the copy it yields).
 EVAL_CHUNK_BYTES = 128 * 1024**2
@@ -62,11 +61,6 @@ def chunk_steps(n_flocks: int, n_agents: int, K: int, steps: int) -> int:
     fit = EVAL_CHUNK_BYTES // max(1, n_flocks * n_agents * bytes_per_agent_step(K))
     limit = max(1, min(CHUNK_STEPS, steps, fit))
     return max(d for d in range(1, limit + 1) if steps % d == 0)
-
-
-def pairs_per_agent(n_agents: int, density: float, cutoff: float) -> float:
-    """Candidate pairs per agent of the cell list's Verlet list at ``density`` agents per m^2."""
-    return min(n_agents - 1, density * math.pi * (cutoff * (1 + SKIN)) ** 2)
 
 
 def env_bytes(n_flocks: int, n_agents: int, K: int, pairs: float, dense: bool) -> int:
@@ -163,30 +157,32 @@ def require_fits(estimate: Estimate, available: int | None = None) -> None:
 
 
 # --------------------------------------------------------------------------- the apps' runs
-def initial_density(scenario) -> float:
-    """Agents per m^2 at the start, from the scenario's config: the random flock's disc
-    (radius ``disc_radius``, by default N^(1/4)) or a grid's ``spacing``; otherwise one flock
-    is drawn and its neighbours counted (only where a flock's state is small next to memory)."""
+def pairs_per_agent(scenario) -> float:
+    """Candidate pairs per agent of the env's Verlet list (cut-off max(R, rho) plus the skin) at
+    the start: from the random flock's disc (radius ``disc_radius``, by default N^(1/4)), or
+    counted in one flock the scenario draws, for a sample of its agents (the draw only where a
+    flock's state is small next to the memory available)."""
     c = scenario.config
+    reach = max(c.radius, c.rho or c.radius) * (1 + NEIGHBOUR_SKIN)
     if hasattr(c, "disc_radius"):
         disc = c.n_agents**0.25 if c.disc_radius is None else c.disc_radius
-        return c.n_agents / (math.pi * disc * disc)
-    if hasattr(c, "spacing"):
-        return 1.0 / (c.spacing * c.spacing)
-    return _sampled_density(scenario)
+        return min(c.n_agents - 1, c.n_agents / (math.pi * disc * disc) * math.pi * reach * reach)
+    return _counted_pairs(scenario, reach)
 
 
-def _sampled_density(scenario) -> float:
+def _counted_pairs(scenario, reach: float, sample: int = 256) -> float:
     import torch
 
-    from flockrl.flocking import neighbour_count
-
-    c = scenario.config
-    require_fits(Estimate(env_bytes(1, c.n_agents, 1, 0.0, False), 0, 0, {"env": _fewer_agents(c.n_agents)}))
-    state = scenario.initial_state(1, torch.Generator().manual_seed(0), "cpu")
-    cutoff = max(c.radius, c.rho or c.radius)
-    degree = float(neighbour_count(state["position"], cutoff).mean())
-    return degree / (math.pi * cutoff * cutoff)
+    n = scenario.config.n_agents
+    require_fits(Estimate(env_bytes(1, n, 1, 0.0, False), 0, 0, {"env": _fewer_agents(n)}))
+    generator = torch.Generator().manual_seed(0)
+    position = scenario.initial_state(1, generator, "cpu")["position"][0]
+    queries = position[torch.randperm(n, generator=generator)[:sample]]
+    found = sum(
+        int(((queries[:, None, :] - block[None, :, :]).square().sum(-1) < reach * reach).sum())
+        for block in position.split(1 << 14)
+    )
+    return (found - len(queries)) / len(queries)  # less each query itself
 
 
 def _fewer_agents(n_agents: int) -> str:
@@ -209,9 +205,7 @@ def _flock(cfg, params: dict) -> _Flock:
     scenario = make_scenario(**params)
     c = scenario.config
     dense = cfg.backend == "dense" or (cfg.backend == "auto" and c.n_agents <= DENSE_MAX_AGENTS)
-    cutoff = max(c.radius, c.rho or c.radius)
-    pairs = 0.0 if dense else pairs_per_agent(c.n_agents, initial_density(scenario), cutoff)
-    return _Flock(c.n_agents, c.max_steps, pairs, dense)
+    return _Flock(c.n_agents, c.max_steps, 0.0 if dense else pairs_per_agent(scenario), dense)
 
 
 def run_estimate(cfg, app: str, K: int) -> Estimate:

@@ -130,7 +130,7 @@ class CellStructure:
             def agents_below(k: Tensor) -> Tensor:
                 return torch.searchsorted(sorted_key, k)
 
-        index = torch.int32 if n_nodes < 2**31 else torch.int64  # candidates' indices: int32 is faster
+        index = torch.int32 if n_nodes < 2**31 else torch.int64  # int32 ranks: faster to gather
         query_key = sorted_key if query_rank is None else sorted_key.index_select(0, query_rank)
         query_rank_i = None if query_rank is None else query_rank.to(index)
         column = torch.tensor([-height, 0, height], device=device)
@@ -152,18 +152,21 @@ class CellStructure:
                 dx = x.index_select(0, row_rank) - x.index_select(0, col)
                 dy = y.index_select(0, row_rank) - y.index_select(0, col)
                 keep = ((dx * dx + dy * dy < cutoff * cutoff) & (row_rank != col)).nonzero().squeeze(-1)
-                rows.append(row.index_select(0, keep).long())
-                cols.append(col.index_select(0, keep).long())
+                rows.append(row.index_select(0, keep))
+                cols.append(col.index_select(0, keep))
                 lo = hi
-        empty = torch.zeros(0, dtype=torch.int64, device=device)
+        empty = torch.zeros(0, dtype=index, device=device)
         self.row = torch.cat(rows) if rows else empty
         self.col = torch.cat(cols) if cols else empty
         self.queries, self.query_rank = queries, query_rank
         self.n_rows = n_nodes if queries is None else n_queries
         self.cutoff = cutoff
         self.positions = flat.clone()
+        # int32 pairs where they fit: index_select and the CSR products run faster.
+        if self.row.numel() >= 2**31:
+            self.row, self.col = self.row.long(), self.col.long()
         counts = torch.bincount(self.row, minlength=self.n_rows)
-        self.crow = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
+        self.crow = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)]).to(self.row.dtype)
 
 
 def _candidates(first: int, start: Tensor, count: Tensor, per_query: Tensor) -> tuple[Tensor, Tensor]:

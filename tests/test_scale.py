@@ -14,9 +14,10 @@ from flockrl.errors import BadInput
 from flockrl.evaluate import ControllerResult, evaluate_controller
 from flockrl.experts import LocalExpert
 from flockrl.measures import nearest_neighbour_distance, velocity_difference
-from flockrl.memory import Estimate, buffer_bytes, bytes_per_agent_step, chunk_steps, require_fits
+from flockrl.memory import Estimate, buffer_bytes, bytes_per_agent_step, chunk_steps, pairs_per_agent, require_fits
 from flockrl.neighbours import CellListPairs, CellStructure, DensePairs, NeighbourList
 from flockrl.sampling import uniform_disc
+from flockrl.scenario import make_scenario
 from tests.cli import run
 
 
@@ -131,6 +132,24 @@ def test_memory_sizes():
         chunk = chunk_steps(1, n_agents, 3, steps)
         assert steps % chunk == 0 and 1 <= chunk <= 100
     assert chunk_steps(1, 100_000, 3, 200) < chunk_steps(1, 10_000, 3, 200) < chunk_steps(1, 100, 3, 200)
+
+
+@pytest.mark.parametrize("params", [{}, {"disc_radius": 12.0}])
+def test_expected_pairs_match_a_drawn_flock(params):
+    # The random flock's formula against the pairs one drawn flock has, and the count the
+    # estimate falls back on for scenarios without a formula (a grid: 8 within 1.25 m inside).
+    scenario = make_scenario("random_flock", n_agents=2000, **params)
+    drawn = (
+        float(
+            CellListPairs(
+                scenario.initial_state(1, torch.Generator().manual_seed(0), "cpu")["position"], 1.25
+            ).sq_dist.numel()
+        )
+        / 2000
+    )
+    assert 0.7 * drawn < pairs_per_agent(scenario) < 1.3 * drawn
+    grid = make_scenario("grid_radial", n_agents=2000, rows=40)
+    assert 6.0 < pairs_per_agent(grid) <= 8.0
 
 
 def test_estimate_beyond_memory_is_a_clear_error():
