@@ -326,13 +326,13 @@ def print_table(summary: dict) -> None:
 def train(cfg: DictConfig) -> dict:
     setup_torch(cfg)
     scenario_from(cfg)
-    check_run(cfg, "train", cfg.policy.K)  # a size that cannot fit fails here, not in the OOM killer
     out = output_dir()
     if cfg.policy.name != "gnn":
         raise BadInput(
             f"policy={cfg.policy.name} has nothing to train: use policy=gnn, or flockrl-eval "
             f"policy={cfg.policy.name} to evaluate it"
         )
+    check_run(cfg, "train", cfg.policy.K)  # a size that cannot fit fails here, not in the OOM killer
     policy = build_gnn(cfg.policy).to(cfg.device)
     expert_cls, label_key = EXPERTS[cfg.expert.name]
     learner = ImitationLearner(

@@ -249,10 +249,8 @@ def run_estimate(cfg, app: str, K: int) -> Estimate:
             f"lower trainer.buffer_capacity={cfg.trainer.buffer_capacity} (a step of N={n}, K={K} "
             f"takes {buffer_bytes(1, n, K) / 2**20:.3g} MB)"
         )
-        advice["batches"] = (
-            f"fewer flocks per round (collector.num_envs={col.num_envs}), shorter episodes "
-            f"(scenario.max_steps={train.max_steps}) or " + advice["batches"]
-        )
+        rounds = "" if offline else f"fewer flocks per round (collector.num_envs={col.num_envs}), "
+        advice["batches"] = f"{rounds}shorter episodes (scenario.max_steps={train.max_steps}) or " + advice["batches"]
     return Estimate(env, buffer, batches, advice, buffer_bytes(1, train.n_agents, K) if app == "train" else 0)
 
 
