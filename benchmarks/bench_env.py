@@ -96,7 +96,7 @@ def main():
         numpy_fits = B * N * N <= 16 * 1000 * 1000
         if numpy_fits:
             env = FlockingEnv(
-                num_envs=B, n_agents=N, aggregation=Aggregation(K=K), max_steps=10**9, seed=0, backend="dense"
+                num_envs=B, n_agents=N, aggregation=Aggregation(K=K), max_steps=10**9, seed=0, neighbours="dense"
             )
             np_steps = max(2, steps // 4) if N >= 1000 else steps
             runs["numpy"] = B * N * np_steps / time_numpy(env, np_steps)
@@ -114,7 +114,7 @@ def main():
                 runs["compiled"] = B * N * steps / time_flockrl(env, steps)
         if N >= 1000 or B * N * N > 16 * 1000 * 1000:
             env = FlockingEnv(
-                num_envs=B, n_agents=N, aggregation=Aggregation(K=K), max_steps=10**9, seed=0, backend="cell_list"
+                num_envs=B, n_agents=N, aggregation=Aggregation(K=K), max_steps=10**9, seed=0, neighbours="cell_list"
             )
             runs["cell list"] = B * N * steps / time_flockrl(env, steps)
         cells = " ".join(

@@ -28,6 +28,7 @@ from flockrl.evaluate import evaluate
 from flockrl.experts import EXPERTS, Expert
 from flockrl.imitation import ImitationLearner
 from flockrl.keys import ACTION, HISTORY, Aggregation
+from flockrl.memory import check_run
 from flockrl.offline import OfflineCollector
 from flockrl.policy import AggregationGNN
 from flockrl.scenario import Scenario, load_scenario_class
@@ -297,6 +298,7 @@ class Run:
 def evaluate_checkpoint(run: Run) -> dict:
     """flockrl-eval: the controller under test and the baselines on the same test flocks."""
     name, policy = run.controller()
+    check_run(run, "eval", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
     with run.archive(policy.aggregation) as archive, run.tracking() as tracker:
         summary = run.evaluate(name, policy, archive)
         loggers.log_evaluation(tracker, summary, step=0)

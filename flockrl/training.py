@@ -22,12 +22,14 @@ from flockrl.build import Run
 from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate_controller
 from flockrl.keys import BETA, EXPERT_ACTED, REWARD
+from flockrl.memory import check_run
 
 
 def train(run: Run) -> dict:
     cfg, out = run.cfg, run.out
     t = cfg.trainer
     policy = run.gnn()
+    check_run(run, "train", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
     learner = run.learner(policy)
     quick_env = run.env(t.eval_episodes, policy.aggregation, seed=cfg.eval.seed)
     with run.archive(policy.aggregation) as archive, run.tracking() as tracker:
