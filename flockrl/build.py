@@ -32,9 +32,16 @@ from flockrl.evaluate import evaluate
 from flockrl.experts import EXPERTS, Expert
 from flockrl.imitation import ImitationLearner
 from flockrl.keys import ACTION, HISTORY, Aggregation
+from flockrl.memory import check_run
 from flockrl.offline import OfflineCollector
 from flockrl.policy import ACTIVATIONS, INPUT_NORMS, AggregationGNN
 from flockrl.scenario import Scenario, available_scenarios, load_scenario_class
+
+#: Flock-steps of DAgger collection (episodes x steps) from which compiling the env's transition
+#: (``env.compile``) pays: at N = 100 the transition runs about 4x faster compiled,
+#: and its one-off compilation costs 3-7 s per shape with a warm inductor cache, 15-50 s without
+#: (measured on a shared 2-core machine); below, the collection stays eager (``make demo``: 20,000).
+COMPILE_PAYS_AFTER = 100_000
 
 
 class Run:
@@ -85,34 +92,6 @@ class Run:
                 raise BadInput("collector.backend='ray' needs Ray, which is not installed: pip install 'flockrl[ray]'")
             if cfg.archive is not None:
                 raise BadInput(f"archive={cfg.archive!r} is read by collector=offline only, not collector=dagger")
-            per_round = c.num_envs * (c.num_workers if c.backend != "direct" else 1)
-            self._fits(
-                per_round * s.max_steps * s.n_agents * _step_bytes(p),
-                f"a DAgger round of collector.num_envs={c.num_envs}"
-                + (f" x collector.num_workers={c.num_workers}" if c.backend != "direct" else "")
-                + f" flocks x scenario.max_steps={s.max_steps} steps x scenario.n_agents={s.n_agents} agents",
-            )
-        if p.name == "gnn":
-            t = cfg.trainer
-            self._fits(
-                t.buffer_capacity * s.n_agents * (p.K + 1) * 6 * 4,  # history and label per agent-step, float32
-                f"a replay buffer of trainer.buffer_capacity={t.buffer_capacity} steps of scenario.n_agents="
-                f"{s.n_agents} agents",
-            )
-        test = self.test_scenario.config
-        self._fits(
-            cfg.eval.episodes * min(test.max_steps, 100) * test.n_agents * _step_bytes(p),
-            f"an evaluation of eval.episodes={cfg.eval.episodes} flocks of {test.n_agents} agents",
-        )
-
-    @staticmethod
-    def _fits(nbytes: float, what: str) -> None:
-        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-        if nbytes > memory:
-            raise BadInput(
-                f"{what} needs about {nbytes / 2**30:.3g} GiB, more than this machine's {memory / 2**30:.3g} GiB: "
-                "make it smaller"
-            )
 
     @staticmethod
     def _scenario(config) -> Scenario:
@@ -236,14 +215,18 @@ class Run:
                 aggregation=aggregation,
                 episode_steps=self.scenario.config.max_steps,
             )
-        env = (
-            functools.partial(self.worker_env, c.num_envs, aggregation) if remote else self.env(c.num_envs, aggregation)
-        )
+        steps = self.scenario.config.max_steps
+        if remote:
+            env = functools.partial(self.worker_env, c.num_envs, aggregation)
+        else:
+            env = self.env(c.num_envs, aggregation)
+            if episodes * steps < COMPILE_PAYS_AFTER:  # compile only where it pays
+                env.eager()
         return DAggerCollector(
             env,
             self.expert_cls(),
             policy,
-            episode_length=self.scenario.config.max_steps,
+            episode_length=steps,
             schedule=BetaSchedule(c.beta_start, c.beta_decay, c.beta_min),
             total_episodes=episodes,
             action_key=ACTION,
@@ -407,6 +390,7 @@ def evaluate_checkpoint(run: Run) -> dict:
             print(f"flockrl: {run.out} holds this evaluation ({rundir.RESULTS}): nothing to do")
             return json.loads((run.out / rundir.RESULTS).read_text())
         name, policy = run.controller()
+        check_run(run, "eval", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
         try:
             with run.archive(policy.aggregation, continuing=bool(held)) as archive, run.tracking() as tracker:
                 summary = run.evaluate(name, policy, archive)
@@ -415,12 +399,6 @@ def evaluate_checkpoint(run: Run) -> dict:
         except rundir.Stop as stopped:
             print(f"flockrl: stopped by {stopped.args[0]}; run the same command again to evaluate", file=sys.stderr)
             raise SystemExit(128 + stopped.signum) from None
-
-
-def _step_bytes(policy_cfg) -> int:
-    """Bytes a collected agent-step takes (state, observations, history, actions, next), roughly."""
-    K = getattr(policy_cfg, "K", 1)
-    return 2 * 4 * (16 + 2 * K * 6)
 
 
 def check_device(name: str) -> None:

@@ -30,6 +30,7 @@ from flockrl.build import Run
 from flockrl.errors import BadInput
 from flockrl.evaluate import evaluate_controller
 from flockrl.keys import BETA, EXPERT_ACTED, HISTORY, REWARD
+from flockrl.memory import check_run
 
 
 def train(run: Run) -> dict:
@@ -64,6 +65,7 @@ def _train(run: Run, start: rundir.Continuation, stop: rundir.StopSignals) -> di
     cfg, out = run.cfg, run.out
     t = cfg.trainer
     policy = run.gnn()
+    check_run(run, "train", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
     learner = run.learner(policy)
     replay = checkpoint.ReplayLog(out, t.buffer_capacity)
     quick_env = run.env(t.eval_episodes, policy.aggregation, seed=cfg.eval.seed)
