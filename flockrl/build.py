@@ -16,13 +16,13 @@ import importlib.util
 import json
 import logging
 import multiprocessing
-import os
 import sys
 from pathlib import Path
 
 import torch
 
 from flockrl import checkpoint, loggers, results, rundir
+from flockrl import threads as thread_policy
 from flockrl.comms import bytes_per_packet
 from flockrl.config import AppConfig
 from flockrl.dagger import BetaSchedule, DAggerCollector
@@ -37,10 +37,10 @@ from flockrl.offline import OfflineCollector
 from flockrl.policy import ACTIVATIONS, INPUT_NORMS, AggregationGNN
 from flockrl.scenario import Scenario, available_scenarios, load_scenario_class
 
-#: Flock-steps of DAgger collection (episodes x steps) from which compiling the env's transition
-#: (``env.compile``) pays: at N = 100 the transition runs about 4x faster compiled,
-#: and its one-off compilation costs 3-7 s per shape with a warm inductor cache, 15-50 s without
-#: (measured on a shared 2-core machine); below, the collection stays eager (``make demo``: 20,000).
+#: Flock-steps (flocks x steps) an env must run for compiling its transition (``env.compile``)
+#: to pay: at N = 100 the transition runs about 4x faster compiled, and its one-off compilation
+#: costs 3-7 s per shape with a warm inductor cache, 15-50 s without (measured on a shared 2-core
+#: machine). Below, the env stays eager (``make demo``: 20,000 collected, 12,000 evaluated).
 COMPILE_PAYS_AFTER = 100_000
 
 
@@ -137,9 +137,18 @@ class Run:
             raise BadInput("eval." + message if message.startswith("scenario.") else message) from None
 
     # -------------------------------------------------------------------------- envs
-    def env(self, num_envs: int, aggregation: Aggregation, *, seed: int | None = None, test: bool = False):
-        """A FlockingEnv of the (test) scenario for a controller observing ``aggregation``."""
-        return FlockingEnv(
+    def env(
+        self,
+        num_envs: int,
+        aggregation: Aggregation,
+        *,
+        seed: int | None = None,
+        test: bool = False,
+        flock_steps: int | None = None,
+    ) -> FlockingEnv:
+        """A FlockingEnv of the (test) scenario for a controller observing ``aggregation``;
+        ``flock_steps``: what it will run, compiled (``env.compile``) only where that pays."""
+        env = FlockingEnv(
             self.test_scenario if test else self.scenario,
             num_envs=num_envs,
             aggregation=aggregation,
@@ -149,10 +158,12 @@ class Run:
             device=self.cfg.device,
             seed=self.cfg.seed if seed is None else seed,
         )
+        return env.eager() if flock_steps is not None and flock_steps < COMPILE_PAYS_AFTER else env
 
     def worker_env(self, num_envs: int, aggregation: Aggregation, worker: int) -> FlockingEnv:
         """The env of one remote collector worker (picklable through functools.partial)."""
-        return self.env(num_envs, aggregation, seed=self.cfg.seed + 1000 * (worker + 1))
+        flock_steps = self.cfg.trainer.episodes * self.scenario.config.max_steps // self.cfg.collector.num_workers
+        return self.env(num_envs, aggregation, seed=self.cfg.seed + 1000 * (worker + 1), flock_steps=flock_steps)
 
     # ---------------------------------------------------------------------- policies
     def gnn(self) -> AggregationGNN:
@@ -219,9 +230,7 @@ class Run:
         if remote:
             env = functools.partial(self.worker_env, c.num_envs, aggregation)
         else:
-            env = self.env(c.num_envs, aggregation)
-            if episodes * steps < COMPILE_PAYS_AFTER:  # compile only where it pays
-                env.eager()
+            env = self.env(c.num_envs, aggregation, flock_steps=episodes * steps)
         return DAggerCollector(
             env,
             self.expert_cls(),
@@ -338,7 +347,9 @@ class Run:
 
         outcome = evaluate(
             controllers,
-            lambda aggregation: self.env(e.episodes, aggregation, seed=e.seed, test=True),
+            lambda aggregation: self.env(
+                e.episodes, aggregation, seed=e.seed, test=True, flock_steps=e.episodes * steps * len(controllers)
+            ),
             steps,
             e.seed,
             snapshot_steps,
@@ -419,13 +430,13 @@ def check_device(name: str) -> None:
 
 
 def configure_torch(cfg: AppConfig, jobs: int | None) -> None:
-    """Threads (``threads``; by default cores / jobs under a parallel launcher), the seed, logging."""
+    """Threads (``threads``; by default :mod:`flockrl.threads`' policy, or cores / jobs under a
+    parallel launcher), the seed, logging."""
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     threads = cfg.threads
     if threads is None and jobs:  # jobs run side by side under a parallel launcher: share the cores
-        threads = max(1, (os.cpu_count() or 1) // jobs)
-    if threads is not None:
-        torch.set_num_threads(threads)
+        threads = max(1, thread_policy.cores() // jobs)
+    thread_policy.configure(threads)
     torch.manual_seed(cfg.seed)
 
 

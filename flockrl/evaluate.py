@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from torch import Tensor
 from torchrl.collectors import Collector
 
+from flockrl import threads
 from flockrl.env import FlockingEnv
 from flockrl.keys import Aggregation
 from flockrl.measures import FlightMeasures
@@ -49,6 +50,7 @@ def evaluate_controller(
 ) -> ControllerResult:
     """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed``."""
     env.set_seed(seed)
+    threads.apply()  # the cores the machine has free now (flockrl.threads), where the policy is on
     start = time.perf_counter()
     B = env.batch_size[0]
     chunk = chunk_steps(B, env.n_agents, env.aggregation.K, steps)

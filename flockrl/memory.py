@@ -152,7 +152,11 @@ def require_fits(estimate: Estimate, available: int | None = None) -> None:
     if estimate.buffer_step:
         room = (have - (estimate.total - estimate.buffer)) // estimate.buffer_step
         advice["buffer"] += f", to at most {room:,} steps" if room > 0 else ""
-    advice = "; ".join(advice[p] for p in sorted(parts, key=parts.get, reverse=True) if parts[p] > 0.05 * have)
+    said = []
+    for part in sorted(parts, key=parts.get, reverse=True):
+        if parts[part] > 0.05 * have and advice[part] and not any(advice[part] in s for s in said):
+            said.append(advice[part])  # a remedy said once, under the largest part it shrinks
+    advice = "; ".join(said)
     raise BadInput(f"this run needs {estimate.describe()}, {_gb(have)} GB are available: {advice}")
 
 

@@ -68,7 +68,13 @@ def _train(run: Run, start: rundir.Continuation, stop: rundir.StopSignals) -> di
     check_run(run, "train", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
     learner = run.learner(policy)
     replay = checkpoint.ReplayLog(out, t.buffer_capacity)
-    quick_env = run.env(t.eval_episodes, policy.aggregation, seed=cfg.eval.seed)
+    quick_evaluations = t.episodes // t.eval_every + 1
+    quick_env = run.env(
+        t.eval_episodes,
+        policy.aggregation,
+        seed=cfg.eval.seed,
+        flock_steps=t.eval_episodes * run.scenario.config.max_steps * quick_evaluations,
+    )
     data, elapsed = start.data, 0.0
     if start.here:
         rundir.continue_metrics(out, start.episode)
@@ -181,5 +187,5 @@ def restore(run: Run, data: dict, source: Path, policy, learner, collector, repl
     for group in learner.optimizer.param_groups:  # trainer.lr may change: the optimizer carries the old one
         group["lr"] = run.cfg.trainer.lr
     collector.load_state_dict(data["collector"])
-    replay.load(data["replay"], source, learner.add)
+    replay.load(data["replay"], source, lambda steps: learner.add(steps, observe=False))  # seen before
     torch.set_rng_state(data["torch_rng"])

@@ -170,7 +170,7 @@ def test_estimate_beyond_memory_is_a_clear_error():
 @pytest.mark.parametrize(
     "tool,args,names",
     [
-        ("flockrl-eval", ["policy=local_expert", "scenario.n_agents=1000000000"], "scenario.n_agents=1000000000"),
+        ("flockrl-eval", ["policy=local_expert", "scenario.n_agents=1000000"], "scenario.n_agents=1000000"),
         ("flockrl-train", ["scenario.n_agents=10000", "trainer.buffer_capacity=10000000"], "trainer.buffer_capacity"),
     ],
 )
@@ -180,4 +180,5 @@ def test_apps_refuse_a_run_that_cannot_fit(tool, args, names, tmp_path):
     assert "Traceback" not in proc.stderr
     line = proc.stderr.strip().splitlines()[-1]
     assert line.startswith("flockrl: error: this run needs about ") and "GB are available" in line and names in line
+    assert all(line.count(remedy) == 1 for remedy in line.split(": ", 2)[-1].split("; "))  # each said once
     assert not (tmp_path / "results.json").exists()
