@@ -47,6 +47,7 @@ def worker(setting: str, B: int, n_agents: int, K: int, rounds: int, with_eval: 
 
     import torch
 
+    from flockrl.build import COMPILE_PAYS_AFTER
     from flockrl.dagger import BetaSchedule, DAggerCollector
     from flockrl.env import FlockingEnv
     from flockrl.evaluate import evaluate
@@ -85,7 +86,7 @@ def worker(setting: str, B: int, n_agents: int, K: int, rounds: int, with_eval: 
             env = FlockingEnv(
                 num_envs=EVAL_EPISODES, n_agents=n_agents, aggregation=aggregation, max_steps=STEPS, seed=11
             )
-            return env.compile()
+            return env.compile() if EVAL_EPISODES * STEPS * 3 >= COMPILE_PAYS_AFTER else env  # as flockrl-train
 
         controllers = {"gnn": policy, "local_expert": LocalExpert(), "global_expert": GlobalExpert()}
         evaluate(controllers, make_env, 100, 1)  # compiles the test shapes
