@@ -36,6 +36,9 @@ trainer:
   eval_episodes: 4
   checkpoint_every: 1
   resume: null
+  loss: mse
+  huber_delta: 1.0
+  clip_prediction: false
 
 eval:
   episodes: 20

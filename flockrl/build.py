@@ -30,7 +30,7 @@ from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput, require
 from flockrl.evaluate import evaluate
 from flockrl.experts import EXPERTS, Expert
-from flockrl.imitation import ImitationLearner
+from flockrl.imitation import ImitationLearner, ImitationLoss
 from flockrl.keys import ACTION, HISTORY, Aggregation
 from flockrl.memory import check_run
 from flockrl.offline import OfflineCollector
@@ -187,6 +187,11 @@ class Run:
             capacity=t.buffer_capacity,
             device=self.cfg.device,
             seed=self.cfg.seed,
+            loss=ImitationLoss(
+                t.loss,
+                t.huber_delta,
+                bounds=(-self.scenario.action_limit, self.scenario.action_limit) if t.clip_prediction else None,
+            ),
         )
 
     def collector(self, policy: AggregationGNN, archive) -> DAggerCollector | OfflineCollector:

@@ -32,6 +32,10 @@ MAX_SEED = 2**62
 
 
 # ---------------------------------------------------------------------------- validation helpers
+#: The learner's losses (flockrl.imitation.ImitationLoss).
+LOSSES = ("mse", "huber")
+
+
 def integer(value, low: int, high: int | None = None) -> bool:
     """Whether ``value`` is an int (not a bool) in ``[low, high]``."""
     return isinstance(value, int) and not isinstance(value, bool) and value >= low and (high is None or value <= high)
@@ -222,6 +226,9 @@ class TrainerConfig:
     eval_episodes: int = MISSING  # test episodes of a quick evaluation
     checkpoint_every: int = MISSING  # episodes between checkpoints (and at the end, and when stopped)
     resume: str | None = MISSING  # a run directory (or its checkpoint.pt) to continue from
+    loss: str = MISSING  # mse (the paper's) or huber, of the learner's action against the expert's
+    huber_delta: float = MISSING  # loss=huber: where the quadratic turns linear (action units)
+    clip_prediction: bool = MISSING  # the loss sees the action the env executes: clipped at u_max
 
     def __post_init__(self):
         check(
@@ -240,6 +247,9 @@ class TrainerConfig:
                 (integer(self.eval_episodes, 1), "eval_episodes", self.eval_episodes, "an integer >= 1"),
                 (integer(self.checkpoint_every, 1), "checkpoint_every", self.checkpoint_every, "an integer >= 1"),
                 (self.resume is None or bool(self.resume), "resume", self.resume, "a run directory, or null"),
+                (self.loss in LOSSES, "loss", self.loss, f"one of {', '.join(LOSSES)}"),
+                (number(self.huber_delta, 0.0, above=True), "huber_delta", self.huber_delta, "a number > 0"),
+                (isinstance(self.clip_prediction, bool), "clip_prediction", self.clip_prediction, "true or false"),
             ],
         )
         require(

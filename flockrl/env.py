@@ -194,7 +194,7 @@ class FlockingEnv(EnvBase):
             shape=(B,),
         )
         self.state_spec = Composite(state=state, shape=(B,))
-        limit = self.scenario.config.u_max / self.scenario.command_scale
+        limit = self.scenario.action_limit
         self.action_spec = Composite(
             agents=Composite(action=Bounded(-limit, limit, (B, N, 2), device=dev), shape=(B, N)), shape=(B,)
         )

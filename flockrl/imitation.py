@@ -15,6 +15,7 @@ the policy's own output and falls back to the plain path where they differ.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -23,7 +24,8 @@ from torch import Tensor, nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from flockrl import threads
-from flockrl.errors import BadInput
+from flockrl.config import LOSSES
+from flockrl.errors import BadInput, require
 
 #: Updates between two looks at the machine's load (flockrl.threads): about 10 ms of work.
 THREAD_CHECK_EVERY = 25
@@ -47,6 +49,7 @@ class ImitationLearner:
             batch (each with all its agents) and the buffer's size in steps.
         fused: use the fused update where it applies (see the module docstring).
         seed: the batches' random stream.
+        loss: what is minimized (:class:`ImitationLoss`; the paper's: MSE).
     """
 
     def __init__(
@@ -63,6 +66,7 @@ class ImitationLearner:
         device="cpu",
         seed: int = 0,
         fused: bool = True,
+        loss: ImitationLoss | None = None,
     ):
         if capacity < batch_size:
             raise BadInput(f"buffer capacity={capacity} is smaller than the batch of {batch_size} steps")
@@ -79,6 +83,7 @@ class ImitationLearner:
         self.policy = policy
         self.obs_keys, self.label_key, self.action_key = list(obs_keys), label_key, action_key
         self.batch_size = batch_size
+        self.loss = ImitationLoss() if loss is None else loss
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8, fused=True)
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(capacity, device=device))
         self.generator = torch.Generator(device=device).manual_seed(seed)
@@ -119,7 +124,8 @@ class ImitationLearner:
             if self._fused is not None and not self._fused_checked:
                 self._check_fused(stored, chunk[: self.batch_size])
             if self._fused is not None:
-                losses.append(self._fused.run(stored.get(self.obs_keys[0]), stored.get(self.label_key), chunk, n))
+                obs, label = stored.get(self.obs_keys[0]), stored.get(self.label_key)
+                losses.append(self._fused.run(obs, label, chunk, n, self.loss))
             else:
                 losses.append(self._plain(stored, chunk, n))
         threads.apply()  # for what comes next: the next round's collection
@@ -132,7 +138,7 @@ class ImitationLearner:
         for k in range(n_updates):
             sample = draws[k]
             prediction = self.policy(sample.select(*self.obs_keys)).get(self.action_key)
-            loss = nn.functional.mse_loss(prediction, sample.get(self.label_key))
+            loss = self.loss(prediction, sample.get(self.label_key))
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
@@ -164,6 +170,49 @@ class ImitationLearner:
         self.optimizer.load_state_dict(state["optimizer"])
         if "sampling_rng" in state:  # checkpoints written before it was kept resume with a fresh stream
             self.generator.set_state(state["sampling_rng"])
+
+
+class ImitationLoss:
+    """The mean over every action component of ``mse`` (e^2) or ``huber`` (e^2 / 2 within
+    ``delta``, ``delta * (|e| - delta / 2)`` beyond: torch's ``huber_loss``) of e = y - label.
+
+    y is the prediction, or with ``bounds=(low, high)`` the prediction clipped to them: the action
+    the env executes, so that a prediction beyond a saturated label costs nothing (the global
+    expert's labels often sit at u_max) and the gradient there is zero, as autograd's through
+    ``clamp``.
+    """
+
+    def __init__(self, kind: str = "mse", delta: float = 1.0, bounds: tuple[float, float] | None = None):
+        require(kind in LOSSES, "loss", kind, f"one of {LOSSES}")
+        require(isinstance(delta, (int, float)) and math.isfinite(delta) and delta > 0, "delta", delta, "a number > 0")
+        self.kind, self.delta, self.bounds = kind, float(delta), bounds
+
+    def __call__(self, prediction: Tensor, label: Tensor) -> Tensor:
+        if self.bounds is not None:
+            prediction = prediction.clamp(*self.bounds)
+        if self.kind == "huber":
+            return nn.functional.huber_loss(prediction, label, delta=self.delta)
+        return nn.functional.mse_loss(prediction, label)
+
+    def value_and_gradient_(self, prediction: Tensor, label: Tensor, gradient: Tensor, clipped: Tensor) -> Tensor:
+        """The loss of ``prediction``; d loss / d prediction written into ``gradient``
+        (``clipped``: a buffer of the prediction's shape)."""
+        y = prediction
+        if self.bounds is not None:
+            y = torch.clamp(prediction, *self.bounds, out=clipped)
+        e = torch.sub(y, label, out=gradient)
+        if self.kind == "mse":
+            value = torch.dot(e.view(-1), e.view(-1))
+            e.mul_(2.0 / e.numel())
+        else:
+            beyond = e.abs().sum()
+            e.clamp_(-self.delta, self.delta)  # the Huber gradient, times numel
+            inside = e.abs().sum()
+            value = 0.5 * torch.dot(e.view(-1), e.view(-1)) + self.delta * (beyond - inside)
+            e.div_(e.numel())
+        if self.bounds is not None:  # no gradient where the prediction is clipped
+            e.mul_((prediction >= self.bounds[0]) & (prediction <= self.bounds[1]))
+        return value / e.numel()
 
 
 class FusedMLPUpdate:
@@ -226,6 +275,7 @@ class FusedMLPUpdate:
             self._buffers = {
                 "x": obs.new_empty(rows, self.in_features),
                 "t": obs.new_empty(rows, self.out_features),
+                "y": obs.new_empty(rows, self.out_features),  # the prediction, clipped
                 "h": [obs.new_empty(rows, w) for w in widths],  # each layer's (activated) output
                 "g": [obs.new_empty(rows, w) for w in widths],  # the loss's gradient there
             }
@@ -289,7 +339,7 @@ class FusedMLPUpdate:
         return lists
 
     @torch.no_grad()
-    def run(self, obs: Tensor, label: Tensor, index: Tensor, n_updates: int) -> Tensor:
+    def run(self, obs: Tensor, label: Tensor, index: Tensor, n_updates: int, loss: ImitationLoss) -> Tensor:
         """``n_updates`` Adam steps, on the stored steps ``index`` taken ``n_updates`` batches in a
         row; returns each batch's loss."""
         steps_per_batch = index.numel() // n_updates
@@ -306,9 +356,7 @@ class FusedMLPUpdate:
             self._preprocess(b["x"])
             torch.index_select(label, 0, batch, out=t)
             self._forward(b)
-            torch.sub(b["h"][-1], b["t"], out=error)
-            torch.dot(error.view(-1), error.view(-1), out=losses[k])
-            error.mul_(2.0 / error.numel())  # d mean((y - t)^2) / dy
+            losses[k] = loss.value_and_gradient_(b["h"][-1], b["t"], error, b["y"])
             self._backward(b, grads)
             torch._foreach_add_(steps, 1.0)
             torch._fused_adam_(
@@ -316,4 +364,4 @@ class FusedMLPUpdate:
                 amsgrad=False, lr=lr, beta1=beta1, beta2=beta2, weight_decay=0.0, eps=eps,
                 maximize=maximize, grad_scale=None, found_inf=None,
             )  # fmt: skip
-        return losses.div_(error.numel())
+        return losses

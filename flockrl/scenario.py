@@ -97,6 +97,11 @@ class Scenario:
     #: shape, dtype). It lives under ("agents", name) in the env's tensordicts.
     extra_state: dict[str, tuple[tuple[int, ...], torch.dtype]] = {}
 
+    @property
+    def action_limit(self) -> float:
+        """The bound of the policy's action per axis: the command's u_max, in the policy's units."""
+        return self.config.u_max / self.command_scale
+
     def __init__(self, config: ScenarioConfig):
         self.config = config
 

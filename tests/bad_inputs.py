@@ -79,6 +79,9 @@ OPTIONS = [
     Option("trainer.eval_episodes", COUNTS, ["1", "2"]),
     Option("trainer.checkpoint_every", COUNTS, ["1", "50"]),
     Option("trainer.resume", ["/tmp/flockrl-no-such-run", "''"], ["null"]),
+    Option("trainer.loss", ["l1", "''", "MSE", "1", "null"], ["mse", "huber"]),
+    Option("trainer.huber_delta", POSITIVE, ["0.5", "10"]),
+    Option("trainer.clip_prediction", ["abc", "2", "null"], ["true", "false"]),
     # eval
     Option("eval.episodes", COUNTS, ["1", "2"]),
     Option("eval.steps", ["0", "-1", "1.5", "abc", "''"], ["null", "1", "3"]),

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from flockrl.errors import BadInput
-from flockrl.imitation import FusedMLPUpdate, ImitationLearner
+from flockrl.imitation import FusedMLPUpdate, ImitationLearner, ImitationLoss
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.policy import AggregationGNN
 
@@ -169,3 +169,35 @@ def test_input_norm_is_fed_by_add_and_kept_by_the_fused_path(input_norm):
             assert float(policy.preprocess.count) == data.numel() * 7
     for name, weight in trained[False].items():
         torch.testing.assert_close(trained[True][name], weight, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "loss",
+    [
+        ImitationLoss("huber", delta=0.3),
+        ImitationLoss("mse", bounds=(-0.2, 0.2)),
+        ImitationLoss("huber", 0.1, (-0.2, 0.2)),
+    ],
+)
+def test_the_fused_path_minimizes_every_loss_as_autograd_does(loss):
+    results = {}
+    for fused in (True, False):
+        policy, learner = gnn_learner(fused, lr=1e-3, batch_size=8, loss=loss)
+        learner.add(flock_batch())
+        losses = [learner.update(50) for _ in range(3)]
+        assert learner.fused == fused
+        results[fused] = (losses, copy.deepcopy(policy.state_dict()))
+    torch.testing.assert_close(results[True][0], results[False][0], rtol=1e-5, atol=1e-7)
+    for name, weight in results[False][1].items():
+        torch.testing.assert_close(results[True][1][name], weight, rtol=1e-5, atol=1e-6)
+
+
+def test_a_clipped_prediction_beyond_a_saturated_label_costs_nothing():
+    loss = ImitationLoss("mse", bounds=(-1.0, 1.0))
+    prediction = torch.tensor([3.0, 0.5, -2.0], requires_grad=True)
+    value = loss(prediction, torch.tensor([1.0, 0.0, 0.0]))
+    value.backward()
+    torch.testing.assert_close(value, torch.tensor((0.25 + 1.0) / 3))  # 3 -> 1 meets the label
+    torch.testing.assert_close(prediction.grad, torch.tensor([0.0, 1.0 / 3, 0.0]))
+    with pytest.raises(BadInput, match="loss='l1'"):
+        ImitationLoss("l1")

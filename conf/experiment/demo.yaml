@@ -1,6 +1,6 @@
 # @package _global_
 # make demo: the GNN with K = 3 trained by DAgger for 100 episodes of 200 steps (4 flocks per
-# round), then evaluated against both experts on 20 test flocks. About a minute and a half on 2 cores.
+# round), then evaluated against both experts on 20 test flocks. About 40 s on 2 cores.
 policy:
   K: 3
 collector:
