@@ -10,12 +10,14 @@ Prints the counts per outcome and the cases that got anything else.
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from collections import Counter
 from pathlib import Path
 
-from tests.bad_inputs import OPTIONS, tiny_archive, try_value
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository: its tests/ hold the values
+from tests.bad_inputs import OPTIONS, tiny_archive, try_value  # noqa: E402
 
 
 def main() -> None:
