@@ -115,9 +115,15 @@ def _under(key: str, prefixes) -> bool:
     return any(key == p or key.startswith(p + ".") for p in prefixes)
 
 
+#: Options added since runs were first written, with the value that means what the runs did
+#: before: a run written without one continues when it has that value.
+ADDED_OPTIONS = {"trainer.loss": "mse", "trainer.huber_delta": 1.0, "trainer.clip_prediction": False}
+
+
 def differences(old: dict, new: dict) -> dict[str, tuple[Any, Any]]:
     """The keys whose values differ between two resolved configs: ``key -> (old, new)``."""
     a, b = flatten(old), flatten(new)
+    a = {k: v for k, v in ADDED_OPTIONS.items() if k in b} | a  # an older run: the behaviour it had
     missing = object()
     return {k: (a.get(k, missing), b.get(k, missing)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
