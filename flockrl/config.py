@@ -34,6 +34,7 @@ MAX_SEED = 2**62
 # ---------------------------------------------------------------------------- validation helpers
 #: The learner's losses (flockrl.imitation.ImitationLoss).
 LOSSES = ("mse", "huber")
+MAX_HUBER_DELTA = 1e6
 
 
 def integer(value, low: int, high: int | None = None) -> bool:
@@ -248,7 +249,12 @@ class TrainerConfig:
                 (integer(self.checkpoint_every, 1), "checkpoint_every", self.checkpoint_every, "an integer >= 1"),
                 (self.resume is None or bool(self.resume), "resume", self.resume, "a run directory, or null"),
                 (self.loss in LOSSES, "loss", self.loss, f"one of {', '.join(LOSSES)}"),
-                (number(self.huber_delta, 0.0, above=True), "huber_delta", self.huber_delta, "a number > 0"),
+                (
+                    number(self.huber_delta, 0.0, MAX_HUBER_DELTA, above=True),
+                    "huber_delta",
+                    self.huber_delta,
+                    f"a number in (0, {MAX_HUBER_DELTA:g}] (action units; beyond, huber is MSE / 2)",
+                ),
                 (isinstance(self.clip_prediction, bool), "clip_prediction", self.clip_prediction, "true or false"),
             ],
         )
