@@ -100,11 +100,14 @@ class FlockRollout:
         def learner_action():
             return mixture.learner(policy_input).get(action_key)
 
-        for _ in range(T):
+        for t in range(T):
             for name, source in self.inputs:
                 policy_input.set(name, source(carried, observed, flock, dt, trajectories))
             acted.append(mixture.act(policy_input.batch_size, expert_action, learner_action))
-            carried, observed, flock, dt, truncated = env.transition(carried, flock, acted[-1][0])
+            # Every step of a batch has the first step's shapes, dtypes and devices: once that one
+            # has passed (and compiled) the guards, the rest skips dynamo's guard evaluation.
+            with torch.compiler.set_stance("default", skip_guard_eval_unsafe=t > 0):
+                carried, observed, flock, dt, truncated = env.transition(carried, flock, acted[-1][0])
             frames.append((carried, observed, flock, dt, truncated))
 
         stack = _Stacker()
