@@ -213,8 +213,9 @@ def test_the_buffer_comes_back_slot_for_slot_from_its_replay_files(tmp_path):
     again = learner()
     checkpoint.ReplayLog(tmp_path, 25).load(log.state_dict(), tmp_path, again.add)
     assert torch.equal(again.buffer[:]["agents", "history"], live.buffer[:]["agents", "history"])
-    again.buffer._rng.set_state(live.buffer._rng.get_state())
-    assert torch.equal(again.buffer.sample(50)["agents", "history"], live.buffer.sample(50)["agents", "history"])
+    again.policy.load_state_dict(live.policy.state_dict())
+    again.load_state_dict(live.state_dict())  # Adam's state and the batches' random stream
+    assert again.update(3) == live.update(3)  # the same batches, drawn from the same slots
     live.add(round_steps(8))  # and it goes on in the same slots
     again.add(round_steps(8))
     assert torch.equal(again.buffer[:]["agents", "history"], live.buffer[:]["agents", "history"])
