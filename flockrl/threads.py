@@ -1,7 +1,7 @@
 """Torch's thread count: every idle core while the machine is quiet, one thread while it is not.
 
 Measured on the 2-core machine flockrl is developed on (``benchmarks/bench_dagger.py``; the README's
-"Threads" has the figures): with torch's defaults (a thread per core; OpenMP threads that spin
+"Speed and threads" has the figures): with torch's defaults (a thread per core; OpenMP threads that spin
 for a while after each parallel region) collection and updates are fastest on a quiet machine,
 and collapse, 8 to 40 times slower, beside one other busy process: each of the many small
 parallel regions waits for its preempted thread, and the spinning thread takes the core the main
@@ -10,9 +10,10 @@ other waits (``OMP_WAIT_POLICY=PASSIVE``, ``GOMP_SPINCOUNT=1000``) are 1.5 to 2 
 alone (waking a sleeping thread costs more than these regions), so OpenMP is left as it is.
 
 So by default :func:`apply` gives torch the cores the rest of the machine left idle over the
-last quarter second or more (at least one): all of them on a quiet machine, one beside a busy
-process. ``ImitationLearner.update`` calls it before and while it updates and once more after
-(which sets the next round's collection); :func:`configure` (``setup_torch``) calls it first.
+last quarter second or more (at least one; at the first look, the cores not claimed by threads
+ready to run): all of them on a quiet machine, one beside a busy process.
+``ImitationLearner.update`` calls it before and while it updates and once more after (which sets
+the next round's collection); :func:`configure` (``flockrl.build.configure_torch``) calls it first.
 Kernels compiled by inductor read the count when they run (``cpp.dynamic_threads``) instead of
 keeping the one they were compiled with. ``configure(threads=N)`` fixes N threads instead.
 """
@@ -41,6 +42,19 @@ def cores() -> int:
         return os.cpu_count() or 1
 
 
+def runnable_others() -> int | None:
+    """Threads ready to run on the machine now, besides the one asking (``procs_running``), or
+    None where it cannot be read: the load at an instant, before there are two looks to compare."""
+    try:
+        with open("/proc/stat") as stat:
+            for line in stat:
+                if line.startswith("procs_running "):
+                    return max(0, int(line.split()[1]) - 1)
+    except (OSError, ValueError):
+        pass
+    return None
+
+
 def machine_busy_seconds() -> float | None:
     """CPU seconds the whole machine has been busy since boot, or None where it cannot be read."""
     try:
@@ -64,13 +78,13 @@ class LoadMonitor:
         return None if busy is None else (time.monotonic(), busy, time.process_time())
 
     def update(self) -> float:
-        """Others' cores since the last look, once a quarter second has passed (the first time:
-        over the next quarter second); until then the last figure. 0 where the load is unknown."""
+        """Others' cores since the last look, once a quarter second has passed; until then the
+        last figure. The first look, having nothing to compare, counts the other threads ready
+        to run (rather than wait a quarter second at every start). 0 where the load is unknown."""
         if self._last is None:
             self._last = self._look()
-            if self._last is None:
-                return self.others
-            time.sleep(SAMPLE_S)
+            self.others = float(runnable_others() or 0) if self._last is not None else self.others
+            return self.others
         if time.monotonic() - self._last[0] >= SAMPLE_S and (now := self._look()) is not None:
             wall, busy, own = (a - b for a, b in zip(now, self._last))
             self.others = max(0.0, busy - own) / wall
@@ -81,9 +95,9 @@ class LoadMonitor:
 class ThreadPolicy:
     """``fixed``: that many threads; None: the idle cores (see the module docstring)."""
 
-    def __init__(self, fixed: int | None):
+    def __init__(self, fixed: int | None, load: LoadMonitor | None = None):
         self.fixed = fixed
-        self.load = LoadMonitor()
+        self.load = LoadMonitor() if load is None else load
 
     def threads(self) -> int:
         if self.fixed is not None:
@@ -103,6 +117,7 @@ class ThreadPolicy:
 
 
 _policy: ThreadPolicy | None = None  # until configure(), flockrl leaves torch's threads alone
+_load = LoadMonitor()  # one per process: a run configured again keeps its looks
 
 
 def configure(threads: int | None = None) -> int:
@@ -115,7 +130,7 @@ def configure(threads: int | None = None) -> int:
         inductor = sys.modules.get("torch._inductor.config")
         if inductor is not None:
             inductor.cpp.dynamic_threads = os.environ[DYNAMIC_THREADS] == "1"
-    _policy = ThreadPolicy(threads)
+    _policy = ThreadPolicy(threads, _load)
     return _policy.apply()
 
 
