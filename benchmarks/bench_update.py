@@ -12,6 +12,7 @@ process with torch.set_num_threads (OpenMP's wait policy is whatever it was at s
 from __future__ import annotations
 
 import argparse
+import logging
 import statistics
 import time
 
@@ -40,6 +41,7 @@ def main():
     p.add_argument("--agents", type=int, default=100)
     p.add_argument("--K", type=int, default=3)
     a = p.parse_args()
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # not a line per buffer created
     steps = 2000
     g = torch.Generator().manual_seed(0)
     data = TensorDict(

@@ -168,8 +168,7 @@ class ImitationLearner:
 
     def load_state_dict(self, state: dict) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
-        if "sampling_rng" in state:  # checkpoints written before it was kept resume with a fresh stream
-            self.generator.set_state(state["sampling_rng"])
+        self.generator.set_state(state["sampling_rng"])
 
 
 class ImitationLoss:
