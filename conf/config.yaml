@@ -39,6 +39,8 @@ trainer:
   loss: mse
   huber_delta: 1.0
   clip_prediction: false
+  lr_schedule: constant
+  lr_final: 0.0
 
 eval:
   episodes: 20

@@ -30,7 +30,7 @@ from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput, require
 from flockrl.evaluate import evaluate
 from flockrl.experts import EXPERTS, Expert
-from flockrl.imitation import ImitationLearner, ImitationLoss
+from flockrl.imitation import ImitationLearner, ImitationLoss, cosine_schedule
 from flockrl.keys import ACTION, HISTORY, Aggregation
 from flockrl.memory import check_run
 from flockrl.offline import OfflineCollector
@@ -191,6 +191,11 @@ class Run:
                 t.loss,
                 t.huber_delta,
                 bounds=(-self.scenario.action_limit, self.scenario.action_limit) if t.clip_prediction else None,
+            ),
+            lr_schedule=(
+                cosine_schedule(t.episodes * t.updates_per_episode, t.lr_final / t.lr)
+                if t.lr_schedule == "cosine"
+                else None
             ),
         )
 

@@ -34,6 +34,7 @@ MAX_SEED = 2**62
 # ---------------------------------------------------------------------------- validation helpers
 #: The learner's losses (flockrl.imitation.ImitationLoss).
 LOSSES = ("mse", "huber")
+LR_SCHEDULES = ("constant", "cosine")
 MAX_HUBER_DELTA = 1e6
 
 
@@ -230,6 +231,8 @@ class TrainerConfig:
     loss: str = MISSING  # mse (the paper's) or huber, of the learner's action against the expert's
     huber_delta: float = MISSING  # loss=huber: where the quadratic turns linear (action units)
     clip_prediction: bool = MISSING  # the loss sees the action the env executes: clipped at u_max
+    lr_schedule: str = MISSING  # constant (the paper's) or cosine: from lr to lr_final over the run's updates
+    lr_final: float = MISSING  # lr_schedule=cosine: the learning rate of the last update
 
     def __post_init__(self):
         check(
@@ -256,6 +259,13 @@ class TrainerConfig:
                     f"a number in (0, {MAX_HUBER_DELTA:g}] (action units; beyond, huber is MSE / 2)",
                 ),
                 (isinstance(self.clip_prediction, bool), "clip_prediction", self.clip_prediction, "true or false"),
+                (self.lr_schedule in LR_SCHEDULES, "lr_schedule", self.lr_schedule, f"one of {LR_SCHEDULES}"),
+                (
+                    number(self.lr_final, 0.0, self.lr),  # trainer.lr is checked before
+                    "lr_final",
+                    self.lr_final,
+                    f"a number in [0, trainer.lr={self.lr}]",
+                ),
             ],
         )
         require(

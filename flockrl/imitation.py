@@ -16,7 +16,7 @@ the policy's own output and falls back to the plain path where they differ.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -50,6 +50,10 @@ class ImitationLearner:
         fused: use the fused update where it applies (see the module docstring).
         seed: the batches' random stream.
         loss: what is minimized (:class:`ImitationLoss`; the paper's: MSE).
+        lr_schedule: the step size of update k (counted from 0 over the learner's life) is
+            ``lr * lr_schedule(k)`` (default: ``lr``; see :func:`cosine_schedule`). k is Adam's
+            own step count, so a resumed learner continues the schedule where it stood, at its
+            constructor's ``lr``.
     """
 
     def __init__(
@@ -67,6 +71,7 @@ class ImitationLearner:
         seed: int = 0,
         fused: bool = True,
         loss: ImitationLoss | None = None,
+        lr_schedule: Callable[[int], float] | None = None,
     ):
         if capacity < batch_size:
             raise BadInput(f"buffer capacity={capacity} is smaller than the batch of {batch_size} steps")
@@ -84,6 +89,7 @@ class ImitationLearner:
         self.obs_keys, self.label_key, self.action_key = list(obs_keys), label_key, action_key
         self.batch_size = batch_size
         self.loss = ImitationLoss() if loss is None else loss
+        self.lr, self.lr_schedule = lr, lr_schedule
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8, fused=True)
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(capacity, device=device))
         self.generator = torch.Generator(device=device).manual_seed(seed)
@@ -116,31 +122,49 @@ class ImitationLearner:
             0, len(self.buffer), (n_updates * self.batch_size,), generator=self.generator, device=self.device
         )
         stored = self.buffer.storage.get(slice(None))
-        losses = []
+        losses, done = [], self.updates_done
         for start in range(0, n_updates, THREAD_CHECK_EVERY):  # the load may change meanwhile
             threads.apply()
             n = min(THREAD_CHECK_EVERY, n_updates - start)
             chunk = index[start * self.batch_size : (start + n) * self.batch_size]
+            lrs = [self.lr_at(done + start + k) for k in range(n)]
             if self._fused is not None and not self._fused_checked:
                 self._check_fused(stored, chunk[: self.batch_size])
             if self._fused is not None:
                 obs, label = stored.get(self.obs_keys[0]), stored.get(self.label_key)
-                losses.append(self._fused.run(obs, label, chunk, n, self.loss))
+                losses.append(self._fused.run(obs, label, chunk, lrs, self.loss))
             else:
-                losses.append(self._plain(stored, chunk, n))
+                losses.append(self._plain(stored, chunk, lrs))
+        self._set_lr(self.lr_at(done + n_updates))  # what the optimizer's next step would use
         threads.apply()  # for what comes next: the next round's collection
         return float(torch.cat(losses).sum()) / n_updates
 
-    def _plain(self, stored: TensorDictBase, index: Tensor, n_updates: int) -> Tensor:
+    @property
+    def updates_done(self) -> int:
+        """Adam steps taken so far (its step count: restored with the optimizer's state)."""
+        state = self.optimizer.state.get(self.optimizer.param_groups[0]["params"][0], {})
+        return int(state["step"]) if "step" in state else 0
+
+    def lr_at(self, k: int) -> float:
+        """The step size of update ``k``."""
+        return self.lr if self.lr_schedule is None else self.lr * float(self.lr_schedule(k))
+
+    def _set_lr(self, lr: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
+    def _plain(self, stored: TensorDictBase, index: Tensor, lrs: list[float]) -> Tensor:
+        n_updates = len(lrs)
         draws = stored[index].reshape(n_updates, self.batch_size)
         losses = torch.zeros(n_updates, device=self.device)
         self.policy.train()
-        for k in range(n_updates):
+        for k, lr in enumerate(lrs):
             sample = draws[k]
             prediction = self.policy(sample.select(*self.obs_keys)).get(self.action_key)
             loss = self.loss(prediction, sample.get(self.label_key))
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            self._set_lr(lr)
             self.optimizer.step()
             losses[k] = loss.detach()
         return losses
@@ -167,8 +191,24 @@ class ImitationLearner:
         return {"optimizer": self.optimizer.state_dict(), "sampling_rng": self.generator.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
+        """Adam's moments and step count and the batches' stream; the step size stays this
+        learner's (its ``lr`` and schedule at the restored step count), not the saved one's."""
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["sampling_rng"])
+        self._set_lr(self.lr_at(self.updates_done))
+
+
+def cosine_schedule(total_updates: int, final_fraction: float = 0.0) -> Callable[[int], float]:
+    """An ``lr_schedule``: from 1 at update 0 down a half cosine to ``final_fraction`` at update
+    ``total_updates - 1``, and ``final_fraction`` after."""
+    require(isinstance(total_updates, int) and total_updates >= 1, "total_updates", total_updates, "an integer >= 1")
+    require(0.0 <= final_fraction <= 1.0, "final_fraction", final_fraction, "a number in [0, 1]")
+    last = max(total_updates - 1, 1)
+
+    def factor(k: int) -> float:
+        return final_fraction + (1.0 - final_fraction) * 0.5 * (1.0 + math.cos(math.pi * min(k, last) / last))
+
+    return factor
 
 
 class ImitationLoss:
@@ -338,9 +378,10 @@ class FusedMLPUpdate:
         return lists
 
     @torch.no_grad()
-    def run(self, obs: Tensor, label: Tensor, index: Tensor, n_updates: int, loss: ImitationLoss) -> Tensor:
-        """``n_updates`` Adam steps, on the stored steps ``index`` taken ``n_updates`` batches in a
-        row; returns each batch's loss."""
+    def run(self, obs: Tensor, label: Tensor, index: Tensor, lrs: list[float], loss: ImitationLoss) -> Tensor:
+        """One Adam step per step size of ``lrs``, on the stored steps ``index`` taken as that many
+        batches in a row; returns each batch's loss."""
+        n_updates = len(lrs)
         steps_per_batch = index.numel() // n_updates
         b = self._buffers_for(steps_per_batch, obs)
         obs, label = obs.reshape(obs.shape[0], -1), label.reshape(label.shape[0], -1)
@@ -348,9 +389,9 @@ class FusedMLPUpdate:
         error = b["g"][-1]
         params, grads, moments, squares, steps = self._adam_lists()
         group = self.optimizer.param_groups[0]
-        (beta1, beta2), lr, eps, maximize = group["betas"], group["lr"], group["eps"], group["maximize"]
+        (beta1, beta2), eps, maximize = group["betas"], group["eps"], group["maximize"]
         losses = obs.new_empty(n_updates)
-        for k, batch in enumerate(index.view(n_updates, steps_per_batch)):
+        for k, (batch, lr) in enumerate(zip(index.view(n_updates, steps_per_batch), lrs)):
             torch.index_select(obs, 0, batch, out=x)
             self._preprocess(b["x"])
             torch.index_select(label, 0, batch, out=t)

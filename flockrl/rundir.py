@@ -38,6 +38,8 @@ OUTPUTS = (MANIFEST, METRICS, RESULTS, "plots", checkpoint.NAME, checkpoint.REPL
 MAY_CHANGE = (
     "trainer.episodes",
     "trainer.lr",
+    "trainer.lr_schedule",
+    "trainer.lr_final",
     "trainer.updates_per_episode",
     "trainer.batch_size",
     "trainer.eval_every",
@@ -117,7 +119,13 @@ def _under(key: str, prefixes) -> bool:
 
 #: Options added since runs were first written, with the value that means what the runs did
 #: before: a run written without one continues when it has that value.
-ADDED_OPTIONS = {"trainer.loss": "mse", "trainer.huber_delta": 1.0, "trainer.clip_prediction": False}
+ADDED_OPTIONS = {
+    "trainer.loss": "mse",
+    "trainer.huber_delta": 1.0,
+    "trainer.clip_prediction": False,
+    "trainer.lr_schedule": "constant",
+    "trainer.lr_final": 0.0,
+}
 
 
 def differences(old: dict, new: dict) -> dict[str, tuple[Any, Any]]:

@@ -177,15 +177,13 @@ def check_loss(run: Run, loss: float, episode: int) -> None:
 
 
 def restore(run: Run, data: dict, source: Path, policy, learner, collector, replay) -> None:
-    """Continue from a loaded checkpoint: weights, optimizer (at the config's learning rate),
+    """Continue from a loaded checkpoint: weights, optimizer (at the config's learning rate and schedule),
     collector (schedule, random streams, pending flocks), torch's random stream and the buffer."""
     kind, now = data["config"]["collector"]["name"], run.cfg.collector.name
     if kind != now:
         raise BadInput(f"the checkpoint {source} continues a collector={kind} run, not collector={now}")
     policy.load_state_dict(checkpoint.policy_from(data, source).state_dict())
-    learner.load_state_dict(data["learner"])
-    for group in learner.optimizer.param_groups:  # trainer.lr may change: the optimizer carries the old one
-        group["lr"] = run.cfg.trainer.lr
+    learner.load_state_dict(data["learner"])  # at the config's lr and schedule: they may change
     collector.load_state_dict(data["collector"])
     replay.load(data["replay"], source, lambda steps: learner.add(steps, observe=False))  # seen before
     torch.set_rng_state(data["torch_rng"])

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from flockrl.errors import BadInput
-from flockrl.imitation import FusedMLPUpdate, ImitationLearner, ImitationLoss
+from flockrl.imitation import FusedMLPUpdate, ImitationLearner, ImitationLoss, cosine_schedule
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.policy import AggregationGNN
 
@@ -31,11 +31,12 @@ def gnn_learner(fused, activation="tanh", seed=0, **kwargs):
     return policy, learner
 
 
-@pytest.mark.parametrize("activation", ["tanh", "relu"])
-def test_fused_update_gives_the_plain_updates_weights(activation):
+@pytest.mark.parametrize("activation,schedule", [("tanh", None), ("relu", None), ("tanh", "cosine")])
+def test_fused_update_gives_the_plain_updates_weights(activation, schedule):
     results = {}
     for fused in (True, False):
-        policy, learner = gnn_learner(fused, activation, lr=1e-3, batch_size=8)
+        lr_schedule = cosine_schedule(500, 0.1) if schedule else None
+        policy, learner = gnn_learner(fused, activation, lr=1e-3, batch_size=8, lr_schedule=lr_schedule)
         learner.add(flock_batch())
         losses = [learner.update(100) for _ in range(5)]
         assert learner.fused == fused
@@ -108,9 +109,37 @@ def test_obs_keys_default_to_the_policys_and_several_are_stored():
     torch.testing.assert_close(policy.module.linear.weight.detach(), torch.tensor([[3.0]]), atol=0.05, rtol=0)
 
 
+def test_the_cosine_schedule_sets_each_updates_step_size():
+    factor = cosine_schedule(101, 0.1)
+    assert factor(0) == 1.0 and factor(50) == pytest.approx(0.55) and factor(100) == pytest.approx(0.1)
+    assert factor(10_000) == pytest.approx(0.1)  # after the last update it stays at the end
+    steps = []
+    policy, learner = gnn_learner(False, lr=1e-3, batch_size=8, lr_schedule=factor)
+    step = learner.optimizer.step
+
+    def recorded_step(*args, **kwargs):
+        steps.append(learner.optimizer.param_groups[0]["lr"])
+        return step(*args, **kwargs)
+
+    learner.optimizer.step = recorded_step
+    learner.add(flock_batch())
+    learner.update(60)
+    learner.update(41)
+    assert steps == pytest.approx([1e-3 * factor(k) for k in range(101)])
+    assert learner.updates_done == 101 and learner.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+    with pytest.raises(BadInput, match="total_updates"):
+        cosine_schedule(0)
+
+
 @pytest.mark.parametrize("fused", [True, False])
-def test_state_dict_resumes_the_updates_exactly(fused):
-    policy, learner = gnn_learner(fused, lr=1e-3, batch_size=8, seed=5)
+@pytest.mark.parametrize("schedule", [None, "cosine"])
+def test_state_dict_resumes_the_updates_exactly(fused, schedule):
+    def gnn_learner_(seed):  # the schedule is the constructor's; its position is restored
+        return gnn_learner(
+            fused, lr=1e-3, batch_size=8, seed=seed, lr_schedule=cosine_schedule(120) if schedule else None
+        )
+
+    policy, learner = gnn_learner_(5)
     learner.add(flock_batch())
     learner.update(30)
     saved = copy.deepcopy(
@@ -120,7 +149,7 @@ def test_state_dict_resumes_the_updates_exactly(fused):
     learner.add(flock_batch(50, seed=2))
     learner.update(30)
     # A fresh learner on another seed, given the state, continues exactly as the first did.
-    resumed_policy, resumed = gnn_learner(fused, lr=1e-3, batch_size=8, seed=99)
+    resumed_policy, resumed = gnn_learner_(99)
     resumed_policy.load_state_dict(saved["policy"])
     resumed.load_state_dict(saved["learner"])
     resumed.buffer.load_state_dict(saved["buffer"])
