@@ -3,11 +3,14 @@ path (flockrl.fast_rollout), with the GNN and the global expert in the loop (bet
 act), for the reference protocol: N = 100, 1000-step episodes, K = 3.
 
     python benchmarks/bench_collect.py [--B 1 8] [--batches 3] [--steps 1000] [--threads 1] [--eager]
+                                       [--breakdown]
 
 For each B, both paths get identical compiled envs; the first batch of each (the one-off compile
 and warm-up) is timed apart, then the paths alternate batch by batch (A/B in one run, so a busy
 machine slows both alike). Figures are agent-steps per second (B x N x steps / seconds); the
-fast path's batches are checked equal to the generic path's.
+fast path's batches are checked equal to the generic path's. ``--breakdown`` then times the
+step's parts alone, per step: the env's transition (compiled as in the collector, or eager), the
+GNN's forward in eager mode (as the collector runs it) and compiled by torch.compile.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import torch
 from flockrl.dagger import BetaSchedule, DAggerCollector
 from flockrl.env import FlockingEnv
 from flockrl.experts import GlobalExpert
-from flockrl.keys import ACTION, Aggregation
+from flockrl.keys import ACTION, GROUP, Aggregation
 from flockrl.policy import AggregationGNN
 
 N, K = 100, 3
@@ -43,6 +46,42 @@ def collector(B: int, steps: int, fast: bool, compile: bool) -> DAggerCollector:
     )
 
 
+def per_call_us(fn, *args, calls: int = 300, repeats: int = 5) -> float:
+    """Best over ``repeats`` of the mean time of ``calls`` calls, in microseconds."""
+    for _ in range(20):
+        fn(*args)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn(*args)
+        best = min(best, (time.perf_counter() - start) / calls)
+    return best * 1e6
+
+
+@torch.no_grad()
+def breakdown(B: int, compile: bool) -> None:
+    """The parts of one fast-path step, timed alone."""
+    env = FlockingEnv(num_envs=B, n_agents=N, aggregation=Aggregation(K=K), max_steps=10**6, seed=11)
+    if compile:
+        env.compile()
+    state = env.reset()["state"]
+    carried = {key: state[GROUP, key] for key in state[GROUP].keys()}
+    flock = {key: state[key] for key in state.keys() if key != GROUP}
+    action = torch.zeros(B, N, 2)
+    torch.manual_seed(11)
+    mlp = AggregationGNN(K=K).mlp
+    history = carried["history"]
+    compiled_mlp = torch.compile(lambda h: mlp(h.flatten(-2)), dynamic=False)
+    parts = {
+        "env transition": per_call_us(lambda: env.transition(carried, flock, action)),
+        "GNN forward, eager": per_call_us(lambda: mlp(history.flatten(-2))),
+        "GNN forward, torch.compile": per_call_us(compiled_mlp, history),
+    }
+    for name, us in parts.items():
+        print(f"{B:>3} {name:>28} {us:8.0f} us per step")
+
+
 def timed(source: DAggerCollector):
     start = time.perf_counter()
     batch = next(source)
@@ -56,6 +95,7 @@ def main():
     p.add_argument("--steps", type=int, default=1000, help="episode length (steps per batch)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--eager", action="store_true", help="do not compile the env's transition")
+    p.add_argument("--breakdown", action="store_true", help="then time the step's parts alone")
     a = p.parse_args()
     if a.threads is not None:
         torch.set_num_threads(a.threads)
@@ -88,6 +128,8 @@ def main():
             print(f"{B:>3} one-off compilation and warm-up: {first['generic'] - min(seconds['generic']):.1f} s")
         for source in paths.values():
             source.shutdown()
+        if a.breakdown:
+            breakdown(B, not a.eager)
 
 
 if __name__ == "__main__":
