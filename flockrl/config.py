@@ -21,9 +21,9 @@ import sys
 from dataclasses import dataclass
 from typing import Any
 
-from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf  # not Hydra: the envs import this module
 
+from flockrl.choices import LOSSES, LR_SCHEDULES
 from flockrl.errors import BadInput, require
 from flockrl.keys import SHIFTS
 
@@ -33,8 +33,6 @@ MAX_SEED = 2**62
 
 # ---------------------------------------------------------------------------- validation helpers
 #: The learner's losses (flockrl.imitation.ImitationLoss).
-LOSSES = ("mse", "huber")
-LR_SCHEDULES = ("constant", "cosine")
 MAX_HUBER_DELTA = 1e6
 
 
@@ -427,7 +425,7 @@ def register_configs(cached: bool = False) -> dict[str, str]:
     as a bare node, so that the other scenarios keep working and selecting the broken one fails
     with its error.
     """
-    from omegaconf import OmegaConf
+    from hydra.core.config_store import ConfigStore
 
     from flockrl import help, plugins
 

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from flockrl import threads
-from flockrl.config import LOSSES
+from flockrl.choices import LOSSES
 from flockrl.errors import BadInput, require
 
 #: Updates between two looks at the machine's load (flockrl.threads): about 10 ms of work.

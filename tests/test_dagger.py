@@ -1,5 +1,7 @@
 """The DAgger pieces are generic: mixture, schedule, collector and learner on non-flocking envs."""
 
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -251,3 +253,11 @@ def test_an_mlp_imitates_a_pendulum_swing_up(one_thread):
 
     _, losses = train(rounds=8, num_envs=4, updates=200, steps=100)
     assert losses[-1] < 0.4 * losses[0], losses
+
+
+def test_the_reusable_components_import_without_hydra():
+    """Other TorchRL projects take the env, DAgger, the learner and the GNN without the apps."""
+    modules = ["flockrl.env", "flockrl.dagger", "flockrl.fast_rollout", "flockrl.imitation", "flockrl.policy"]
+    code = f"import sys; import {', '.join(modules)}; print('hydra' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
