@@ -1,6 +1,7 @@
 """The Hydra apps as a user runs them: flockrl-train, flockrl-eval, multirun and flockrl-report."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -220,3 +221,24 @@ def test_policy_refuses_a_history_of_another_length():
         ValueError, match=r"built for K=3 but the history .* \(K=4\): build the env with aggregation=policy.aggregation"
     ):
         AggregationGNN(K=3)(env.reset())
+
+
+@pytest.mark.parametrize(
+    "preset", sorted(path.stem for path in (Path(__file__).parents[1] / "conf/experiment").glob("*.yaml"))
+)
+def test_every_experiment_preset_composes_into_a_valid_config(preset):
+    """Each preset, for the app it is run with, gives a config whose checks pass."""
+    from hydra import compose, initialize_config_module
+    from omegaconf import OmegaConf
+
+    from flockrl.config import register_configs
+    from flockrl.reproduce import EXPERIMENTS
+
+    app = next((e.app for e in EXPERIMENTS if e.name == preset), "flockrl-train")
+    register_configs()
+    with initialize_config_module("flockrl_conf", version_base="1.3"):
+        cfg = compose("train" if app == "flockrl-train" else "eval", overrides=[f"experiment={preset}"])
+    config = OmegaConf.to_object(cfg)  # the schemas' checks: a bad preset raises BadInput here
+    if preset.startswith("best"):  # the recipes RESULTS.md reports
+        steps = 1000 if preset == "best_reference" else 200
+        assert (config.policy.hidden, config.trainer.lr_schedule, config.scenario.max_steps) == ([128], "cosine", steps)
