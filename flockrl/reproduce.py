@@ -2,7 +2,7 @@
 
     flockrl-reproduce                         # everything (hours on 2 cores), jobs side by side
     flockrl-reproduce velocity radius         # some experiments
-    flockrl-reproduce collector.num_envs=8    # Hydra overrides (KEY=VALUE) go to every job
+    flockrl-reproduce collector.num_envs=8    # Hydra overrides (KEY=VALUE) go to every job that reads them
     flockrl-reproduce --report-only           # redo the reports and the summary from finished runs
 
 Each experiment is one Hydra multirun of a preset in ``conf/experiment/`` (the command is printed
@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from flockrl.cli import OTHER_APP
 from flockrl.report import report
 
 ROOT = Path("outputs/experiments")
@@ -60,9 +61,13 @@ VARIANTS = {  # the comms sweeps again, on the models trained under loss
 
 def command(name: str, launcher: str | None, overrides: list[str] = ()) -> list[str]:
     """The multirun of experiment ``name``, run by ``launcher`` (a hydra/launcher preset), with
-    extra Hydra ``overrides`` for every job."""
+    the extra Hydra ``overrides`` its app reads: options of the other app only (``trainer.*`` and
+    ``collector.*`` for an evaluation, ``checkpoint`` for a training) are left out, as the app
+    would refuse them."""
+    app = "flockrl-eval" if name in VARIANTS else next(e.app for e in EXPERIMENTS if e.name == name)
+    ignored = OTHER_APP["evaluate" if app == "flockrl-eval" else "train"]
     launch = [f"hydra/launcher={launcher}"] if launcher else []
-    launch += list(overrides)
+    launch += [o for o in overrides if o.lstrip("+~").split("=", 1)[0].split(".", 1)[0].split("@", 1)[0] not in ignored]
     if name in VARIANTS:
         preset = VARIANTS[name][0]
         return [
@@ -73,8 +78,7 @@ def command(name: str, launcher: str | None, overrides: list[str] = ()) -> list[
             f"checkpoint={ROOT / 'lossy_trained'}",
             f"hydra.sweep.dir={ROOT / name}",
         ]
-    exp = next(e for e in EXPERIMENTS if e.name == name)
-    return [exp.app, "-m", f"experiment={name}", *launch]
+    return [app, "-m", f"experiment={name}", *launch]
 
 
 def run(command: list[str], log: Path) -> float:

@@ -146,9 +146,11 @@ def test_multirun_and_report(tmp_path):
 
 
 def test_reproduce_runs_an_experiment_with_overrides_and_writes_the_summary(tmp_path):
-    run("flockrl-reproduce", "baseline", "--launcher", "", *TINY, "policy.K=1,2", cwd=tmp_path)
+    # The trainer.* and collector.* overrides reach the trainings, not the evaluation (it refuses them).
+    run("flockrl-reproduce", "baseline", "comms_loss", "--launcher", "", *TINY, "policy.K=1,2", cwd=tmp_path)
     root = tmp_path / "outputs" / "experiments"
     assert len(list((root / "baseline").glob("*/results.json"))) == 2
+    assert len(list((root / "comms_loss").glob("*/results.json"))) == 8  # K = 1, 2 x 4 loss rates
     timings = json.loads((root / "timings.json").read_text())
     assert "scenario.n_agents=20" in timings["baseline"]["command"] and timings["baseline"]["seconds"] > 0
     summary = (root / "summary.md").read_text()
