@@ -264,6 +264,12 @@ class TrainerConfig:
                     self.lr_final,
                     f"a number in [0, trainer.lr={self.lr}]",
                 ),
+                (
+                    self.lr_schedule != "constant" or self.lr_final == 0.0,
+                    "lr_final",
+                    self.lr_final,
+                    "0 with trainer.lr_schedule=constant (it is where trainer.lr_schedule=cosine ends)",
+                ),
             ],
         )
         require(

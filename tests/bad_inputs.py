@@ -83,7 +83,14 @@ OPTIONS = [
     Option("trainer.huber_delta", POSITIVE, ["0.5", "10"]),
     Option("trainer.clip_prediction", ["abc", "2", "null"], ["true", "false"]),
     Option("trainer.lr_schedule", ["linear", "''", "Cosine", "1", "null"], ["constant", "cosine"]),
-    Option("trainer.lr_final", ["-1", "0.1", *NON_FINITE, "abc", "null"], ["0", "1e-6"], names=("trainer.lr",)),
+    Option(
+        "trainer.lr_final",
+        ["-1", "0.1", *NON_FINITE, "abc", "null"],
+        ["0", "1e-6"],
+        extra=["trainer.lr_schedule=cosine"],
+        names=("trainer.lr",),
+    ),
+    Option("trainer.lr_final", ["1e-6"], ["0"], names=("trainer.lr_schedule",)),  # the constant schedule's
     # eval
     Option("eval.episodes", COUNTS, ["1", "2"]),
     Option("eval.steps", ["0", "-1", "1.5", "abc", "''"], ["null", "1", "3"]),
