@@ -387,11 +387,16 @@ def flipped(data: bytes, *ranges) -> bytes:
     return bytes(out)
 
 
-def assert_recovers_exactly(path, reference: dict, expected: set[int]):
-    """The episodes read from ``path`` are exactly ``expected``, each bit for bit as in ``reference``."""
+def assert_recovers_exactly(path, reference: dict, expected: set[int], damaged_may_survive: bool = False):
+    """The episodes read from ``path`` are exactly ``expected``, each bit for bit as in ``reference``
+    (``damaged_may_survive``: at least those; a damaged chunk whose flipped byte its reader never
+    depends on may still give its episodes, but only bit for bit)."""
     with deadline(30):
         got = {int(e["episode"][0, 0]): e for e in read_quietly(path)}
-    assert set(got) == expected
+    if damaged_may_survive:
+        assert expected <= set(got) <= set(reference)
+    else:
+        assert set(got) == expected
     for number, episode in got.items():
         want = reference[number]
         assert set(episode.keys(True, True)) == set(want.keys(True, True))
@@ -466,7 +471,7 @@ def test_random_flipped_bytes_cost_only_their_chunk(forty, tmp_path):
     rng = np.random.default_rng(0)
     for offset in [*rng.integers(0, len(data), 40).tolist(), 9, 17]:
         bad.write_bytes(flipped(data, (offset, offset + 1)))
-        assert_recovers_exactly(bad, reference, lay.intact([(offset, offset + 1)]))
+        assert_recovers_exactly(bad, reference, lay.intact([(offset, offset + 1)]), damaged_may_survive=True)
 
 
 def test_a_length_beyond_the_file_is_damage_not_a_huge_read(forty, tmp_path):
