@@ -50,6 +50,8 @@ eval:
   snapshot_steps: [0, 300]
   plots: true
   scenario: {}
+  validation_episodes: 0
+  validation_seed: 777
 
 hydra:
   run:

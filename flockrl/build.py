@@ -21,14 +21,14 @@ from pathlib import Path
 
 import torch
 
-from flockrl import checkpoint, loggers, results, rundir
+from flockrl import checkpoint, loggers, protocol, results, rundir
 from flockrl import threads as thread_policy
 from flockrl.comms import bytes_per_packet
 from flockrl.config import AppConfig
 from flockrl.dagger import BetaSchedule, DAggerCollector
 from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput, require
-from flockrl.evaluate import evaluate
+from flockrl.evaluate import evaluate, evaluate_controller
 from flockrl.experts import EXPERTS, Expert
 from flockrl.imitation import ImitationLearner, ImitationLoss, cosine_schedule
 from flockrl.keys import ACTION, HISTORY, Aggregation
@@ -50,8 +50,16 @@ class Run:
     ``asked`` are the policy keys the user set (``policy.K=3``), which a checkpoint must match.
     """
 
-    def __init__(self, cfg: AppConfig, out: Path, asked: frozenset[str] = frozenset(), jobs: int | None = None):
+    def __init__(
+        self,
+        cfg: AppConfig,
+        out: Path,
+        asked: frozenset[str] = frozenset(),
+        jobs: int | None = None,
+        checkpoint: tuple[Path, dict] | None = None,
+    ):
         self.cfg, self.out, self.asked = cfg, out, asked
+        self.checkpoint = checkpoint  # flockrl-eval's: the file and its content, already read
         check_device(cfg.device)
         configure_torch(cfg, jobs)
         self.scenario = self._scenario(cfg.scenario)
@@ -366,26 +374,67 @@ class Run:
             recorder if archive is not None else None,
         )
         for controller, outcome_of in outcome.items():
-            if not torch.isfinite(outcome_of.costs).all():
-                s = self.test_scenario.config
-                raise BadInput(
-                    f"the evaluation's cost of {controller} is not finite ({outcome_of.costs.tolist()[:4]}): the "
-                    f"velocity variance overflowed float32; lower scenario.v_init, scenario.u_max or scenario.dt "
-                    f"(now dt={s.dt:g}, u_max={s.u_max:g})"
-                )
+            self._check_costs(controller, outcome_of.costs)
         summary = results.summary(
             outcome,
-            scenario=dataclasses.asdict(self.test_scenario.config),
             policy={"name": name, **policy.aggregation.as_dict()},
-            evaluation={"episodes": e.episodes, "steps": steps, "seed": e.seed},
-            comms=dataclasses.asdict(self.cfg.comms),
             packet=bytes_per_packet(policy.aggregation.K),
+            validation=self.validate(name, policy) if e.validation_episodes else None,
+            **self.protocol(),
         )
         results.write(self.out, summary)
         if e.plots:
             results.draw(self.out, outcome, summary, name)
         results.print_table(summary)
         return summary
+
+    def validate(self, name: str, policy) -> dict:
+        """The controller under test on the validation flocks (``eval.validation_episodes`` of
+        ``eval.validation_seed``, the test's scenario): results.json's ``validation``."""
+        e, steps = self.cfg.eval, self.test_scenario.config.max_steps
+        flock_steps = e.validation_episodes * steps
+        env = self.env(
+            e.validation_episodes, policy.aggregation, seed=e.validation_seed, test=True, flock_steps=flock_steps
+        )
+        outcome = evaluate_controller(env, policy, steps, e.validation_seed, snapshot_steps=())
+        self._check_costs(name, outcome.costs)
+        result = outcome.summary()
+        return {
+            "episodes": e.validation_episodes,
+            "seed": e.validation_seed,
+            "steps": steps,
+            "controllers": {name: {k: result[k] for k in ("cost_mean", "cost_std", "costs", "seconds")}},
+        }
+
+    def _check_costs(self, controller: str, costs: torch.Tensor) -> None:
+        if not torch.isfinite(costs).all():
+            s = self.test_scenario.config
+            raise BadInput(
+                f"the evaluation's cost of {controller} is not finite ({costs.tolist()[:4]}): the velocity variance "
+                f"overflowed float32; lower scenario.v_init, scenario.u_max or scenario.dt (now dt={s.dt:g}, "
+                f"u_max={s.u_max:g})"
+            )
+
+    def protocol(self) -> dict:
+        """What the evaluation measures on, and what its controller was trained under: the
+        ``scenario``, ``eval``, ``comms`` and ``training`` entries of results.json."""
+        e, test = self.cfg.eval, self.test_scenario.config
+        return {
+            "scenario": dataclasses.asdict(test),
+            "eval": {"episodes": e.episodes, "steps": test.max_steps, "seed": e.seed},
+            "comms": dataclasses.asdict(self.cfg.comms),
+            "training": self.training_protocol(),
+        }
+
+    def training_protocol(self) -> dict | None:
+        """What the controller under test was trained under (results.json's ``training``): this
+        run's own config, or the evaluated checkpoint's; None for an expert alone."""
+        if self.checkpoint is not None:
+            path, data = self.checkpoint
+            return protocol.training(data["config"], str(path))
+        if self.cfg.policy.name != "gnn":
+            return None
+        return protocol.training(self.config_dict(), str(self.out / checkpoint.NAME))
 
     def controller(self) -> tuple[str, object]:
         """flockrl-eval's controller under test: an expert, or the GNN of ``checkpoint``."""
@@ -397,8 +446,10 @@ class Run:
                 "policy=gnn needs checkpoint=PATH (a checkpoint.pt written by flockrl-train), "
                 "or evaluate an expert with policy=global_expert or policy=local_expert"
             )
-        path = checkpoint.resolve(self.cfg.checkpoint, p, self.asked)
-        data = checkpoint.load(path)
+        path, data = self.checkpoint or (None, None)
+        if data is None:
+            path = checkpoint.resolve(self.cfg.checkpoint, p, self.asked)
+            data = checkpoint.load(path)
         checkpoint.check_architecture(data["policy"]["arch"], p, path, self.asked)
         return "gnn", checkpoint.policy_from(data, path).to(self.cfg.device)
 
@@ -411,6 +462,8 @@ def evaluate_checkpoint(run: Run) -> dict:
             print(f"flockrl: {run.out} holds this evaluation ({rundir.RESULTS}): nothing to do")
             return json.loads((run.out / rundir.RESULTS).read_text())
         name, policy = run.controller()
+        if run.checkpoint is not None:
+            print(f"flockrl: evaluating {run.checkpoint[0]} on {protocol.describe(run.protocol())}")
         check_run(run, "eval", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
         try:
             with run.archive(policy.aggregation, continuing=bool(held)) as archive, run.tracking() as tracker:

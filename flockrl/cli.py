@@ -80,7 +80,32 @@ def _run(cfg: DictConfig, task: str):
     jobs = OmegaConf.select(hydra_cfg, "launcher.n_jobs", default=None)
     if jobs is not None and jobs < 1:  # joblib's -1: as many jobs as cores
         jobs = os.cpu_count()
-    return Run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), asked, jobs)
+    checkpoint = None
+    if task == "evaluate" and cfg.checkpoint is not None and cfg.policy.name == "gnn":
+        cfg, checkpoint = _under_checkpoint(cfg, hydra_cfg.job.config_name, overrides, asked)
+    return Run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), asked, jobs, checkpoint)
+
+
+def _under_checkpoint(cfg: DictConfig, config_name: str, overrides: list[str], asked_policy: frozenset[str]):
+    """flockrl-eval's config for the checkpoint it evaluates: the checkpoint's protocol, with
+    what the command line asked for on top (flockrl.protocol); and the checkpoint read."""
+    from hydra import compose
+    from omegaconf.errors import OmegaConfBaseException
+
+    from flockrl import checkpoint, protocol
+
+    path = checkpoint.resolve(cfg.checkpoint, cfg.policy, asked_policy)
+    data = checkpoint.load(path)
+    composed = OmegaConf.to_container(cfg, resolve=True)
+    defaults = OmegaConf.to_container(compose(config_name=config_name), resolve=True)
+    asked = protocol.asked(composed, defaults, [o.split("=", 1)[0] for o in overrides])
+    updates = protocol.from_checkpoint(composed, data["config"], asked)
+    try:
+        cfg = OmegaConf.merge(cfg, updates)
+    except OmegaConfBaseException as err:  # a checkpoint of an older flockrl, whose options differ
+        reason = str(err).splitlines()[0]
+        raise BadInput(f"checkpoint={str(path)!r}: its config does not fit this flockrl's ({reason})") from None
+    return cfg, (path, data)
 
 
 def _app(task: str, config_name: str) -> None:

@@ -291,6 +291,8 @@ class EvalConfig:
     snapshot_steps: list[int] = MISSING  # steps drawn in plots/snapshots.png
     plots: bool = MISSING  # write plots/
     scenario: dict[str, Any] = MISSING  # scenario parameters changed for the test only: +eval.scenario.v_init=1
+    validation_episodes: int = MISSING  # validation flocks the learned controller is also evaluated on (0: none)
+    validation_seed: int = MISSING  # their seed: other flocks than the test's, for choosing settings
 
     def __post_init__(self):
         baselines, snapshots = list(self.baselines), list(self.snapshot_steps)
@@ -307,8 +309,27 @@ class EvalConfig:
                 (integer(self.seed, 0, MAX_SEED), "seed", self.seed, f"an integer in [0, {MAX_SEED}]"),
                 (len(set(baselines)) == len(baselines), "baselines", baselines, "a list without repeats"),
                 (all(integer(n, 0) for n in snapshots), "snapshot_steps", snapshots, "a list of steps >= 0"),
+                (
+                    integer(self.validation_episodes, 0),
+                    "validation_episodes",
+                    self.validation_episodes,
+                    "an integer >= 0",
+                ),
+                (
+                    integer(self.validation_seed, 0, MAX_SEED),
+                    "validation_seed",
+                    self.validation_seed,
+                    f"an integer in [0, {MAX_SEED}]",
+                ),
             ],
         )
+        if self.validation_episodes:  # flocks shared with the test would validate on the test
+            require(
+                self.validation_seed != self.seed,
+                "eval.validation_seed",
+                self.validation_seed,
+                f"another seed than the test flocks' eval.seed={self.seed}",
+            )
 
 
 @dataclass

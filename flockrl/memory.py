@@ -219,7 +219,7 @@ def run_estimate(run, app: str, K: int) -> Estimate:
     cfg = run.cfg
     neighbours = cfg.env.neighbours
     test = _flock(run.test_scenario, neighbours)
-    episodes = cfg.eval.episodes
+    episodes = max(cfg.eval.episodes, cfg.eval.validation_episodes)  # the test flocks, or the validation's after them
     steps = test.max_steps
     ks = [K] + ([1] if cfg.eval.baselines else [])  # the policy's test env, and the experts' (K = 1)
     env = sum(env_bytes(episodes, test.n_agents, k, test.pairs, test.dense) for k in ks)

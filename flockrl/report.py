@@ -12,7 +12,12 @@ value evaluated them on the same flocks, so their means are averaged).
 
 Training seeds are a sweep axis like any other (``flockrl-train -m seed=0,1,2 policy.K=3,4``):
 jobs that differ only in ``seed`` are one setting, and every cell gives the mean ± std across
-the trainings, with the spread over test flocks beside it in brackets.
+the trainings, with the spread over test flocks beside it in brackets. Runs evaluated on
+validation flocks as well (``eval.validation_episodes``) get a validation column.
+
+The table is of one protocol: its first line states it as the runs' results.json record it
+(test flocks, eval seed, episode length, scenario, N, R, radio, the episode length trained on),
+and a directory whose runs differ in anything of it but what the sweep varies is refused.
 """
 
 from __future__ import annotations
@@ -50,6 +55,87 @@ def load_jobs(root: Path) -> list[dict]:
     return jobs
 
 
+#: A protocol field (see :func:`protocol_fields`) may differ between jobs where one of these swept.
+def _sources(field: str) -> tuple[str, ...]:
+    part, _, key = field.partition(".")
+    if part == "scenario":
+        return (field, "scenario", f"eval.scenario.{key}") + (("eval.steps",) if key == "max_steps" else ())
+    if part == "training":  # training.scenario.<key>
+        return (field.removeprefix("training."), "scenario")
+    if part == "comms":
+        return (field, "comms")
+    if field == "eval.steps":
+        return (field, "scenario.max_steps", "scenario")
+    if part == "validation":
+        return (f"eval.validation_{key}",)
+    return (field,)
+
+
+def protocol_fields(results: dict) -> dict:
+    """What a job's results.json says of its protocol, flat: the test scenario's parameters
+    (``scenario.*``), the test flocks (``eval.*``), the radio, the scenario trained on
+    (``training.scenario.*``) and the validation flocks. Empty for a results.json without it."""
+    from flockrl.protocol import flatten
+
+    fields = {f"eval.{k}": v for k, v in (results.get("eval") or {}).items()}
+    for part in ("scenario", "comms"):
+        fields |= flatten(results.get(part) or {}, f"{part}.")
+    trained = (results.get("training") or {}).get("scenario") or {}
+    fields |= {f"training.scenario.{k}": v for k, v in trained.items()}
+    validation = results.get("validation") or {}
+    fields |= {f"validation.{k}": validation[k] for k in ("episodes", "seed", "steps") if k in validation}
+    return fields
+
+
+def check_one_protocol(jobs: list[dict], keys: list[str], root: Path) -> dict:
+    """The protocol the jobs share (field -> value; ``None`` where the sweep varies it); refuse
+    jobs that differ in anything else."""
+    per_job = [protocol_fields(j["results"]) for j in jobs]
+    shared = {}
+    for field in dict.fromkeys(f for fields in per_job for f in fields):
+        values = {json.dumps(fields.get(field), sort_keys=True) for fields in per_job}
+        if len(values) == 1:
+            shared[field] = per_job[0].get(field)
+        elif any(k in keys for k in _sources(field)):
+            shared[field] = None
+        else:
+            where = defaultdict(list)
+            for j, fields in zip(jobs, per_job):
+                where[_label(fields.get(field, "not recorded"))].append(str(j["dir"].relative_to(root)))
+            said = "; ".join(
+                f"{value} in {', '.join(dirs[:4])}{', ...' if len(dirs) > 4 else ''}" for value, dirs in where.items()
+            )
+            raise BadInput(
+                f"the runs under {root} were not measured under one protocol: {field} is {said}, and the sweep does "
+                f"not vary it: report them apart (one directory each), or evaluate them again under one protocol"
+            )
+    return shared
+
+
+def describe_protocol(shared: dict) -> str:
+    """The table's first line: its protocol, as the runs recorded it."""
+    if not shared:
+        return "Protocol: not recorded in the runs' results.json."
+
+    def value(field: str, fmt="{}") -> str:
+        v = shared.get(field)
+        return "swept" if field in shared and v is None else fmt.format(v)
+
+    parts = [
+        f"test: {value('eval.episodes')} flocks of eval.seed={value('eval.seed')}, episodes of "
+        f"{value('eval.steps')} steps",
+        f"scenario {value('scenario.name')}, N = {value('scenario.n_agents')}, R = {value('scenario.radius')}",
+        f"comms {value('comms.name')}",
+    ]
+    if "training.scenario.max_steps" in shared:
+        parts.append(f"trained on episodes of {value('training.scenario.max_steps')} steps")
+    if "validation.episodes" in shared:
+        parts.append(
+            f"validation: {value('validation.episodes')} flocks of eval.validation_seed={value('validation.seed')}"
+        )
+    return "Protocol (read from the runs' results.json): " + "; ".join(parts) + "."
+
+
 def swept(jobs: list[dict]) -> list[str]:
     keys = sorted({k for j in jobs for k in j["params"]})
     return [k for k in keys if len({json.dumps(j["params"].get(k)) for j in jobs}) > 1]
@@ -84,6 +170,14 @@ def over_seeds(jobs: list[dict]) -> list[dict]:
             controllers[name] = {"cost_mean": mean, "cost_std": std, "test_std": test, "seeds": len(runs)}
         seconds = [j["results"]["train_seconds"] for j in members if j["results"].get("train_seconds") is not None]
         results = {"controllers": controllers, "train_seconds": sum(seconds) / len(seconds) if seconds else None}
+        validated = [j["results"]["validation"]["controllers"] for j in members if j["results"].get("validation")]
+        if validated:
+            results["validation"] = {"controllers": {}}
+            for name in dict.fromkeys(c for v in validated for c in v):
+                means = [v[name]["cost_mean"] for v in validated if name in v]
+                mean = sum(means) / len(means)
+                std = (sum((m - mean) ** 2 for m in means) / (len(means) - 1)) ** 0.5 if len(means) > 1 else 0.0
+                results["validation"]["controllers"][name] = {"cost_mean": mean, "cost_std": std}
         merged.append({"dir": members[0]["dir"], "params": json.loads(setting), "results": results})
     return merged
 
@@ -95,11 +189,16 @@ def _cell(r: dict) -> str:
 
 def table(jobs: list[dict], keys: list[str]) -> tuple[list[str], list[list[str]]]:
     controllers = list(dict.fromkeys(c for j in jobs for c in j["results"]["controllers"]))
-    header = keys + [f"{c} cost" for c in controllers] + ["train s"]
+    validated = list(
+        dict.fromkeys(c for j in jobs for c in (j["results"].get("validation") or {}).get("controllers", {}))
+    )
+    header = keys + [f"{c} validation" for c in validated] + [f"{c} cost" for c in controllers] + ["train s"]
     rows = []
     for j in sorted(jobs, key=lambda j: [_order(j["params"].get(k)) for k in keys]):
         res = j["results"]["controllers"]
+        val = (j["results"].get("validation") or {}).get("controllers", {})
         cells = [_label(j["params"].get(k, "")) for k in keys]
+        cells += [_cell(val[c]) if c in val else "" for c in validated]
         cells += [_cell(res[c]) if c in res else "" for c in controllers]
         seconds = j["results"].get("train_seconds")
         cells.append("-" if seconds is None else f"{seconds:.0f}")
@@ -183,6 +282,7 @@ def report(root: Path, x_key: str | None = None, title: str = "") -> dict:
     if not jobs:
         raise BadInput(f"no results.json under {root}: give a flockrl-train or flockrl-eval (multi)run directory")
     keys = swept(jobs)
+    shared = check_one_protocol(jobs, keys, root)
     seeds = len({j["params"].get(SEED_KEY) for j in jobs}) if SEED_KEY in keys else 1
     if seeds > 1:
         jobs, keys = over_seeds(jobs), [k for k in keys if k != SEED_KEY]
@@ -191,7 +291,8 @@ def report(root: Path, x_key: str | None = None, title: str = "") -> dict:
     header, rows = table(jobs, keys)
     data = series(jobs, keys, x_key)
     # The figure's view first (cost by x, a column per line), then every job with its parameters.
-    md = wide_table(data) + [""] if data and len(keys) > 1 else []
+    md = [describe_protocol(shared), ""]
+    md += wide_table(data) + [""] if data and len(keys) > 1 else []
     if seeds > 1:
         md += [
             f"Over {seeds} training seeds: mean ± std across trainings of the mean test cost; in brackets, the "
@@ -221,7 +322,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     try:
         report(args.directory, args.x_key, args.title)
-    except (FileNotFoundError, ValueError) as err:
+    except (FileNotFoundError, ValueError) as err:  # BadInput is a ValueError
         print(f"flockrl-report: error: {err}", file=sys.stderr)
         sys.exit(2)
 

@@ -11,21 +11,20 @@ import json
 import math
 from pathlib import Path
 
-from flockrl import plots
+from flockrl import plots, protocol
 from flockrl.evaluate import ControllerResult
 
 
 def summary(
-    results: dict[str, ControllerResult], scenario: dict, policy: dict, evaluation: dict, comms: dict, packet: int
+    results: dict[str, ControllerResult], policy: dict, packet: int, validation: dict | None = None, **protocol
 ) -> dict:
-    return {
-        "scenario": scenario,
-        "policy": policy,
-        "eval": evaluation,
-        "comms": comms,
-        "bytes_per_packet": packet,
-        "controllers": {name: r.summary() for name, r in results.items()},
-    }
+    """results.json: the ``protocol`` (``scenario``, ``eval``, ``comms``, ``training``; see
+    :mod:`flockrl.protocol`), the policy, each controller's results and, where the run has
+    validation flocks, the controller under test on them."""
+    controllers = {name: r.summary() for name, r in results.items()}
+    return {**protocol, "policy": policy, "bytes_per_packet": packet, "controllers": controllers} | (
+        {"validation": validation} if validation is not None else {}
+    )
 
 
 def strict(value):
@@ -59,9 +58,15 @@ def draw(out: Path, results: dict[str, ControllerResult], summary: dict, learned
 
 
 def print_table(summary: dict) -> None:
-    e, s = summary["eval"], summary["scenario"]
-    print(f"\n{e['episodes']} test episodes of {e['steps']} steps, {s['name']}, N={s['n_agents']}, R={s['radius']}")
+    print(f"\n{protocol.describe(summary)}")
     print(f"| {'controller':<16} | {'cost mean':>12} | {'cost std':>12} |")
     print(f"|{'-' * 18}|{'-' * 14}|{'-' * 14}|")
     for name, r in summary["controllers"].items():
         print(f"| {name:<16} | {r['cost_mean']:12.2f} | {r['cost_std']:12.2f} |")
+    validation = summary.get("validation")
+    if validation:
+        for name, r in validation["controllers"].items():
+            print(
+                f"validation: {name} {r['cost_mean']:.2f} ± {r['cost_std']:.2f} on {validation['episodes']} flocks "
+                f"(eval.validation_seed={validation['seed']})"
+            )

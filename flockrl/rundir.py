@@ -125,6 +125,8 @@ ADDED_OPTIONS = {
     "trainer.clip_prediction": False,
     "trainer.lr_schedule": "constant",
     "trainer.lr_final": 0.0,
+    "eval.validation_episodes": 0,
+    "eval.validation_seed": 777,
 }
 
 

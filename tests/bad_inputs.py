@@ -98,6 +98,13 @@ OPTIONS = [
     Option("eval.baselines", ["[foo]", "[local_expert,local_expert]", "local_expert", "[1]"], ["[]", "[local_expert]"]),
     Option("eval.snapshot_steps", ["[-1]", "[abc]", "[1.5]", "3"], ["[]", "[0,2]", "[0,300]"]),
     Option("eval.plots", ["abc", "2", "null"], ["true", "false"]),
+    Option("eval.validation_episodes", NATURALS, ["0", "1"]),
+    Option(
+        "eval.validation_seed",
+        ["-1", "1.5", "abc", "null", str(2**70), "1234"],  # 1234: the test flocks' own seed
+        ["0", "99"],
+        extra=["eval.validation_episodes=1"],
+    ),
     Option("+eval.scenario.v_init", ["-1", "abc", *NON_FINITE, "1e30"], ["0", "1.5"]),
     Option("+eval.scenario.n_agents", ["1", "0", "abc", "1.5"], ["6"]),
     Option("+eval.scenario.foo", ["1"], []),

@@ -170,7 +170,7 @@ def test_report_of_a_two_parameter_sweep_reads_like_the_figure(tmp_path):
         }
         (tmp_path / str(job) / "results.json").write_text(json.dumps({"controllers": controllers}))
     run("flockrl-report", str(tmp_path), "--x", "scenario.v_init")
-    lines = (tmp_path / "report.md").read_text().splitlines()
+    lines = (tmp_path / "report.md").read_text().splitlines()[2:]  # after the protocol's line
     assert lines[0] == "| scenario.v_init | GNN K=1 | GNN K=2 | GNN K=3 | global expert | local expert |"
     assert lines[2] == "| 0.5 | 6 ± 1 | 7 ± 1 | 8 ± 1 | 0.5 ± 0.5 | 50 ± 5 |"
     assert lines[5] == "| 4.5 | 46 ± 1 | 47 ± 1 | 48 ± 1 | 4.5 ± 0.5 | 450 ± 5 |"

@@ -23,7 +23,8 @@ def test_training_seeds_are_aggregated(tmp_path):
             job += 1
     run("flockrl-report", str(tmp_path))
     lines = (tmp_path / "report.md").read_text().splitlines()
-    assert lines[0].startswith("Over 3 training seeds")
+    assert lines[0] == "Protocol: not recorded in the runs' results.json."
+    assert lines[2].startswith("Over 3 training seeds")
     rows = [line for line in lines if line.startswith("| 3") or line.startswith("| 4")]
     # K = 3: gnn 13, 15, 17 -> mean 15, std 2; test spread 3; the expert the same every time.
     assert rows[0] == "| 3 | 15 ± 2 [3] | 5 ± 0 [1] | 20 |"
