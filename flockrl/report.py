@@ -277,7 +277,7 @@ def figure(data, path: Path, title: str, seeded: bool = False) -> Path:
     return path
 
 
-def report(root: Path, x_key: str | None = None, title: str = "") -> dict:
+def report(root: Path, x_key: str | None = None, title: str = "", figure_view: bool = True) -> dict:
     jobs = load_jobs(root)
     if not jobs:
         raise BadInput(f"no results.json under {root}: give a flockrl-train or flockrl-eval (multi)run directory")
@@ -289,7 +289,7 @@ def report(root: Path, x_key: str | None = None, title: str = "") -> dict:
     if x_key is not None and x_key not in keys:
         raise BadInput(f"--x {x_key!r} is not a swept parameter of {root}; swept: {keys or 'none'}")
     header, rows = table(jobs, keys)
-    data = series(jobs, keys, x_key)
+    data = series(jobs, keys, x_key) if figure_view else None
     # The figure's view first (cost by x, a column per line), then every job with its parameters.
     md = [describe_protocol(shared), ""]
     md += wide_table(data) + [""] if data and len(keys) > 1 else []
@@ -319,9 +319,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("directory", type=Path, help="a Hydra multirun directory (or any directory of runs)")
     parser.add_argument("--x", dest="x_key", default=None, help="the swept parameter for the x axis")
     parser.add_argument("--title", default="", help="the figure's title")
+    parser.add_argument(
+        "--no-figure", action="store_true", help="only the table of every setting (a study whose rows are not a sweep)"
+    )
     args = parser.parse_args(argv)
     try:
-        report(args.directory, args.x_key, args.title)
+        report(args.directory, args.x_key, args.title, figure_view=not args.no_figure)
     except (FileNotFoundError, ValueError) as err:  # BadInput is a ValueError
         print(f"flockrl-report: error: {err}", file=sys.stderr)
         sys.exit(2)
