@@ -35,11 +35,11 @@ from pathlib import Path
 import torch
 
 from flockrl.archive import ArchiveWriter
-from flockrl.dagger import DAggerCollector
-from flockrl.env import FlockingEnv
-from flockrl.experts import GlobalExpert
 from flockrl.keys import ACTION, EXPERT_ACTION, Aggregation
-from flockrl.policy import AggregationGNN
+from flockrl.learn.dagger import DAggerCollector
+from flockrl.learn.experts import GlobalExpert
+from flockrl.learn.policy import AggregationGNN
+from flockrl.sim.env import FlockingEnv
 
 MODES = ("off", "training", "all")
 LARGE_N, LARGE_DISC = 10_000, 31.6

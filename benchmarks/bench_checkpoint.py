@@ -18,13 +18,13 @@ from pathlib import Path
 
 import torch
 
-from flockrl import checkpoint
-from flockrl.dagger import DAggerCollector
-from flockrl.env import FlockingEnv
-from flockrl.experts import GlobalExpert
-from flockrl.imitation import ImitationLearner
+from flockrl.app import checkpoint
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
-from flockrl.policy import AggregationGNN
+from flockrl.learn.dagger import DAggerCollector
+from flockrl.learn.experts import GlobalExpert
+from flockrl.learn.imitation import ImitationLearner
+from flockrl.learn.policy import AggregationGNN
+from flockrl.sim.env import FlockingEnv
 
 
 def main() -> None:

@@ -1,5 +1,5 @@
 """DAgger collection speed: DAggerCollector's generic path (TorchRL's Collector) against its fast
-path (flockrl.fast_rollout), with the GNN and the global expert in the loop (beta = 0.5, so both
+path (flockrl.learn.rollout), with the GNN and the global expert in the loop (beta = 0.5, so both
 act), for the reference protocol: N = 100, 1000-step episodes, K = 3.
 
     python benchmarks/bench_collect.py [--B 1 8] [--batches 3] [--steps 1000] [--threads 1] [--eager]
@@ -20,11 +20,11 @@ import time
 
 import torch
 
-from flockrl.dagger import BetaSchedule, DAggerCollector
-from flockrl.env import FlockingEnv
-from flockrl.experts import GlobalExpert
 from flockrl.keys import ACTION, GROUP, Aggregation
-from flockrl.policy import AggregationGNN
+from flockrl.learn.dagger import BetaSchedule, DAggerCollector
+from flockrl.learn.experts import GlobalExpert
+from flockrl.learn.policy import AggregationGNN
+from flockrl.sim.env import FlockingEnv
 
 N, K = 100, 3
 

@@ -1,6 +1,6 @@
 """Wall time per DAgger episode for the original code's protocol (N = 100, K = 3, 1000-step
 episodes, 200 Adam updates of 20 steps x all agents per episode), quiet and under load, with
-today's thread settings beside the default thread policy (flockrl.threads).
+today's thread settings beside the default thread policy (flockrl.app.threads).
 
     python benchmarks/bench_dagger.py [--repeats 2] [--rounds 2] [--quick]
 
@@ -29,7 +29,7 @@ import subprocess
 import sys
 import time
 
-from flockrl import threads
+from flockrl.app import threads
 
 STEPS, UPDATES, EPISODES, EVAL_EPISODES = 1000, 200, 400, 20
 SETTINGS = {"threads=2": "2", "threads=1": "1", "policy": "policy"}  # name -> the worker's --threads
@@ -47,14 +47,14 @@ def worker(setting: str, B: int, n_agents: int, K: int, rounds: int, with_eval: 
 
     import torch
 
-    from flockrl.build import COMPILE_PAYS_AFTER
-    from flockrl.dagger import BetaSchedule, DAggerCollector
-    from flockrl.env import FlockingEnv
-    from flockrl.evaluate import evaluate
-    from flockrl.experts import GlobalExpert, LocalExpert
-    from flockrl.imitation import ImitationLearner
+    from flockrl.app.factory import COMPILE_PAYS_AFTER
     from flockrl.keys import ACTION, EXPERT_ACTION, Aggregation
-    from flockrl.policy import AggregationGNN
+    from flockrl.learn.dagger import BetaSchedule, DAggerCollector
+    from flockrl.learn.evaluate import evaluate
+    from flockrl.learn.experts import GlobalExpert, LocalExpert
+    from flockrl.learn.imitation import ImitationLearner
+    from flockrl.learn.policy import AggregationGNN
+    from flockrl.sim.env import FlockingEnv
 
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     threads.configure(None if setting == "policy" else int(setting))

@@ -20,9 +20,9 @@ import time
 import numpy as np
 import torch
 
-from flockrl.env import FlockingEnv
-from flockrl.experts import GlobalExpert
 from flockrl.keys import Aggregation
+from flockrl.learn.experts import GlobalExpert
+from flockrl.sim.env import FlockingEnv
 
 K = 4
 

@@ -1,4 +1,4 @@
-"""Peak memory and time against the flock size, each case in a fresh process, beside flockrl.memory's estimate.
+"""Peak memory and time against the flock size, each case in a fresh process, beside flockrl.app.memory's estimate.
 
 Cases (each run as its own child process; its peak RSS is the kernel's ru_maxrss of that child):
 
@@ -70,9 +70,9 @@ def child_step(n_agents: int, disc: float | None, steps: int, threads: int) -> N
     import torch
     from torchrl.envs.utils import step_mdp
 
-    from flockrl.env import FlockingEnv
-    from flockrl.experts import GlobalExpert
     from flockrl.keys import Aggregation
+    from flockrl.learn.experts import GlobalExpert
+    from flockrl.sim.env import FlockingEnv
 
     torch.set_num_threads(threads)
     scenario = {} if disc is None else {"disc_radius": disc}
@@ -89,13 +89,13 @@ def child_step(n_agents: int, disc: float | None, steps: int, threads: int) -> N
 
 # ------------------------------------------------------------------------------ estimates
 def app_estimate(overrides: list[str], app: str, K: int) -> float:
-    """flockrl.memory's estimate (GB) of the app under these overrides."""
+    """flockrl.app.memory's estimate (GB) of the app under these overrides."""
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
 
-    from flockrl.build import Run
-    from flockrl.config import register_configs
-    from flockrl.memory import GB, run_estimate
+    from flockrl.app.config import register_configs
+    from flockrl.app.factory import Run
+    from flockrl.app.memory import GB, run_estimate
 
     register_configs()
     with initialize_config_module("flockrl_conf", version_base="1.3"):
@@ -104,9 +104,9 @@ def app_estimate(overrides: list[str], app: str, K: int) -> float:
 
 
 def step_estimate(n_agents: int, disc: float | None) -> float:
-    from flockrl.memory import CANDIDATE_BYTES, GB, env_bytes, pairs_per_agent
-    from flockrl.neighbours import DENSE_MAX_AGENTS
-    from flockrl.scenario import make_scenario
+    from flockrl.app.memory import CANDIDATE_BYTES, GB, env_bytes, pairs_per_agent
+    from flockrl.sim.neighbours import DENSE_MAX_AGENTS
+    from flockrl.sim.scenario import make_scenario
 
     scenario = make_scenario("random_flock", n_agents=n_agents, disc_radius=disc)
     dense = n_agents <= DENSE_MAX_AGENTS
@@ -120,9 +120,9 @@ def make_checkpoint(path: Path) -> None:
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
 
-    from flockrl import checkpoint
-    from flockrl.build import Run
-    from flockrl.config import register_configs
+    from flockrl.app import checkpoint
+    from flockrl.app.config import register_configs
+    from flockrl.app.factory import Run
 
     register_configs()
     with initialize_config_module("flockrl_conf", version_base="1.3"):
@@ -151,7 +151,7 @@ def main():
 
     import torch
 
-    from flockrl.memory import GB, available_bytes, buffer_bytes
+    from flockrl.app.memory import GB, available_bytes, buffer_bytes
 
     threads = a.threads or torch.get_num_threads()
     cases, wanted = a.cases.split(","), a.density.split(",")

@@ -19,10 +19,10 @@ import time
 import torch
 from tensordict import TensorDict
 
-from flockrl import threads
-from flockrl.imitation import ImitationLearner
+from flockrl.app import threads
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
-from flockrl.policy import AggregationGNN
+from flockrl.learn.imitation import ImitationLearner
+from flockrl.learn.policy import AggregationGNN
 
 
 def mflop(rows: int, widths: list[int]) -> float:

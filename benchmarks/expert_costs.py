@@ -10,9 +10,9 @@ import time
 
 import torch
 
-from flockrl.env import FlockingEnv
-from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.keys import Aggregation
+from flockrl.learn.experts import GlobalExpert, LocalExpert
+from flockrl.sim.env import FlockingEnv
 
 
 def main():

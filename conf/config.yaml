@@ -1,5 +1,5 @@
 # flockrl-train and flockrl-eval: every value of a run. Types and descriptions are the dataclass
-# schemas in flockrl/config.py (flockrl-train --help lists them); scenarios come from the
+# schemas in flockrl/app/config.py (flockrl-train --help lists them); scenarios come from the
 # installed scenario plugins, with their own defaults.
 defaults:
   - app_schema

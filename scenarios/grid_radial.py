@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.config import integer, number
-from flockrl.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
+from flockrl.app.config import integer, number
+from flockrl.sim.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 
 MAX_GAIN = 1e3  # 1/s
 

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.config import integer
-from flockrl.scenario import Scenario
+from flockrl.app.config import integer
+from flockrl.sim.scenario import Scenario
 from flockrl_scenarios.random_flock import RandomFlock, RandomFlockConfig
 
 

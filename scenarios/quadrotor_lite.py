@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.config import integer, number
-from flockrl.flocking import point_mass_step
-from flockrl.scenario import MAX_DT, MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
+from flockrl.app.config import integer, number
+from flockrl.sim.flocking import point_mass_step
+from flockrl.sim.scenario import MAX_DT, MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 from flockrl_scenarios.grid_radial import grid_positions
 
 GRAVITY = 9.81

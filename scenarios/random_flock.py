@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.config import integer, number
-from flockrl.sampling import METHODS, sample_flock_positions
-from flockrl.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
+from flockrl.app.config import integer, number
+from flockrl.sim.sampling import METHODS, sample_flock_positions
+from flockrl.sim.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 
 
 @dataclass

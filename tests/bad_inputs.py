@@ -236,7 +236,7 @@ def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
     """Run ``app`` with ``overrides`` in this process, as its console script would."""
     import torch
 
-    from flockrl import cli
+    from flockrl.app import cli
 
     argv, threads = sys.argv, torch.get_num_threads()  # a run's threads= must not outlive it here
     sys.argv = [app, *overrides, f"hydra.run.dir={out}"]

@@ -6,9 +6,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from flockrl.env import FlockingEnv
 from flockrl.keys import Aggregation
-from flockrl.policy import AggregationGNN
+from flockrl.learn.policy import AggregationGNN
+from flockrl.sim.env import FlockingEnv
 from tests.cli import run
 
 TINY = [
@@ -233,8 +233,8 @@ def test_every_experiment_preset_composes_into_a_valid_config(preset):
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
 
-    from flockrl.config import register_configs
-    from flockrl.reproduce import EXPERIMENTS
+    from flockrl.app.config import register_configs
+    from flockrl.app.reproduce import EXPERIMENTS
 
     app = next((e.app for e in EXPERIMENTS if e.name == preset), "flockrl-train")
     register_configs()

@@ -34,14 +34,14 @@ from flockrl.archive import (
     schemas,
     validate_archive,
 )
-from flockrl.dagger import DAggerCollector
-from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
-from flockrl.evaluate import evaluate_controller
-from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.keys import EXPERT_ACTED, EXPERT_ACTION, Aggregation
-from flockrl.neighbours import pairs_within
-from flockrl.policy import AggregationGNN
+from flockrl.learn.dagger import DAggerCollector
+from flockrl.learn.evaluate import evaluate_controller
+from flockrl.learn.experts import GlobalExpert, LocalExpert
+from flockrl.learn.policy import AggregationGNN
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.neighbours import pairs_within
 from tests.cli import BIN, run
 
 RECORDED = [
@@ -276,8 +276,8 @@ def test_metadata_and_config_attachment(tmp_path):
 CHILD = """
 import sys
 from flockrl.archive import ArchiveWriter
-from flockrl.env import FlockingEnv
-from flockrl.experts import GlobalExpert
+from flockrl.sim.env import FlockingEnv
+from flockrl.learn.experts import GlobalExpert
 from flockrl.keys import EXPERT_ACTION, Aggregation
 env = FlockingEnv(num_envs=2, n_agents=10, max_steps=8, aggregation=Aggregation(K=2), seed=7)
 writer = ArchiveWriter(sys.argv[1])

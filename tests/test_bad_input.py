@@ -15,12 +15,12 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from flockrl.app.results import strict
 from flockrl.archive import ArchiveWriter
-from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
-from flockrl.experts import GlobalExpert
 from flockrl.keys import EXPERT_ACTION, Aggregation
-from flockrl.results import strict
+from flockrl.learn.experts import GlobalExpert
+from flockrl.sim.env import FlockingEnv
 from tests.bad_inputs import COUNTS, NATURALS, OPTIONS, POSITIVE, TINY, run_app, tiny_archive, try_value
 from tests.cli import run
 

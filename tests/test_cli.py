@@ -8,7 +8,7 @@ import textwrap
 
 import pytest
 
-from flockrl.cli import _reads_config_only
+from flockrl.app.cli import _reads_config_only
 from tests.cli import run
 
 TINY = [
@@ -39,7 +39,7 @@ PROBE = '''
 import os
 from dataclasses import dataclass
 
-from flockrl.scenario import Scenario, ScenarioConfig
+from flockrl.sim.scenario import Scenario, ScenarioConfig
 
 with open(os.environ["PROBE_LOG"], "a") as log:
     log.write("imported\\n")
@@ -190,7 +190,7 @@ def test_training_is_tracked_and_logged_under_the_apps_name(tmp_path, logger, re
     run("flockrl-train", *TINY, f"logger={logger}", f"hydra.run.dir={tmp_path}")
     assert not (tmp_path / "cli.log").exists()
     assert (
-        f"[flockrl.loggers][INFO] - logger={logger}: {tmp_path / logger}"
+        f"[flockrl.app.loggers][INFO] - logger={logger}: {tmp_path / logger}"
         in (tmp_path / "flockrl-train.log").read_text()
     )
     scalars = read(tmp_path)

@@ -10,13 +10,13 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from flockrl.comms import CommsConfig
-from flockrl.dagger import TRAJ_IDS, BetaSchedule, DAggerCollector
-from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
-from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.keys import ACTION, BETA, LOCAL_EXPERT_ACTION, Aggregation
-from flockrl.policy import AggregationGNN
+from flockrl.learn.dagger import TRAJ_IDS, BetaSchedule, DAggerCollector
+from flockrl.learn.experts import GlobalExpert, LocalExpert
+from flockrl.learn.policy import AggregationGNN
+from flockrl.sim.comms import CommsConfig
+from flockrl.sim.env import FlockingEnv
 from tests.linear_env import LinearSystemEnv, expert_module
 
 STEPS = 8

@@ -3,15 +3,15 @@
 import pytest
 import torch
 
-from flockrl.comms import Channel, CommsConfig, bytes_per_packet, link_uniform
-from flockrl.decentralized import run_decentralized
-from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
-from flockrl.experts import LocalExpert
-from flockrl.flocking import features
 from flockrl.keys import Aggregation
-from flockrl.neighbours import CellListPairs, DensePairs
-from flockrl.sampling import uniform_disc
+from flockrl.learn.experts import LocalExpert
+from flockrl.sim.comms import Channel, CommsConfig, bytes_per_packet, link_uniform
+from flockrl.sim.decentralized import run_decentralized
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.flocking import features
+from flockrl.sim.neighbours import CellListPairs, DensePairs
+from flockrl.sim.sampling import uniform_disc
 
 
 def rollout(comms, steps=25, **kw):

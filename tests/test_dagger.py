@@ -13,10 +13,10 @@ from torchrl.collectors import BaseCollector
 from torchrl.collectors.utils import split_trajectories
 from torchrl.data import Bounded, Composite, LazyTensorStorage, ReplayBuffer
 
-from flockrl.dagger import TRAJ_IDS, BetaSchedule, DAggerCollector, MixturePolicy
 from flockrl.errors import BadInput
-from flockrl.imitation import ImitationLearner
 from flockrl.keys import BETA, EXPERT_ACTED
+from flockrl.learn.dagger import TRAJ_IDS, BetaSchedule, DAggerCollector, MixturePolicy
+from flockrl.learn.imitation import ImitationLearner
 from tests.linear_env import GAIN, LinearSystemEnv, expert_module
 
 
@@ -257,7 +257,13 @@ def test_an_mlp_imitates_a_pendulum_swing_up(one_thread):
 
 def test_the_reusable_components_import_without_hydra():
     """Other TorchRL projects take the env, DAgger, the learner and the GNN without the apps."""
-    modules = ["flockrl.env", "flockrl.dagger", "flockrl.fast_rollout", "flockrl.imitation", "flockrl.policy"]
+    modules = [
+        "flockrl.sim.env",
+        "flockrl.learn.dagger",
+        "flockrl.learn.rollout",
+        "flockrl.learn.imitation",
+        "flockrl.learn.policy",
+    ]
     code = f"import sys; import {', '.join(modules)}; print('hydra' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"

@@ -6,12 +6,12 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
-from flockrl.decentralized import run_decentralized
-from flockrl.env import FlockingEnv
-from flockrl.experts import GlobalExpert, LocalExpert
-from flockrl.flocking import velocity_variance
 from flockrl.keys import Aggregation
-from flockrl.neighbours import DensePairs
+from flockrl.learn.experts import GlobalExpert, LocalExpert
+from flockrl.sim.decentralized import run_decentralized
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.flocking import velocity_variance
+from flockrl.sim.neighbours import DensePairs
 
 
 def trajectory(roll):

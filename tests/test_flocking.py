@@ -5,9 +5,16 @@ import math
 import pytest
 import torch
 
-from flockrl.flocking import features, global_expert, local_expert, neighbour_count, point_mass_step, velocity_variance
-from flockrl.neighbours import CellListPairs, DensePairs
-from flockrl.sampling import offending_agents, sample_flock_positions, uniform_disc
+from flockrl.sim.flocking import (
+    features,
+    global_expert,
+    local_expert,
+    neighbour_count,
+    point_mass_step,
+    velocity_variance,
+)
+from flockrl.sim.neighbours import CellListPairs, DensePairs
+from flockrl.sim.sampling import offending_agents, sample_flock_positions, uniform_disc
 
 # r1 - r2 = (-0.5, 0): neighbours. r2 - r3 = (0, -0.9): neighbours. |r1 - r3| = 1.0296 > R = 1.
 POS = torch.tensor([[0.0, 0.0], [0.5, 0.0], [0.5, 0.9]])

@@ -9,9 +9,9 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from flockrl.errors import BadInput
-from flockrl.imitation import FusedMLPUpdate, ImitationLearner, ImitationLoss, cosine_schedule
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
-from flockrl.policy import AggregationGNN
+from flockrl.learn.imitation import FusedMLPUpdate, ImitationLearner, ImitationLoss, cosine_schedule
+from flockrl.learn.policy import AggregationGNN
 
 
 def flock_batch(steps=300, n_agents=7, K=3, seed=1):

@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flockrl.policy import AggregationGNN, RunningNorm
+from flockrl.learn.policy import AggregationGNN, RunningNorm
 
 
 def test_running_norm_merges_batches_into_the_exact_statistics():

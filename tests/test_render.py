@@ -8,10 +8,10 @@ from PIL import Image
 
 from flockrl.archive import ArchiveWriter, cli, read_archive
 from flockrl.archive.render import RENDER_KEYS, default_every, render_episode
-from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
-from flockrl.experts import GlobalExpert, LocalExpert
 from flockrl.keys import EXPERT_ACTION, Aggregation
+from flockrl.learn.experts import GlobalExpert, LocalExpert
+from flockrl.sim.env import FlockingEnv
 from tests.cli import run
 
 STEPS = 10

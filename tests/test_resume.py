@@ -16,13 +16,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flockrl import checkpoint, rundir
+from flockrl.app import checkpoint, rundir
 from flockrl.archive import iter_episodes
 from flockrl.archive.check import file_info
 from flockrl.errors import BadInput
-from flockrl.imitation import ImitationLearner
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
-from flockrl.policy import AggregationGNN
+from flockrl.learn.imitation import ImitationLearner
+from flockrl.learn.policy import AggregationGNN
 from tests.bad_inputs import run_app
 from tests.cli import BIN, run
 

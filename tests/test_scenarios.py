@@ -6,12 +6,12 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from flockrl.env import FlockingEnv
-from flockrl.experts import GlobalExpert, LocalExpert
-from flockrl.flocking import features
 from flockrl.keys import Aggregation
-from flockrl.policy import AggregationGNN
-from flockrl.scenario import available_scenarios, make_scenario
+from flockrl.learn.experts import GlobalExpert, LocalExpert
+from flockrl.learn.policy import AggregationGNN
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.flocking import features
+from flockrl.sim.scenario import available_scenarios, make_scenario
 
 BUILT_IN = ["random_flock", "leaders", "grid_radial", "quadrotor_lite"]
 

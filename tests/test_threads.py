@@ -8,11 +8,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flockrl import threads
+from flockrl.app import threads
 from flockrl.errors import BadInput
-from flockrl.imitation import ImitationLearner
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
-from flockrl.policy import AggregationGNN
+from flockrl.learn.imitation import ImitationLearner
+from flockrl.learn.policy import AggregationGNN
 
 
 @pytest.fixture(autouse=True)

@@ -26,7 +26,7 @@ from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from flockrl.archive import schemas
-from flockrl.neighbours import pairs_within
+from flockrl.sim.neighbours import pairs_within
 
 FRAME_ID = "world"
 FOXGLOVE_MESSAGES = {schemas.AGENTS_TOPIC: PointCloud, schemas.SCENE_TOPIC: SceneUpdate}
@@ -48,7 +48,7 @@ def view_stride(n_agents: int) -> int:
 def communication_links(position: np.ndarray, radius: float) -> Iterator[np.ndarray]:
     """Per step of ``position`` ``[T, N, 2]``, in order: the pairs ``i < j`` closer than ``radius``, ``[L_t, 2]``.
 
-    Found by :func:`flockrl.neighbours.pairs_within` a block of steps at a time, as they are
+    Found by :func:`flockrl.sim.neighbours.pairs_within` a block of steps at a time, as they are
     asked for: memory grows with one block's links, not with T or N^2.
     """
     T, N = position.shape[:2]

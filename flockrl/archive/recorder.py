@@ -34,7 +34,7 @@ from flockrl.keys import (
     VELOCITY,
     Aggregation,
 )
-from flockrl.scenario import Scenario
+from flockrl.sim.scenario import Scenario
 
 if TYPE_CHECKING:
     from flockrl.archive.writer import ArchiveWriter, Episode

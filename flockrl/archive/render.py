@@ -24,8 +24,8 @@ from tensordict import TensorDictBase
 
 from flockrl.archive.foxglove import communication_links
 from flockrl.errors import BadInput, require
-from flockrl.flocking import velocity_variance
 from flockrl.keys import DT, POSITION, STEP_COUNT, VELOCITY
+from flockrl.sim.flocking import velocity_variance
 
 #: What :func:`render_episode` reads of an episode.
 RENDER_KEYS = [POSITION, VELOCITY, STEP_COUNT, ("next", DT)]

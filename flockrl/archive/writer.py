@@ -36,7 +36,7 @@ from flockrl.archive import schemas
 from flockrl.archive.foxglove import FOXGLOVE_MESSAGES
 from flockrl.archive.recorder import Recorder
 from flockrl.errors import BadInput
-from flockrl.scenario import Scenario
+from flockrl.sim.scenario import Scenario
 
 TOPIC_SETS = {"all": schemas.TRAINING_TOPICS + schemas.VIEW_TOPICS, "training": schemas.TRAINING_TOPICS}
 #: Chunks close at this size (and at every episode's end): bounds what the writer holds in memory.

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.config import number
-from flockrl.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
+from flockrl.app.config import number
+from flockrl.sim.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 
 
 @dataclass

@@ -1,5 +1,5 @@
 # --help of flockrl-train and flockrl-eval: the app, its config groups, and every option with its
-# current value (this command line's overrides applied) and its description (flockrl/help.py
+# current value (this command line's overrides applied) and its description (flockrl/app/help.py
 # renders ${flockrl.options:} from the dataclass schemas).
 app_name: ${hydra.job.name}
 header: ${hydra.help.app_name}

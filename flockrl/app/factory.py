@@ -2,8 +2,8 @@
 ``hydra_config.py``): the scenario and radio, and factories for the env, the policies, the
 learner, the collector, the archive and the evaluation.
 
-:class:`Run` takes the typed config (``flockrl.config.AppConfig``, every value validated when
-it was read); :func:`flockrl.training.train` and :func:`evaluate_checkpoint` use it.
+:class:`Run` takes the typed config (``flockrl.app.config.AppConfig``, every value validated when
+it was read); :func:`flockrl.app.train_app.train` and :func:`evaluate_checkpoint` use it.
 """
 
 from __future__ import annotations
@@ -21,21 +21,21 @@ from pathlib import Path
 
 import torch
 
-from flockrl import checkpoint, loggers, protocol, results, rundir
-from flockrl import threads as thread_policy
-from flockrl.comms import bytes_per_packet
-from flockrl.config import AppConfig
-from flockrl.dagger import BetaSchedule, DAggerCollector
-from flockrl.env import FlockingEnv
+from flockrl.app import checkpoint, loggers, protocol, results, rundir
+from flockrl.app import threads as thread_policy
+from flockrl.app.config import AppConfig
+from flockrl.app.memory import check_run
 from flockrl.errors import BadInput, require
-from flockrl.evaluate import evaluate, evaluate_controller
-from flockrl.experts import EXPERTS, Expert
-from flockrl.imitation import ImitationLearner, ImitationLoss, cosine_schedule
 from flockrl.keys import ACTION, HISTORY, Aggregation
-from flockrl.memory import check_run
-from flockrl.offline import OfflineCollector
-from flockrl.policy import ACTIVATIONS, INPUT_NORMS, AggregationGNN
-from flockrl.scenario import Scenario, available_scenarios, load_scenario_class
+from flockrl.learn.dagger import BetaSchedule, DAggerCollector
+from flockrl.learn.evaluate import evaluate, evaluate_controller
+from flockrl.learn.experts import EXPERTS, Expert
+from flockrl.learn.imitation import ImitationLearner, ImitationLoss, cosine_schedule
+from flockrl.learn.offline import OfflineCollector
+from flockrl.learn.policy import ACTIVATIONS, INPUT_NORMS, AggregationGNN
+from flockrl.sim.comms import bytes_per_packet
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.scenario import Scenario, available_scenarios, load_scenario_class
 
 #: Flock-steps (flocks x steps) an env must run for compiling its transition (``env.compile``)
 #: to pay: at N = 100 the transition runs about 4x faster compiled, and its one-off compilation
@@ -493,7 +493,7 @@ def check_device(name: str) -> None:
 
 
 def configure_torch(cfg: AppConfig, jobs: int | None) -> None:
-    """Threads (``threads``; by default :mod:`flockrl.threads`' policy, or cores / jobs under a
+    """Threads (``threads``; by default :mod:`flockrl.app.threads`' policy, or cores / jobs under a
     parallel launcher), the seed, logging."""
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     threads = cfg.threads

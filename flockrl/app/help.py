@@ -76,7 +76,7 @@ def _first_paragraph(docstring: str) -> str:
 
 def options(*, _root_: DictConfig) -> str:
     """The resolver ``${flockrl.options:}``: the app config's options as help text."""
-    from flockrl.config import AppConfig
+    from flockrl.app.config import AppConfig
 
     choices = {k: v for k, v in _root_.hydra.runtime.choices.items() if not k.startswith("hydra/")}
     about = field_docs(AppConfig)

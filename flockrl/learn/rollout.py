@@ -3,9 +3,9 @@
 Through TorchRL's Collector every step assembles TensorDicts (the env's output, ``step_mdp``, the
 carrier, the copies each policy is handed) around the flocking math; at one flock of 100 agents
 that plumbing costs several times the math. :class:`FlockRollout` collects the same batch from a
-bare :class:`~flockrl.env.FlockingEnv` when the batch is whole episodes (rows of T = the env's
+bare :class:`~flockrl.sim.env.FlockingEnv` when the batch is whole episodes (rows of T = the env's
 episode length, from a reset): per step it calls the mixture on a small TensorDict of just the
-keys its policies read and the env's pure step, :meth:`~flockrl.env.FlockingEnv.transition`
+keys its policies read and the env's pure step, :meth:`~flockrl.sim.env.FlockingEnv.transition`
 (compiled with the env), and keeps the step's tensors; after the last step each entry is
 stacked once into ``[B, T + 1]`` (the observations after step t are both the ``"next"`` of step
 t and the root of step t + 1: one tensor, two views) and :meth:`FlockingEnv._output` assembles
@@ -23,9 +23,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 
-from flockrl.dagger import TRAJ_IDS, MixturePolicy
-from flockrl.env import OBSERVED, FlockingEnv
 from flockrl.keys import DT, GROUP, STATE, STEP_COUNT
+from flockrl.learn.dagger import TRAJ_IDS, MixturePolicy
+from flockrl.sim.env import OBSERVED, FlockingEnv
 
 #: What a policy may read, as a function of the step's (carried, observed, flock, dt, trajectories).
 Source = Callable[[dict, dict, dict, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -49,7 +49,7 @@ def _source(key, env: FlockingEnv) -> Source | None:
 
 
 class FlockRollout:
-    """Collects :class:`~flockrl.dagger.DAggerCollector`'s batches of a bare FlockingEnv; see the
+    """Collects :class:`~flockrl.learn.dagger.DAggerCollector`'s batches of a bare FlockingEnv; see the
     module docstring. It shares the Collector's carrier and trajectory pool, so batches of either
     path follow one another."""
 

@@ -6,7 +6,7 @@
 * minimum neighbour distance: the mean over agents of the exact distance to the nearest agent (m).
 
 The nearest-neighbour distance has two paths that give the same numbers bit for bit: up to
-:data:`~flockrl.neighbours.DENSE_MAX_AGENTS` agents every pair of a flock is compared; above, a
+:data:`~flockrl.sim.neighbours.DENSE_MAX_AGENTS` agents every pair of a flock is compared; above, a
 cell-list search whose radius doubles only for the agents it has not resolved yet, so memory
 grows with the candidates, not N^2. :class:`FlightMeasures` takes an evaluation's collector
 batches one after another and keeps only these per-step numbers and the few wanted snapshots.
@@ -21,7 +21,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from flockrl.keys import POSITION, REWARD, VELOCITY
-from flockrl.neighbours import DENSE_MAX_AGENTS, CellStructure
+from flockrl.sim.neighbours import DENSE_MAX_AGENTS, CellStructure
 
 #: The dense path compares the pairs of this many flocks' worth of N^2 at once.
 _DENSE_BLOCK = 1 << 22

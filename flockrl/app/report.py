@@ -32,8 +32,8 @@ from pathlib import Path
 import yaml
 from matplotlib.ticker import MaxNLocator
 
+from flockrl.app.plots import plt
 from flockrl.errors import BadInput
-from flockrl.plots import plt
 
 POLICY_KEYS = ("policy.",)
 #: The training-seed axis: jobs that differ only in it are one setting, trained several times.
@@ -75,7 +75,7 @@ def protocol_fields(results: dict) -> dict:
     """What a job's results.json says of its protocol, flat: the test scenario's parameters
     (``scenario.*``), the test flocks (``eval.*``), the radio, the scenario trained on
     (``training.scenario.*``) and the validation flocks. Empty for a results.json without it."""
-    from flockrl.protocol import flatten
+    from flockrl.app.protocol import flatten
 
     fields = {f"eval.{k}": v for k, v in (results.get("eval") or {}).items()}
     for part in ("scenario", "comms"):

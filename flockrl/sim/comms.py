@@ -30,10 +30,10 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from flockrl.config import CommsConfig
-from flockrl.delay import DelayLine
+from flockrl.app.config import CommsConfig
 from flockrl.errors import BadInput
-from flockrl.neighbours import Pairs
+from flockrl.sim.delay import DelayLine
+from flockrl.sim.neighbours import Pairs
 
 _MASK32 = 0xFFFFFFFF
 
@@ -71,7 +71,7 @@ class Channel:
 
     It owns its state in the env's tensordicts: per agent ``"fails"`` (``[B, N]``, whether the
     agent is one that fails) and, with a delay, ``"in_flight"`` (the packets on the air, a
-    :class:`~flockrl.delay.DelayLine` queue); per flock ``"comms_key"`` (the loss hash's key).
+    :class:`~flockrl.sim.delay.DelayLine` queue); per flock ``"comms_key"`` (the loss hash's key).
     """
 
     def __init__(self, config: CommsConfig | None = None):

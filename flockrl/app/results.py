@@ -11,15 +11,15 @@ import json
 import math
 from pathlib import Path
 
-from flockrl import plots, protocol
-from flockrl.evaluate import ControllerResult
+from flockrl.app import plots, protocol
+from flockrl.learn.evaluate import ControllerResult
 
 
 def summary(
     results: dict[str, ControllerResult], policy: dict, packet: int, validation: dict | None = None, **protocol
 ) -> dict:
     """results.json: the ``protocol`` (``scenario``, ``eval``, ``comms``, ``training``; see
-    :mod:`flockrl.protocol`), the policy, each controller's results and, where the run has
+    :mod:`flockrl.app.protocol`), the policy, each controller's results and, where the run has
     validation flocks, the controller under test on them."""
     controllers = {name: r.summary() for name, r in results.items()}
     return {**protocol, "policy": policy, "bytes_per_packet": packet, "controllers": controllers} | (

@@ -18,13 +18,13 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from flockrl.comms import Channel, CommsConfig
-from flockrl.delay import DelayLine
 from flockrl.errors import BadInput, require
-from flockrl.flocking import aggregate, flock_terms, global_expert_action, velocity_variance
 from flockrl.keys import GROUP, N_FEATURES, Aggregation
-from flockrl.neighbours import NeighbourList, find_pairs, resolve_backend
-from flockrl.scenario import Scenario, make_scenario
+from flockrl.sim.comms import Channel, CommsConfig
+from flockrl.sim.delay import DelayLine
+from flockrl.sim.flocking import aggregate, flock_terms, global_expert_action, velocity_variance
+from flockrl.sim.neighbours import NeighbourList, find_pairs, resolve_backend
+from flockrl.sim.scenario import Scenario, make_scenario
 
 #: The cell list's Verlet skin, as a fraction of the cut-off: larger means fewer rebuilds of the
 #: neighbour list but more candidate pairs per step.
@@ -47,7 +47,7 @@ class FlockingEnv(EnvBase):
             ``torch.compile`` the dense transition (about 4x faster per step at N = 100 on CPU,
             after a one-off compilation per shape of a few seconds with a warm inductor cache and
             15-45 s without). The cell list does not compile.
-        comms: the radio between neighbours (:class:`~flockrl.comms.CommsConfig`: loss, delay,
+        comms: the radio between neighbours (:class:`~flockrl.sim.comms.CommsConfig`: loss, delay,
             failures); None is the ideal channel.
         device: where the flocks live. seed: the env's own random stream.
         **scenario_params: with a scenario name, its parameters (``n_agents``, ``radius``,

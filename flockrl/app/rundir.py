@@ -3,7 +3,7 @@
 Besides Hydra's ``.hydra/`` and log, a run writes ``run.json`` (the app and the config in
 effect), ``metrics.jsonl``, ``results.json``, ``plots/``, its archive (``archive.mcap``, then
 ``archive_001.mcap``, ... for each continuation) and, for flockrl-train, its checkpoint
-(``checkpoint.pt`` and ``replay/``, see :mod:`flockrl.checkpoint`).
+(``checkpoint.pt`` and ``replay/``, see :mod:`flockrl.app.checkpoint`).
 
 Into a directory that holds a run, flockrl-train continues it (the same command again, a
 requeued Slurm job): from its checkpoint, with the keys of :data:`MAY_CHANGE` applied and said,
@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from flockrl import checkpoint
+from flockrl.app import checkpoint
 from flockrl.errors import BadInput
 
 MANIFEST = "run.json"

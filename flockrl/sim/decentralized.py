@@ -3,7 +3,7 @@
 Each :class:`Agent` holds only its own aggregation sequence z_i. At every step it
 
 1. receives the sequences z_j(n-1) its current neighbours sent at the previous step (through a
-   :class:`~flockrl.comms.Channel`, when one is given: lost, late or never sent),
+   :class:`~flockrl.sim.comms.Channel`, when one is given: lost, late or never sent),
 2. shifts them one slot: y_k,i = S_n applied to the neighbours' slot k-1 (their mean or sum),
 3. observes its local features x_i from what it senses of its neighbours,
 4. sets z_i = [x_i; y_1; ...; y_K-1], acts u_i = pi(z_i), and transmits z_i.
@@ -19,8 +19,8 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
-from flockrl.comms import Channel, link_uniform
 from flockrl.keys import N_FEATURES, Aggregation
+from flockrl.sim.comms import Channel, link_uniform
 
 
 class Agent:

@@ -14,7 +14,7 @@ A scenario decides, and only decides:
 The env does everything else: neighbours, features, experts, history, cost, specs, resets.
 
 Scenarios are found through the Python entry-point group ``flockrl.scenarios`` (name -> class;
-the registry and its config schema cache are in :mod:`flockrl.plugins`); the built-in ones in
+the registry and its config schema cache are in :mod:`flockrl.app.plugins`); the built-in ones in
 ``scenarios/`` are registered exactly that way, in flockrl's own ``pyproject.toml``.
 """
 
@@ -27,10 +27,10 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from flockrl.config import integer, number
+from flockrl.app.config import integer, number
+from flockrl.app.plugins import available_scenarios, load_plugin, scenario_entry_points
 from flockrl.errors import BadInput, PluginError, require
-from flockrl.flocking import point_mass_step
-from flockrl.plugins import available_scenarios, load_plugin, scenario_entry_points
+from flockrl.sim.flocking import point_mass_step
 
 __all__ = [
     "Scenario",
@@ -139,7 +139,7 @@ def load_scenario_class(name: str) -> type[Scenario]:
     cls = load_plugin(name)
     if not (isinstance(cls, type) and issubclass(cls, Scenario)):
         value = scenario_entry_points()[name].value
-        raise PluginError(f"entry point {name!r} = '{value}' is not a flockrl.scenario.Scenario subclass")
+        raise PluginError(f"entry point {name!r} = '{value}' is not a flockrl.sim.scenario.Scenario subclass")
     return cls
 
 

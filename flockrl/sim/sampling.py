@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from flockrl.errors import BadInput
-from flockrl.neighbours import CellListPairs, find_pairs, pairs_within
+from flockrl.sim.neighbours import CellListPairs, find_pairs, pairs_within
 
 #: Above this flock size ``method="auto"`` redraws offending agents instead of whole flocks: at
 #: N = 160 and R = 1 whole-flock acceptance is about 1 in 10^4, and it falls ~10x per 15 agents.

@@ -13,7 +13,7 @@ So by default :func:`apply` gives torch the cores the rest of the machine left i
 last quarter second or more (at least one; at the first look, the cores not claimed by threads
 ready to run): all of them on a quiet machine, one beside a busy process.
 ``ImitationLearner.update`` calls it before and while it updates and once more after (which sets
-the next round's collection); :func:`configure` (``flockrl.build.configure_torch``) calls it first.
+the next round's collection); :func:`configure` (``flockrl.app.factory.configure_torch``) calls it first.
 Kernels compiled by inductor read the count when they run (``cpp.dynamic_threads``) instead of
 keeping the one they were compiled with. ``configure(threads=N)`` fixes N threads instead.
 """

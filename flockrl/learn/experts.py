@@ -1,11 +1,11 @@
 """The two expert controllers as TensorDict policies, and their registry.
 
 The env computes both experts at every state from the same pass over the neighbour pairs that
-gives the features (see :func:`flockrl.flocking.flock_terms`), so an expert policy is the read of
+gives the features (see :func:`flockrl.sim.flocking.flock_terms`), so an expert policy is the read of
 its key: it costs nothing and always sees exactly what the env's scenario makes it see (scaled
 units, delayed observations). It needs no aggregation history: it observes ``K = 1``. For the
-experts as plain functions of positions and velocities, see :func:`flockrl.flocking.global_expert`
-and :func:`flockrl.flocking.local_expert`.
+experts as plain functions of positions and velocities, see :func:`flockrl.sim.flocking.global_expert`
+and :func:`flockrl.sim.flocking.local_expert`.
 """
 
 from __future__ import annotations

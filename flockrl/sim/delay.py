@@ -3,7 +3,7 @@
 The env carries the line's content in its state as a queue ``[B, N, length, F]``, oldest first,
 so that it is a pure function of the tensordict (TorchRL's stateless-env convention). Both
 delays of the env use it: observations that arrive late (a scenario's ``observation_delay``)
-and packets in flight on a delayed radio (:class:`flockrl.comms.Channel`).
+and packets in flight on a delayed radio (:class:`flockrl.sim.comms.Channel`).
 """
 
 from __future__ import annotations

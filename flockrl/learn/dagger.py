@@ -6,8 +6,8 @@ expert's action with probability beta and the learner's otherwise; each episode 
 from the schedule when it begins. :class:`DAggerCollector` is a TorchRL collector
 (:class:`~torchrl.collectors.BaseCollector`) driving that mixture: each iteration yields one
 ordinary TorchRL batch ``[B, T]``, with the expert's label, what the learner observed, which
-policy acted and with which beta. For a bare :class:`~flockrl.env.FlockingEnv` it collects through
-:mod:`flockrl.fast_rollout`, the same batch without TorchRL's per-step plumbing.
+policy acted and with which beta. For a bare :class:`~flockrl.sim.env.FlockingEnv` it collects through
+:mod:`flockrl.learn.rollout`, the same batch without TorchRL's per-step plumbing.
 """
 
 from __future__ import annotations
@@ -186,7 +186,7 @@ class DAggerCollector(BaseCollector):
 
     ``backend="direct"`` steps ``env`` (an env) in this process, through TorchRL's
     :class:`~torchrl.collectors.Collector` or, for a bare FlockingEnv, through
-    :class:`~flockrl.fast_rollout.FlockRollout` (``fast_path``: None uses it when it applies,
+    :class:`~flockrl.learn.rollout.FlockRollout` (``fast_path``: None uses it when it applies,
     False never, True requires it), which gives the same batches bit for bit. ``"process"`` and
     ``"ray"`` run ``num_workers`` copies through TorchRL's multi-process or Ray collector: then
     ``env`` is a picklable ``env_fn(worker) -> EnvBase``, each worker has its own mixture (its
@@ -264,7 +264,7 @@ class DAggerCollector(BaseCollector):
                 auto_register_policy_transforms=False,
             )
             if fast_path is not False:
-                from flockrl.fast_rollout import FlockRollout
+                from flockrl.learn.rollout import FlockRollout
 
                 why_not = FlockRollout.unsupported(env, self.mixture, episode_length)
                 if why_not is None:

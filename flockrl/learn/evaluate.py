@@ -5,7 +5,7 @@ starts from the same initial flocks (and, with a stochastic dt, sees the same se
 lengths). Rollouts go through TorchRL's Collector in chunks, so memory stays bounded and any
 collector post-processing (the MCAP recorder, for one) attaches the usual way.
 
-The measures per test episode and step (the paper's Fig. 2) are :mod:`flockrl.measures`'s.
+The measures per test episode and step (the paper's Fig. 2) are :mod:`flockrl.sim.measures`'s.
 """
 
 from __future__ import annotations
@@ -17,11 +17,11 @@ from dataclasses import dataclass, field
 from torch import Tensor
 from torchrl.collectors import Collector
 
-from flockrl import threads
-from flockrl.env import FlockingEnv
+from flockrl.app import threads
+from flockrl.app.memory import chunk_steps
 from flockrl.keys import Aggregation
-from flockrl.measures import FlightMeasures
-from flockrl.memory import chunk_steps
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.measures import FlightMeasures
 
 
 @dataclass
@@ -50,7 +50,7 @@ def evaluate_controller(
 ) -> ControllerResult:
     """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed``."""
     env.set_seed(seed)
-    threads.apply()  # the cores the machine has free now (flockrl.threads), where the policy is on
+    threads.apply()  # the cores the machine has free now (flockrl.app.threads), where the policy is on
     start = time.perf_counter()
     B = env.batch_size[0]
     chunk = chunk_steps(B, env.n_agents, env.aggregation.K, steps)

@@ -29,7 +29,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from flockrl.errors import BadInput
-from flockrl.policy import AggregationGNN
+from flockrl.learn.policy import AggregationGNN
 
 FORMAT = 3
 #: Formats whose policy this flockrl reads (format 2 checkpoints evaluate, but do not resume).

@@ -21,8 +21,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from flockrl.cli import OTHER_APP
-from flockrl.report import report
+from flockrl.app.cli import OTHER_APP
+from flockrl.app.report import report
 
 ROOT = Path("outputs/experiments")
 

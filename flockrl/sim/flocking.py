@@ -19,7 +19,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from flockrl.neighbours import Pairs, find_pairs
+from flockrl.sim.neighbours import Pairs, find_pairs
 
 
 class FlockTerms(NamedTuple):

@@ -28,8 +28,8 @@ from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 from typing import Any
 
+from flockrl.app.help import class_doc, field_docs
 from flockrl.errors import BadInput, PluginError
-from flockrl.help import class_doc, field_docs
 
 ENTRY_POINT_GROUP = "flockrl.scenarios"
 CACHE_FORMAT = 1

@@ -4,10 +4,10 @@ collector`` loop that adds, updates, logs, evaluates and checkpoints; then the e
 
 Every round writes one line to ``metrics.jsonl`` (beta, loss, the expert's share, the training
 cost, buffer size, timings, the quick evaluation's cost when one ran); a checkpoint (see
-:mod:`flockrl.checkpoint`) is committed every ``trainer.checkpoint_every`` episodes, at the end,
+:mod:`flockrl.app.checkpoint`) is committed every ``trainer.checkpoint_every`` episodes, at the end,
 and when the run is asked to stop.
 
-A run continues where it stands (see :mod:`flockrl.rundir`): rerun into its directory, it
+A run continues where it stands (see :mod:`flockrl.app.rundir`): rerun into its directory, it
 resumes from its checkpoint and its result is the uninterrupted run's, bit for bit at a fixed
 thread count (weights, metrics but their timings, archived episodes). SIGTERM (Slurm's
 preemption, ``kill``) and Ctrl-C end the round in flight, commit a checkpoint, close the archive
@@ -25,12 +25,12 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from flockrl import checkpoint, loggers, results, rundir
-from flockrl.build import Run
+from flockrl.app import checkpoint, loggers, results, rundir
+from flockrl.app.factory import Run
+from flockrl.app.memory import check_run
 from flockrl.errors import BadInput
-from flockrl.evaluate import evaluate_controller
 from flockrl.keys import BETA, EXPERT_ACTED, HISTORY, REWARD
-from flockrl.memory import check_run
+from flockrl.learn.evaluate import evaluate_controller
 
 
 def train(run: Run) -> dict:

@@ -23,16 +23,16 @@ from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf  # not Hydra: the envs import this module
 
-from flockrl.choices import LOSSES, LR_SCHEDULES
 from flockrl.errors import BadInput, require
 from flockrl.keys import SHIFTS
+from flockrl.options import LOSSES, LR_SCHEDULES
 
 #: The largest seed: seeds are offset per collector worker and hashed for the radio, in 64 bits.
 MAX_SEED = 2**62
 
 
 # ---------------------------------------------------------------------------- validation helpers
-#: The learner's losses (flockrl.imitation.ImitationLoss).
+#: The learner's losses (flockrl.learn.imitation.ImitationLoss).
 MAX_HUBER_DELTA = 1e6
 
 
@@ -79,7 +79,7 @@ def unknown_keys(cfg: DictConfig, schema=None, prefix: str = "") -> list[str]:
 # ------------------------------------------------------------------------------ library configs
 @dataclass
 class CommsConfig:
-    """The radio between neighbours (see flockrl.comms); the defaults are the ideal channel."""
+    """The radio between neighbours (see flockrl.sim.comms); the defaults are the ideal channel."""
 
     name: str = "ideal"
     loss: float = 0.0  # probability that a packet is lost
@@ -358,7 +358,7 @@ class RecordConfig:
 
 @dataclass
 class LoggerConfig:
-    """Experiment tracking through TorchRL's loggers (flockrl.loggers); csv and tensorboard write
+    """Experiment tracking through TorchRL's loggers (flockrl.app.loggers); csv and tensorboard write
     into the run directory (csv/, tensorboard/)."""
 
     name: str = MISSING  # none, csv, tensorboard, wandb or mlflow
@@ -447,14 +447,14 @@ def register_configs(cached: bool = False) -> dict[str, str]:
     """Store every schema and every installed scenario's config; returns the broken plugins.
 
     With ``cached``, for a command that only reads the config (--help, --cfg, tab completion),
-    the scenarios' configs come from the plugin schema cache (see flockrl.plugins) and no
+    the scenarios' configs come from the plugin schema cache (see flockrl.app.plugins) and no
     plugin is imported. A scenario plugin that fails to import is reported on stderr and stored
     as a bare node, so that the other scenarios keep working and selecting the broken one fails
     with its error.
     """
     from hydra.core.config_store import ConfigStore
 
-    from flockrl import help, plugins
+    from flockrl.app import help, plugins
 
     OmegaConf.register_new_resolver(help.RESOLVER, help.options, replace=True)
     cs = ConfigStore.instance()
@@ -476,9 +476,9 @@ def register_configs(cached: bool = False) -> dict[str, str]:
 
 
 def _load_scenario_class(name: str) -> type:
-    from flockrl import plugins
+    from flockrl.app import plugins
 
     plugins.load_plugin(name)  # the plugin alone first: one that cannot be imported costs no torch
-    from flockrl.scenario import load_scenario_class
+    from flockrl.sim.scenario import load_scenario_class
 
     return load_scenario_class(name)

@@ -4,7 +4,7 @@ A flock size that cannot fit must end in a clear error, not in the kernel's OOM 
 estimate adds up the three things that grow with the run's size:
 
 * env: each env's carried state and one step's temporaries. Above
-  :data:`~flockrl.neighbours.DENSE_MAX_AGENTS` agents (the cell list) these grow with the pairs,
+  :data:`~flockrl.sim.neighbours.DENSE_MAX_AGENTS` agents (the cell list) these grow with the pairs,
   N times the expected neighbours per agent at the flock's density; up to it (or with
   ``env.neighbours=dense``) with N^2 per flock;
 * buffer: the replay buffer, allocated whole at its first write: capacity x N x (6K + 2) x 4 bytes;
@@ -22,9 +22,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from flockrl.env import NEIGHBOUR_SKIN
 from flockrl.errors import BadInput
-from flockrl.neighbours import CANDIDATE_BLOCK, DENSE_MAX_AGENTS
+from flockrl.sim.env import NEIGHBOUR_SKIN
+from flockrl.sim.neighbours import CANDIDATE_BLOCK, DENSE_MAX_AGENTS
 
 GB = 1024**3
 #: The interpreter with torch, TorchRL, Hydra and matplotlib loaded (flockrl-eval's RSS at N = 100).
@@ -35,7 +35,7 @@ RUNTIME_BYTES = int(0.45 * GB)
 PAIR_BYTES = 75
 DENSE_PAIR_BYTES = 44
 AGENT_BYTES = 500
-#: The cell list's candidate blocks (flockrl.neighbours.CANDIDATE_BLOCK, ~32 bytes each), once.
+#: The cell list's candidate blocks (flockrl.sim.neighbours.CANDIDATE_BLOCK, ~32 bytes each), once.
 CANDIDATE_BYTES = CANDIDATE_BLOCK * 32
 #: An evaluation's collector batch holds at most about this much; the collector keeps
 #: ``BATCH_COPIES`` of a batch (its per-step list, its buffer, the copy it yields).
@@ -211,7 +211,7 @@ def _flock(scenario, neighbours: str) -> _Flock:
 
 def run_estimate(run, app: str, K: int) -> Estimate:
     """The estimate of ``flockrl-train`` (``app="train"``) or ``flockrl-eval`` (``"eval"``) for a
-    :class:`~flockrl.build.Run`, with a policy observing ``K`` slots.
+    :class:`~flockrl.app.factory.Run`, with a policy observing ``K`` slots.
 
     Training holds its buffer, its DAgger and quick-evaluation envs to the end, and the test
     envs at the end; its batches are a DAgger round or, at the end, an evaluation chunk.

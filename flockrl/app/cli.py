@@ -1,5 +1,5 @@
 """The console scripts ``flockrl-train`` and ``flockrl-eval``: Hydra reads the config, a
-:class:`~flockrl.build.Run` is made from it, and the app runs.
+:class:`~flockrl.app.factory.Run` is made from it, and the app runs.
 
     flockrl-train                                # the paper's method at its defaults
     flockrl-train experiment=reference           # the original code's protocol
@@ -12,7 +12,7 @@ Bad input ends an app with a one-line ``flockrl: error: ...`` (or Hydra's messag
 wrong type or key) and exit status 2; so does an option of the other app, or one no app has
 (``+foo=1``). The heavy modules (torch, TorchRL) are imported only once the config has been read;
 a command that only reads the config (--help, --cfg, --info, tab completion) imports none of
-them, taking the scenario plugins' config schemas from their cache (flockrl.plugins).
+them, taking the scenario plugins' config schemas from their cache (flockrl.app.plugins).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.config import register_configs, unknown_keys
+from flockrl.app.config import register_configs, unknown_keys
 from flockrl.errors import BadInput
 
 # Hydra 1.3 deep-copies its config repository, and with it the ConfigStore singleton and every
@@ -67,14 +67,14 @@ def _check_options(cfg: DictConfig, task: str, overrides: list[str]) -> None:
 
 def _run(cfg: DictConfig, task: str):
     """The typed config of this job as a Run."""
-    from flockrl import loggers
+    from flockrl.app import loggers
 
     hydra_cfg = HydraConfig.get()
     overrides = [o.lstrip("+~") for o in hydra_cfg.overrides.task]
     _check_options(cfg, task, overrides)
     loggers.check(cfg.logger)  # a tracker that cannot be had fails before the run's modules load
 
-    from flockrl.build import Run
+    from flockrl.app.factory import Run
 
     asked = frozenset(o.split("=", 1)[0].split(".", 1)[1] for o in overrides if o.startswith("policy."))
     jobs = OmegaConf.select(hydra_cfg, "launcher.n_jobs", default=None)
@@ -88,11 +88,11 @@ def _run(cfg: DictConfig, task: str):
 
 def _under_checkpoint(cfg: DictConfig, config_name: str, overrides: list[str], asked_policy: frozenset[str]):
     """flockrl-eval's config for the checkpoint it evaluates: the checkpoint's protocol, with
-    what the command line asked for on top (flockrl.protocol); and the checkpoint read."""
+    what the command line asked for on top (flockrl.app.protocol); and the checkpoint read."""
     from hydra import compose
     from omegaconf.errors import OmegaConfBaseException
 
-    from flockrl import checkpoint, protocol
+    from flockrl.app import checkpoint, protocol
 
     path = checkpoint.resolve(cfg.checkpoint, cfg.policy, asked_policy)
     data = checkpoint.load(path)
@@ -116,10 +116,10 @@ def _app(task: str, config_name: str) -> None:
         try:
             run = _run(cfg, task)
             if task == "train":
-                from flockrl.training import train
+                from flockrl.app.train_app import train
 
                 return train(run)
-            from flockrl.build import evaluate_checkpoint
+            from flockrl.app.factory import evaluate_checkpoint
 
             return evaluate_checkpoint(run)
         except BadInput as err:

@@ -23,11 +23,11 @@ from tensordict import TensorDictBase
 from torch import Tensor, nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from flockrl import threads
-from flockrl.choices import LOSSES
+from flockrl.app import threads
 from flockrl.errors import BadInput, require
+from flockrl.options import LOSSES
 
-#: Updates between two looks at the machine's load (flockrl.threads): about 10 ms of work.
+#: Updates between two looks at the machine's load (flockrl.app.threads): about 10 ms of work.
 THREAD_CHECK_EVERY = 25
 #: Activations the fused path differentiates by hand: (in-place forward, backward into a buffer).
 FUSED_ACTIVATIONS = {
