@@ -34,9 +34,9 @@ from pathlib import Path
 
 import torch
 
-from flockrl.archive import ArchiveWriter
+from flockrl.archive import ArchiveWriter, Recorder
 from flockrl.keys import ACTION, EXPERT_ACTION, Aggregation
-from flockrl.learn.dagger import DAggerCollector
+from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.experts import GlobalExpert
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
@@ -46,7 +46,8 @@ LARGE_N, LARGE_DISC = 10_000, 31.6
 
 
 def recorder_for(writer: ArchiveWriter, env: FlockingEnv, K: int, steps: int, **kwargs):
-    return writer.recorder(
+    return Recorder(
+        writer,
         env.scenario,
         source="bench",
         policy="mixture",

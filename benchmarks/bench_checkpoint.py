@@ -20,7 +20,7 @@ import torch
 
 from flockrl.app import checkpoint
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
-from flockrl.learn.dagger import DAggerCollector
+from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.experts import GlobalExpert
 from flockrl.learn.imitation import ImitationLearner
 from flockrl.learn.policy import AggregationGNN

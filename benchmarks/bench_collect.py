@@ -21,8 +21,9 @@ import time
 import torch
 
 from flockrl.keys import ACTION, GROUP, Aggregation
-from flockrl.learn.dagger import BetaSchedule, DAggerCollector
+from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.experts import GlobalExpert
+from flockrl.learn.mixture import BetaSchedule
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 

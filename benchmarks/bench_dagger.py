@@ -49,10 +49,11 @@ def worker(setting: str, B: int, n_agents: int, K: int, rounds: int, with_eval: 
 
     from flockrl.app.factory import COMPILE_PAYS_AFTER
     from flockrl.keys import ACTION, EXPERT_ACTION, Aggregation
-    from flockrl.learn.dagger import BetaSchedule, DAggerCollector
+    from flockrl.learn.collector import DAggerCollector
     from flockrl.learn.evaluate import evaluate
     from flockrl.learn.experts import GlobalExpert, LocalExpert
     from flockrl.learn.imitation import ImitationLearner
+    from flockrl.learn.mixture import BetaSchedule
     from flockrl.learn.policy import AggregationGNN
     from flockrl.sim.env import FlockingEnv
 

@@ -93,9 +93,9 @@ def app_estimate(overrides: list[str], app: str, K: int) -> float:
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
 
-    from flockrl.app.config import register_configs
     from flockrl.app.factory import Run
     from flockrl.app.memory import GB, run_estimate
+    from flockrl.app.store import register_configs
 
     register_configs()
     with initialize_config_module("flockrl_conf", version_base="1.3"):
@@ -121,8 +121,8 @@ def make_checkpoint(path: Path) -> None:
     from omegaconf import OmegaConf
 
     from flockrl.app import checkpoint
-    from flockrl.app.config import register_configs
     from flockrl.app.factory import Run
+    from flockrl.app.store import register_configs
 
     register_configs()
     with initialize_config_module("flockrl_conf", version_base="1.3"):

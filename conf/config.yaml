@@ -2,7 +2,7 @@
 # schemas in flockrl/app/config.py (flockrl-train --help lists them); scenarios come from the
 # installed scenario plugins, with their own defaults.
 defaults:
-  - app_schema
+  - AppConfig
   - scenario: random_flock
   - policy: gnn
   - expert: global_expert

@@ -1,0 +1,46 @@
+"""flockrl: decentralized flocking controllers learned by imitation, on TorchRL.
+
+The public names, importable from here (loaded on first use, so that ``import flockrl`` costs
+nothing and the torch-free config path stays torch-free):
+
+* the simulator: :class:`FlockingEnv`, :class:`Scenario`, :class:`ScenarioConfig`,
+  :func:`make_scenario`, :class:`CommsConfig`, :class:`Aggregation`;
+* learning: :class:`AggregationGNN`, :class:`GlobalExpert`, :class:`LocalExpert`,
+  :class:`MixturePolicy`, :class:`BetaSchedule`, :class:`DAggerCollector`,
+  :class:`ImitationLearner`, :func:`evaluate`;
+* :class:`BadInput`, the error bad input gets.
+
+The layout: ``flockrl.sim`` (the env and its math), ``flockrl.learn`` (policies, DAgger, the
+learner, evaluation), ``flockrl.archive`` (MCAP), ``flockrl.app`` (the Hydra apps).
+"""
+
+import importlib
+
+_PUBLIC = {
+    "FlockingEnv": "flockrl.sim.env",
+    "Scenario": "flockrl.sim.scenario",
+    "ScenarioConfig": "flockrl.sim.scenario",
+    "make_scenario": "flockrl.sim.scenario",
+    "CommsConfig": "flockrl.sim.comms",
+    "Aggregation": "flockrl.keys",
+    "AggregationGNN": "flockrl.learn.policy",
+    "GlobalExpert": "flockrl.learn.experts",
+    "LocalExpert": "flockrl.learn.experts",
+    "MixturePolicy": "flockrl.learn.mixture",
+    "BetaSchedule": "flockrl.learn.mixture",
+    "DAggerCollector": "flockrl.learn.collector",
+    "ImitationLearner": "flockrl.learn.imitation",
+    "evaluate": "flockrl.learn.evaluate",
+    "BadInput": "flockrl.errors",
+}
+__all__ = sorted(_PUBLIC)
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        return getattr(importlib.import_module(_PUBLIC[name]), name)
+    raise AttributeError(f"module 'flockrl' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

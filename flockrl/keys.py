@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from flockrl.errors import require
+from flockrl.options import SHIFTS
 
 GROUP = "agents"
 POSITION = (GROUP, "position")
@@ -33,10 +34,11 @@ STATE = "state"
 #: Written by DAgger's mixture, per flock and step: whether the expert's action was executed, and beta.
 EXPERT_ACTED = "expert_acted"
 BETA = "beta"
+#: Where TorchRL's collectors (and flockrl's rollouts) number the trajectories, per env and step.
+TRAJ_IDS = ("collector", "traj_ids")
 
 #: x_i = [sum (v_i - v_j), sum d_ij / s_ij^2, sum d_ij / s_ij]: three 2-vectors.
 N_FEATURES = 6
-SHIFTS = ("mean", "sum")
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,31 @@
-"""Names of the learner's options, free of torch and Hydra: the config checks them (it must import
-without torch) and :mod:`flockrl.learn.imitation` implements them (it must import without Hydra)."""
+"""Every list of allowed values, in one place, free of torch and Hydra: the app's config checks
+its options against these (it reads its config before anything heavy loads), and the library
+classes check their arguments against the same lists.
 
-#: What the learner minimizes (trainer.loss): the paper's MSE, or torch's Huber loss.
+A value added here is a value both must handle: the modules named beside each list implement it.
+"""
+
+#: The graph shift operator of the aggregation (flockrl.keys.Aggregation): neighbours' mean, or sum.
+SHIFTS = ("mean", "sum")
+#: The GNN's activations (flockrl.learn.policy).
+ACTIVATIONS = ("tanh", "relu", "elu", "gelu", "silu")
+#: What the GNN does to z_i before its MLP (flockrl.learn.policy): nothing, running statistics, symlog.
+INPUT_NORMS = ("none", "running", "symlog")
+#: The experts, by name (flockrl.learn.experts): the clairvoyant global one, the neighbours-only local one.
+EXPERTS = ("global_expert", "local_expert")
+#: What the learner minimizes (flockrl.learn.imitation): the paper's MSE, or torch's Huber loss.
 LOSSES = ("mse", "huber")
-#: How its step size moves over the run (trainer.lr_schedule).
+#: How the learner's step size moves over the run (flockrl.learn.imitation).
 LR_SCHEDULES = ("constant", "cosine")
+#: Where DAgger's collection runs (flockrl.learn.collector): this process, worker processes, Ray actors.
+COLLECTOR_BACKENDS = ("direct", "process", "ray")
+#: The neighbour search (flockrl.sim.neighbours): dense up to 256 agents then a cell list, or either.
+NEIGHBOUR_BACKENDS = ("auto", "dense", "cell_list")
+#: How the random flock places its agents (flockrl.sim.sampling).
+INIT_METHODS = ("auto", "flock", "agent")
+#: What failed agents do (flockrl.sim.comms): stop transmitting, or also stop obeying.
+FAILURES = ("silent", "crash")
+#: The experiment trackers (flockrl.app.loggers).
+LOGGERS = ("none", "csv", "tensorboard", "wandb", "mlflow")
+#: What the archive records (flockrl.archive): the training data and the Foxglove view, or the training data.
+RECORD_TOPICS = ("all", "training")

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.app.config import integer, number
+from flockrl.errors import integer, number
 from flockrl.sim.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 
 MAX_GAIN = 1e3  # 1/s

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.app.config import integer
+from flockrl.errors import integer
 from flockrl.sim.scenario import Scenario
 from flockrl_scenarios.random_flock import RandomFlock, RandomFlockConfig
 

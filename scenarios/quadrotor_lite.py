@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.app.config import integer, number
+from flockrl.errors import integer, number
 from flockrl.sim.flocking import point_mass_step
 from flockrl.sim.scenario import MAX_DT, MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 from flockrl_scenarios.grid_radial import grid_positions

@@ -6,8 +6,9 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.app.config import integer, number
-from flockrl.sim.sampling import METHODS, sample_flock_positions
+from flockrl.errors import integer, number
+from flockrl.options import INIT_METHODS
+from flockrl.sim.sampling import sample_flock_positions
 from flockrl.sim.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 
 
@@ -41,7 +42,7 @@ class RandomFlockConfig(ScenarioConfig):
             "min_distance",
             f"a distance in [0.001, radius={self.radius}] m",
         )
-        self.check(self.init_method in METHODS, "init_method", f"one of {METHODS}")
+        self.check(self.init_method in INIT_METHODS, "init_method", f"one of {INIT_METHODS}")
         self.check(
             self.init_max_tries is None or integer(self.init_max_tries, 1),
             "init_max_tries",

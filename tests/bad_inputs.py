@@ -244,7 +244,7 @@ def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
     code = 0
     try:
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out_text):
-            (cli.train if app == "flockrl-train" else cli.evaluate)()
+            (cli.flockrl_train if app == "flockrl-train" else cli.flockrl_eval)()
     except SystemExit as stop:
         code = stop.code if isinstance(stop.code, int) else 1
     finally:

@@ -12,8 +12,9 @@ from torchrl.data import Unbounded
 from torchrl.envs import PendulumEnv, SerialEnv, StepCounter, Transform, TransformedEnv
 from torchrl.modules import MLP
 
-from flockrl.learn.dagger import BetaSchedule, DAggerCollector
+from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.imitation import ImitationLearner
+from flockrl.learn.mixture import BetaSchedule
 
 STEPS = 200  # 10 s at PendulumEnv's dt = 0.05 s
 

@@ -233,8 +233,8 @@ def test_every_experiment_preset_composes_into_a_valid_config(preset):
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
 
-    from flockrl.app.config import register_configs
     from flockrl.app.reproduce import EXPERIMENTS
+    from flockrl.app.store import register_configs
 
     app = next((e.app for e in EXPERIMENTS if e.name == preset), "flockrl-train")
     register_configs()

@@ -25,6 +25,7 @@ from flockrl.archive import (
     ArchiveDamageWarning,
     ArchiveWriter,
     CorruptArchive,
+    Recorder,
     archive_info,
     cli,
     foxglove,
@@ -36,8 +37,8 @@ from flockrl.archive import (
 )
 from flockrl.errors import BadInput
 from flockrl.keys import EXPERT_ACTED, EXPERT_ACTION, Aggregation
-from flockrl.learn.dagger import DAggerCollector
-from flockrl.learn.evaluate import evaluate_controller
+from flockrl.learn.collector import DAggerCollector
+from flockrl.learn.evaluate import measure
 from flockrl.learn.experts import GlobalExpert, LocalExpert
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
@@ -62,7 +63,8 @@ RECORDED = [
 
 def recorder(writer, env, source="rollout", **kwargs):
     kwargs = {"expert_acts": True, "aggregation": env.aggregation, **kwargs}
-    return writer.recorder(
+    return Recorder(
+        writer,
         env.scenario,
         source=source,
         policy="global_expert",
@@ -142,7 +144,7 @@ def test_chunked_evaluation_round_trip(tmp_path):
     env = FlockingEnv(num_envs=2, n_agents=10, max_steps=150, aggregation=Aggregation(K=1), seed=0)
     path = tmp_path / "eval.mcap"
     with ArchiveWriter(path) as writer:
-        result = evaluate_controller(env, LocalExpert(), 150, seed=5, snapshot_steps=(), postproc=recorder(writer, env))
+        result = measure(env, LocalExpert(), 150, seed=5, snapshot_steps=(), postproc=recorder(writer, env))
     td = read_archive(path)
     assert td.batch_size == (2, 150)
     assert td["step_count"][..., 0].tolist() == [list(range(150))] * 2
@@ -275,13 +277,13 @@ def test_metadata_and_config_attachment(tmp_path):
 # ------------------------------------------------------------------- crash safety
 CHILD = """
 import sys
-from flockrl.archive import ArchiveWriter
+from flockrl.archive import ArchiveWriter, Recorder
 from flockrl.sim.env import FlockingEnv
 from flockrl.learn.experts import GlobalExpert
 from flockrl.keys import EXPERT_ACTION, Aggregation
 env = FlockingEnv(num_envs=2, n_agents=10, max_steps=8, aggregation=Aggregation(K=2), seed=7)
 writer = ArchiveWriter(sys.argv[1])
-record = writer.recorder(env.scenario, source="child", policy="global_expert", label_key=EXPERT_ACTION,
+record = Recorder(writer, env.scenario, source="child", policy="global_expert", label_key=EXPERT_ACTION,
                          aggregation=Aggregation(2, "mean"), episode_steps=8, expert_acts=True)
 rounds = 0
 while True:

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from flockrl.app.results import strict
-from flockrl.archive import ArchiveWriter
+from flockrl.archive import ArchiveWriter, Recorder
 from flockrl.errors import BadInput
 from flockrl.keys import EXPERT_ACTION, Aggregation
 from flockrl.learn.experts import GlobalExpert
@@ -140,7 +140,8 @@ def test_nothing_non_finite_enters_the_replay_buffer(tmp_path):
     batch = env.rollout(4, GlobalExpert())  # [1, 4]
     batch["agents", "history"][0, 2, 1, 0, 0] = math.nan  # an archive that holds a NaN
     with ArchiveWriter(tmp_path / "nan.mcap") as writer:
-        writer.recorder(
+        Recorder(
+            writer,
             env.scenario,
             source="dagger",
             policy="global_expert",

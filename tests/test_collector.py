@@ -1,5 +1,5 @@
-"""DAggerCollector on FlockingEnv: the fast rollout gives the generic path's batches bit for bit;
-remote backends collect without TorchRL's frame-count warning."""
+"""DAggerCollector on FlockingEnv: the fast rollout gives the generic path's batches bit for bit,
+and the generic path TorchRL's Collector's; worker backends share the schedule and resume exactly."""
 
 import functools
 import warnings
@@ -11,9 +11,10 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from flockrl.errors import BadInput
-from flockrl.keys import ACTION, BETA, LOCAL_EXPERT_ACTION, Aggregation
-from flockrl.learn.dagger import TRAJ_IDS, BetaSchedule, DAggerCollector
+from flockrl.keys import ACTION, BETA, LOCAL_EXPERT_ACTION, TRAJ_IDS, Aggregation
+from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.experts import GlobalExpert, LocalExpert
+from flockrl.learn.mixture import BetaSchedule
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.comms import CommsConfig
 from flockrl.sim.env import FlockingEnv
@@ -66,7 +67,7 @@ def collectors(scenario="random_flock", *, expert=GlobalExpert, comms=None, labe
             )  # fmt: skip
         )
     generic, fast = made
-    assert generic._fast is None and fast._fast is not None
+    assert not generic.fast and fast.fast
     return generic, fast
 
 
@@ -84,17 +85,12 @@ def test_the_fast_rollout_gives_the_generic_batches_bit_for_bit(case):
     generic, fast = collectors(**SCENARIOS[case])
     for _ in range(3):  # three rounds: the carrier, trajectory ids and schedule carry over
         assert_identical(next(generic), next(fast))
-    a, b = generic.state_dict(), fast.state_dict()
-    assert a["carrier"].keys() == b["carrier"].keys()
-    for name, value in a["carrier"].items():
-        assert (
-            torch.equal(value, b["carrier"][name])
-            if torch.is_tensor(value)
-            else value.keys() == b["carrier"][name].keys()
-        )
-    for part in ("env_streams", "mixture", "traj_pool"):
-        for name, value in a[part].items():
-            assert torch.equal(value, b[part][name]) if torch.is_tensor(value) else value == b[part][name], (part, name)
+    a, b = generic.state_dict()["source"], fast.state_dict()["source"]
+    assert a["rollout"]["next_trajectory"] == b["rollout"]["next_trajectory"] == 12
+    for name, value in a["rollout"]["env_streams"].items():
+        assert torch.equal(value, b["rollout"]["env_streams"][name]), name
+    for name, value in a["mixture"].items():
+        assert torch.equal(value, b["mixture"][name]) if torch.is_tensor(value) else value == b["mixture"][name], name
     assert generic.episodes == fast.episodes == 9
 
 
@@ -118,7 +114,7 @@ def test_fast_and_generic_batches_follow_one_another():
 def test_the_fast_rollout_matches_bit_for_bit_with_a_compiled_env():
     generic, fast = collectors()
     for c in (generic, fast):
-        c.collector.env.compile()
+        c.source.env.compile()
     for _ in range(2):
         assert_identical(next(generic), next(fast))
 
@@ -128,17 +124,17 @@ def test_the_fast_rollout_applies_to_bare_flocking_envs_only():
 
     gnn, expert = AggregationGNN(K=3), GlobalExpert()
     env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, seed=0)
-    assert DAggerCollector(env, expert, gnn, episode_length=5, action_key=ACTION)._fast is not None
-    with pytest.raises(BadInput, match="episode_length=4 is not the env's episode length, 5"):
+    assert DAggerCollector(env, expert, gnn, episode_length=5, action_key=ACTION).fast
+    with pytest.raises(BadInput, match="batches of 4 steps do not divide the env's episodes of 5"):
         DAggerCollector(env, expert, gnn, episode_length=4, action_key=ACTION, fast_path=True)
     wrapped = TransformedEnv(FlockingEnv(num_envs=2, n_agents=10, max_steps=5, seed=0), StepCounter())
     with pytest.raises(BadInput, match="not a bare FlockingEnv"):
         DAggerCollector(wrapped, expert, gnn, episode_length=5, action_key=ACTION, fast_path=True)
     assert next(DAggerCollector(wrapped, expert, gnn, episode_length=5, action_key=ACTION)).shape == (2, 5)
     reads_positions = TensorDictModule(nn.Linear(2, 2), in_keys=[("agents", "position")], out_keys=[ACTION])
-    assert DAggerCollector(env, expert, reads_positions, episode_length=5, action_key=ACTION)._fast is not None
+    assert DAggerCollector(env, expert, reads_positions, episode_length=5, action_key=ACTION).fast
     reads_state = TensorDictModule(nn.Linear(2, 2), in_keys=[("state", "agents", "position")], out_keys=[ACTION])
-    with pytest.raises(BadInput, match="does not hand them"):
+    with pytest.raises(BadInput, match="does not hand it"):
         DAggerCollector(env, expert, reads_state, episode_length=5, action_key=ACTION, fast_path=True)
 
 

@@ -6,11 +6,13 @@ import torch
 from flockrl.errors import BadInput
 from flockrl.keys import Aggregation
 from flockrl.learn.experts import LocalExpert
-from flockrl.sim.comms import Channel, CommsConfig, bytes_per_packet, link_uniform
+from flockrl.sim.cell_list import CellListPairs
+from flockrl.sim.channel import Channel, link_uniform
+from flockrl.sim.comms import CommsConfig, bytes_per_packet
 from flockrl.sim.decentralized import run_decentralized
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.flocking import features
-from flockrl.sim.neighbours import CellListPairs, DensePairs
+from flockrl.sim.neighbours import DensePairs
 from flockrl.sim.sampling import uniform_disc
 
 

@@ -14,9 +14,10 @@ from torchrl.collectors.utils import split_trajectories
 from torchrl.data import Bounded, Composite, LazyTensorStorage, ReplayBuffer
 
 from flockrl.errors import BadInput
-from flockrl.keys import BETA, EXPERT_ACTED
-from flockrl.learn.dagger import TRAJ_IDS, BetaSchedule, DAggerCollector, MixturePolicy
+from flockrl.keys import BETA, EXPERT_ACTED, TRAJ_IDS
+from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.imitation import ImitationLearner
+from flockrl.learn.mixture import BetaSchedule, MixturePolicy
 from tests.linear_env import GAIN, LinearSystemEnv, expert_module
 
 
@@ -259,7 +260,7 @@ def test_the_reusable_components_import_without_hydra():
     """Other TorchRL projects take the env, DAgger, the learner and the GNN without the apps."""
     modules = [
         "flockrl.sim.env",
-        "flockrl.learn.dagger",
+        "flockrl.learn.collector",
         "flockrl.learn.rollout",
         "flockrl.learn.imitation",
         "flockrl.learn.policy",
@@ -267,3 +268,30 @@ def test_the_reusable_components_import_without_hydra():
     code = f"import sys; import {', '.join(modules)}; print('hydra' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
+
+
+@pytest.mark.parametrize("make_env", ["early_ending", "flocking"])
+def test_the_generic_rollout_gives_torchrls_collector_batches(make_env):
+    """EnvRollout (the generic path) yields what torchrl.collectors.Collector yields for the same
+    env and policy: every key, with its values, bit for bit, episodes that end early included."""
+    from torchrl.collectors import Collector
+
+    from flockrl.learn.env_rollout import EnvRollout
+    from flockrl.learn.experts import GlobalExpert
+    from flockrl.sim.env import FlockingEnv
+
+    def make():
+        if make_env == "early_ending":
+            return EarlyEndingEnv(num_envs=3, seed=4), constant(0.2), 7
+        return FlockingEnv(num_envs=2, n_agents=8, max_steps=6, seed=4), GlobalExpert(), 4
+
+    env, policy, steps = make()
+    collector = Collector(env, policy, frames_per_batch=env.batch_size[0] * steps, total_frames=-1,
+                          auto_register_policy_transforms=False)  # fmt: skip
+    env, policy, steps = make()
+    rollout = EnvRollout(env, policy)
+    for theirs, _ in zip(collector, range(3)):
+        ours = rollout.collect(steps)
+        for key in theirs.keys(True, True):
+            assert torch.equal(ours.get(key), theirs.get(key)), key
+    collector.shutdown()

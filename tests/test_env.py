@@ -165,7 +165,7 @@ def test_global_expert_beats_local_expert():
         ({"radius": -1.0}, "radius=-1.0"),
         ({"rho": 0.0}, "rho=0.0"),
         ({"dt": 0.0}, "dt=0.0"),
-        ({"neighbours": "gpu"}, "backend='gpu'"),
+        ({"neighbours": "gpu"}, "neighbours='gpu' is not allowed"),
         ({"aggregation": 3}, "aggregation=3"),
         ({"num_envs": 0}, "num_envs=0"),
         ({"v_init": -1.0}, "v_init=-1.0"),

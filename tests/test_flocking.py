@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from flockrl.sim.cell_list import CellListPairs
 from flockrl.sim.flocking import (
     features,
     global_expert,
@@ -13,7 +14,7 @@ from flockrl.sim.flocking import (
     point_mass_step,
     velocity_variance,
 )
-from flockrl.sim.neighbours import CellListPairs, DensePairs
+from flockrl.sim.neighbours import DensePairs
 from flockrl.sim.sampling import offending_agents, sample_flock_positions, uniform_disc
 
 # r1 - r2 = (-0.5, 0): neighbours. r2 - r3 = (0, -0.9): neighbours. |r1 - r3| = 1.0296 > R = 1.

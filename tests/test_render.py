@@ -6,7 +6,7 @@ import pytest
 from matplotlib import animation
 from PIL import Image
 
-from flockrl.archive import ArchiveWriter, cli, read_archive
+from flockrl.archive import ArchiveWriter, Recorder, cli, read_archive
 from flockrl.archive.render import RENDER_KEYS, default_every, render_episode
 from flockrl.errors import BadInput
 from flockrl.keys import EXPERT_ACTION, Aggregation
@@ -39,7 +39,8 @@ def archive(tmp_path_factory):
             env = FlockingEnv(
                 num_envs=envs, n_agents=12, max_steps=STEPS, aggregation=Aggregation(K=1), seed=len(source)
             )
-            record = writer.recorder(
+            record = Recorder(
+                writer,
                 env.scenario,
                 source=source,
                 policy=source,

@@ -16,7 +16,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flockrl.app import checkpoint, rundir
+from flockrl.app import checkpoint, resume, rundir
 from flockrl.archive import iter_episodes
 from flockrl.archive.check import file_info
 from flockrl.errors import BadInput
@@ -105,6 +105,23 @@ def wait_for_rows(proc: subprocess.Popen, out: Path, n: int, timeout: float = 30
 
 def checkpoint_episode(out: Path) -> int:
     return torch.load(out / checkpoint.NAME, weights_only=True)["episode"]
+
+
+#: The same run, collected by two worker processes, one flock each per round.
+WORKERS = ["collector.backend=process", "collector.num_workers=2", "collector.num_envs=1"]
+
+
+def test_a_run_collected_on_worker_processes_stopped_by_sigterm_continues_exactly(tmp_path):
+    uninterrupted = tmp_path / "uninterrupted"
+    run("flockrl-train", *RUN, *WORKERS, f"hydra.run.dir={uninterrupted}")
+    stopped = tmp_path / "stopped"
+    proc = start(stopped, *WORKERS)
+    wait_for_rows(proc, stopped, 3)
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=300)
+    assert proc.returncode == 128 + signal.SIGTERM and 3 <= rows(stopped) < 15
+    run("flockrl-train", *RUN, *WORKERS, f"hydra.run.dir={stopped}")
+    assert_same_run(uninterrupted, stopped)
 
 
 def test_sigterm_ends_the_round_checkpoints_and_the_rerun_equals_the_uninterrupted_run(reference, tmp_path):
@@ -225,10 +242,10 @@ def test_a_kill_between_the_files_of_a_checkpoint_leaves_the_previous_one_whole(
     policy, log = AggregationGNN(K=2, hidden=[4]), checkpoint.ReplayLog(tmp_path, 25)
     config = {"collector": {"name": "dagger"}}
     log.append(1, round_steps(1), "")
-    checkpoint.save(tmp_path, policy, config, 1, log, "", collector={}, learner={})
+    checkpoint.save(tmp_path, _state(policy, config, 1, collector={}, learner={}), log, "")
     log.append(2, round_steps(2), "")  # the next round's file is written ...
     (tmp_path / "checkpoint.pt.tmp").write_bytes(b"half a checkpoint")  # ... and the kill comes mid-commit
-    path, data = checkpoint.load_training(tmp_path)
+    path, data = resume.load_training(tmp_path)
     assert data["episode"] == 1 and data["replay"] == {"total": 10, "files": [["replay/000000001.pt", 0, 10]]}
     buffer = learner()
     checkpoint.ReplayLog(tmp_path, 25).load(data["replay"], tmp_path, buffer.add)
@@ -238,10 +255,20 @@ def test_a_kill_between_the_files_of_a_checkpoint_leaves_the_previous_one_whole(
         checkpoint.ReplayLog(tmp_path, 25).load(data["replay"], tmp_path, buffer.add)
 
 
+def _state(policy, config: dict, episode: int, **training) -> dict:
+    """A checkpoint's content, as a training run's state gives it."""
+    return {
+        "policy": {"arch": policy.config(), "state_dict": policy.state_dict()},
+        "config": config,
+        "episode": episode,
+        **training,
+    }
+
+
 def test_a_full_disk_says_what_is_intact(tmp_path):
     policy, log = AggregationGNN(K=2, hidden=[4]), checkpoint.ReplayLog(tmp_path, 25)
     log.append(1, round_steps(1), "no checkpoint of this run was written yet")
-    checkpoint.save(tmp_path, policy, {}, 1, log, "no checkpoint of this run was written yet", collector={})
+    checkpoint.save(tmp_path, _state(policy, {}, 1, collector={}), log, "no checkpoint of this run was written yet")
     soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
     previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails, as on a full disk
     resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, hard))
@@ -251,7 +278,7 @@ def test_a_full_disk_says_what_is_intact(tmp_path):
         with pytest.raises(
             BadInput, match=r"cannot write .*checkpoint.pt \(File too large\): free some space; the last"
         ):
-            checkpoint.save(tmp_path, wide, {}, 2, log, last, collector={})
+            checkpoint.save(tmp_path, _state(wide, {}, 2, collector={}), log, last)
     finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
         signal.signal(signal.SIGXFSZ, previous)

@@ -6,17 +6,18 @@ import math
 import pytest
 import torch
 
+import flockrl.sim.cell_list
 import flockrl.sim.measures
-import flockrl.sim.neighbours
 from flockrl.app import plots
-from flockrl.app.memory import Estimate, buffer_bytes, bytes_per_agent_step, chunk_steps, pairs_per_agent, require_fits
+from flockrl.app.memory import Estimate, buffer_bytes, pairs_per_agent, require_fits
 from flockrl.errors import BadInput
 from flockrl.keys import Aggregation
-from flockrl.learn.evaluate import ControllerResult, evaluate_controller
+from flockrl.learn.evaluate import ControllerResult, bytes_per_agent_step, chunk_steps, measure
 from flockrl.learn.experts import LocalExpert
+from flockrl.sim.cell_list import CellListPairs, CellStructure, NeighbourList
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.measures import nearest_neighbour_distance, velocity_difference
-from flockrl.sim.neighbours import CellListPairs, CellStructure, DensePairs, NeighbourList
+from flockrl.sim.neighbours import DensePairs
 from flockrl.sim.sampling import uniform_disc
 from flockrl.sim.scenario import make_scenario
 from tests.cli import run
@@ -61,9 +62,9 @@ def test_velocity_difference():
 
 def test_evaluation_measures_agree_on_both_paths(monkeypatch):
     env = FlockingEnv(num_envs=2, n_agents=30, aggregation=Aggregation(K=1), max_steps=12, seed=0)
-    dense = evaluate_controller(env, LocalExpert(), 12, seed=5, snapshot_steps=(0, 7, 12))
+    dense = measure(env, LocalExpert(), 12, seed=5, snapshot_steps=(0, 7, 12))
     monkeypatch.setattr(flockrl.sim.measures, "DENSE_MAX_AGENTS", 0)  # every flock on the cell-list search
-    sparse = evaluate_controller(env, LocalExpert(), 12, seed=5, snapshot_steps=(0, 7, 12))
+    sparse = measure(env, LocalExpert(), 12, seed=5, snapshot_steps=(0, 7, 12))
     assert dense.min_distance.shape == dense.velocity_difference.shape == (2, 13)
     assert torch.equal(dense.min_distance, sparse.min_distance)
     assert torch.equal(dense.velocity_difference, sparse.velocity_difference)
@@ -79,8 +80,8 @@ def test_cell_list_blocks_change_nothing(monkeypatch):
     position = flocks(3, 700, 3).reshape(-1, 2)
     queries = torch.tensor([0, 5, 699, 700, 1500, 2099])
     whole = [CellStructure(position, 700, 1.1), CellStructure(position, 700, 1.1, queries)]
-    monkeypatch.setattr(flockrl.sim.neighbours, "CANDIDATE_BLOCK", 37)
-    monkeypatch.setattr(flockrl.sim.neighbours, "QUERY_BLOCK", 11)
+    monkeypatch.setattr(flockrl.sim.cell_list, "CANDIDATE_BLOCK", 37)
+    monkeypatch.setattr(flockrl.sim.cell_list, "QUERY_BLOCK", 11)
     blocked = [CellStructure(position, 700, 1.1), CellStructure(position, 700, 1.1, queries)]
     for a, b in zip(whole, blocked):
         assert a.row.numel() > 0

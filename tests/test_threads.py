@@ -71,7 +71,7 @@ def test_the_load_monitor_sees_other_processes_not_this_one():
 
 def test_updates_follow_the_load(monkeypatch):
     policy = AggregationGNN(K=3)
-    learner = ImitationLearner(policy, label_key=EXPERT_ACTION, action_key=ACTION, capacity=50)
+    learner = ImitationLearner(policy, label_key=EXPERT_ACTION, action_key=ACTION, capacity=50, hook=threads.apply)
     learner.add(TensorDict({HISTORY: torch.randn(50, 4, 3, 6), EXPERT_ACTION: torch.randn(50, 4, 2)}, [50]))
     monkeypatch.setattr(threads, "cores", lambda: 2)
     for others, expected in ((1.0, 1), (0.0, 2)):

@@ -1,7 +1,7 @@
 # DAgger rounds on TorchRL's Collector: B flocks per round, beta decayed per episode (the paper's
 # schedule: from 1, times 0.993 per episode, down to 0.5).
 defaults:
-  - /collector_dagger_schema@_here_
+  - /DAggerConfig@_here_
   - _self_
 name: dagger
 num_envs: 1

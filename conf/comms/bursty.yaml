@@ -1,6 +1,6 @@
 # Packets lost in bursts: blocks of `burst_length` steps per link, each lost with probability `loss`.
 defaults:
-  - /comms_bursty_schema@_here_
+  - /CommsConfig@_here_
   - _self_
 name: bursty
 loss: 0.1

@@ -1,6 +1,6 @@
 # `failed_agents` agents per flock crash at `fail_step`: no packets and no control, they coast.
 defaults:
-  - /comms_crash_schema@_here_
+  - /CommsConfig@_here_
   - _self_
 name: crash
 failed_agents: 5

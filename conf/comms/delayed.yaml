@@ -1,6 +1,6 @@
 # Packets arrive `delay` steps late.
 defaults:
-  - /comms_delayed_schema@_here_
+  - /CommsConfig@_here_
   - _self_
 name: delayed
 delay: 1

@@ -1,6 +1,6 @@
 # `failed_agents` agents per flock fall silent from `fail_step` on: no packets, but they keep flying.
 defaults:
-  - /comms_failures_schema@_here_
+  - /CommsConfig@_here_
   - _self_
 name: failures
 failed_agents: 5

@@ -1,5 +1,5 @@
 # Every packet arrives at once (the paper's assumption).
 defaults:
-  - /comms_ideal_schema@_here_
+  - /CommsConfig@_here_
   - _self_
 name: ideal

@@ -1,5 +1,5 @@
 # DAgger imitates the clairvoyant global expert (the paper's choice).
 defaults:
-  - /expert_global_expert_schema@_here_
+  - /ExpertConfig@_here_
   - _self_
 name: global_expert

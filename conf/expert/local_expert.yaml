@@ -1,5 +1,5 @@
 # DAgger imitates the local expert.
 defaults:
-  - /expert_local_expert_schema@_here_
+  - /ExpertConfig@_here_
   - _self_
 name: local_expert

@@ -1,6 +1,6 @@
 # MLflow (pip install 'flockrl[mlflow]'):  flockrl-train logger=mlflow logger.tracking_uri=http://host:5000
 defaults:
-  - /logger_mlflow_schema@_here_
+  - /MLflowConfig@_here_
   - _self_
 name: mlflow
 experiment: null

@@ -1,6 +1,6 @@
 # Weights & Biases (pip install 'flockrl[wandb]'):  flockrl-train logger=wandb logger.project=swarms
 defaults:
-  - /logger_wandb_schema@_here_
+  - /WandbConfig@_here_
   - _self_
 name: wandb
 experiment: null

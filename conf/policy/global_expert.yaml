@@ -1,5 +1,5 @@
 # The clairvoyant centralized controller (flockrl-eval only: there is nothing to train).
 defaults:
-  - /policy_global_expert_schema@_here_
+  - /ExpertConfig@_here_
   - _self_
 name: global_expert

@@ -1,6 +1,6 @@
 # The delayed aggregation GNN: the paper's K = 3, two hidden layers of 32, tanh, mean shift.
 defaults:
-  - /policy_gnn_schema@_here_
+  - /GNNConfig@_here_
   - _self_
 name: gnn
 K: 3

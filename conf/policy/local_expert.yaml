@@ -1,5 +1,5 @@
 # The decentralized controller over the neighbours N_i (flockrl-eval only).
 defaults:
-  - /policy_local_expert_schema@_here_
+  - /ExpertConfig@_here_
   - _self_
 name: local_expert

@@ -1,6 +1,6 @@
 # Every episode, the training data and the Foxglove view, into <run dir>/archive.mcap.
 defaults:
-  - /record_all_schema@_here_
+  - /RecordConfig@_here_
   - _self_
 name: all
 enabled: true

@@ -1,6 +1,6 @@
 # No archive.
 defaults:
-  - /record_off_schema@_here_
+  - /RecordConfig@_here_
   - all
   - _self_
 name: "off"  # quoted: YAML reads a bare off as false

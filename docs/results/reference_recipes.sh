@@ -12,6 +12,7 @@ common=(experiment=reference hydra/launcher=parallel collector.num_envs=8 record
         eval.validation_episodes=100 seed=0,1,2,11)
 declare -A rows=(
   [paper]=""
+  [paper_k4]="policy.K=4"
   [beta0]="collector.beta_min=0.0"
   [h64]="policy.hidden=[64]"
   [h64_k4]="policy.hidden=[64] policy.K=4"
@@ -23,8 +24,10 @@ declare -A rows=(
   [h256_cos_k4]="policy.hidden=[256] trainer.lr=2e-4 trainer.lr_schedule=cosine policy.K=4"
   [h128_cos_800_k4]="policy.hidden=[128] trainer.lr=2e-4 trainer.lr_schedule=cosine trainer.episodes=800 policy.K=4"
   [h128_cos_5e-4_k4]="policy.hidden=[128] trainer.lr=5e-4 trainer.lr_schedule=cosine policy.K=4"
+  [h128_cos_buffer_k4]="policy.hidden=[128] trainer.lr=2e-4 trainer.lr_schedule=cosine trainer.buffer_capacity=50000 policy.K=4"
 )
-order=(h128_cos h128_cos_k4 h256_cos_k4 h128_cos_800_k4 h128_cos_5e-4_k4 paper h64 h64_k4 h128 h128_k4 beta0 h64_beta0)
+order=(h128_cos h128_cos_k4 h256_cos_k4 h128_cos_800_k4 h128_cos_5e-4_k4 h128_cos_buffer_k4 paper paper_k4
+       h128 h128_k4 h64 h64_k4 beta0 h64_beta0)
 chosen=("${@:-${order[@]}}")
 for row in "${chosen[@]}"; do
   [[ -v "rows[$row]" ]] || { echo "unknown row $row; rows: ${order[*]}" >&2; exit 2; }

@@ -31,9 +31,9 @@ from tensordict import TensorDict, TensorDictBase
 from flockrl.errors import BadInput
 from flockrl.learn.policy import AggregationGNN
 
-FORMAT = 3
+FORMAT = 4
 #: Formats whose policy this flockrl reads (format 2 checkpoints evaluate, but do not resume).
-READABLE = (2, 3)
+READABLE = (2, 3, 4)
 #: The architecture keys a checkpoint fixes, as the policy config names them, with the value an
 #: architecture that does not mention one has.
 ARCH_KEYS = {"K": None, "shift": None, "hidden": None, "activation": None, "input_norm": "none"}
@@ -164,19 +164,10 @@ class ReplayLog:
             add(steps)
 
 
-def save(
-    run_dir: Path, policy: AggregationGNN, config: dict, episode: int, replay: ReplayLog, last: str, **state
-) -> None:
-    """Commit the checkpoint of ``run_dir`` at ``episode`` (see the module docstring)."""
-    data = {
-        "flockrl_checkpoint": FORMAT,
-        "policy": {"arch": policy.config(), "state_dict": policy.state_dict()},
-        "config": config,
-        "episode": episode,
-        "replay": replay.state_dict(),
-        **state,
-    }
-    write_atomically(data, run_dir / NAME, last)
+def save(run_dir: Path, data: dict, replay: ReplayLog, last: str) -> None:
+    """Commit ``data`` (a training state: see :class:`flockrl.app.resume.TrainingState`) as the
+    checkpoint of ``run_dir``, with the replay files ``replay`` names (see the module docstring)."""
+    write_atomically({"flockrl_checkpoint": FORMAT, **data, "replay": replay.state_dict()}, run_dir / NAME, last)
     _sync_directory(run_dir)
     replay.commit()
 
@@ -205,24 +196,6 @@ def load(path: str | Path, option: str = "checkpoint") -> dict:
             f"wrote it, or it is not a checkpoint): give a {NAME} this flockrl-train wrote"
         )
     return data
-
-
-def load_training(path: str | Path, option: str = "trainer.resume") -> tuple[Path, dict]:
-    """A checkpoint a run can continue from: its file and its content; ``option`` names it in errors."""
-    given, path = path, path_of(path)
-    data = load(given, option)
-    if data["flockrl_checkpoint"] != FORMAT or "replay" not in data:
-        raise BadInput(
-            f"{option}={str(given)!r}: {path} is a checkpoint of an older flockrl (format "
-            f"{data['flockrl_checkpoint']}), which lacks what an exact resume needs: evaluate it with flockrl-eval"
-        )
-    if data.get("collector") is None:
-        backend = data["config"]["collector"].get("backend")
-        raise BadInput(
-            f"{option}={str(given)!r} holds a run of collector.backend={backend}, whose workers' state is not "
-            f"saved: only collector.backend=direct (or collector=offline) runs continue"
-        )
-    return path, data
 
 
 def policy_from(data: dict, path) -> AggregationGNN:

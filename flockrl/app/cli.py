@@ -1,18 +1,17 @@
-"""The console scripts ``flockrl-train`` and ``flockrl-eval``: Hydra reads the config, a
-:class:`~flockrl.app.factory.Run` is made from it, and the app runs.
+"""The console scripts ``flockrl-train`` and ``flockrl-eval``: Hydra reads the config, the command
+line is checked, a :class:`~flockrl.app.factory.Run` is made from it, and the app runs.
 
     flockrl-train                                # the paper's method at its defaults
     flockrl-train experiment=reference           # the original code's protocol
     flockrl-train -m policy.K=1,2,3,4            # one run per K under outputs/multirun/
     flockrl-eval checkpoint=outputs/runs/.../checkpoint.pt scenario=leaders scenario.v_init=2
     flockrl-eval policy=local_expert scenario.radius=2
-    flockrl-train collector=offline archive=outputs/runs/.../archive.mcap   # from archived data alone
 
-Bad input ends an app with a one-line ``flockrl: error: ...`` (or Hydra's message, for a
-wrong type or key) and exit status 2; so does an option of the other app, or one no app has
-(``+foo=1``). The heavy modules (torch, TorchRL) are imported only once the config has been read;
-a command that only reads the config (--help, --cfg, --info, tab completion) imports none of
-them, taking the scenario plugins' config schemas from their cache (flockrl.app.plugins).
+Bad input ends an app with a one-line ``flockrl: error: ...`` (or Hydra's message, for a wrong
+type or key) and exit status 2; so does an option of the other app, or one no app has
+(``+foo=1``). The heavy modules (torch, TorchRL) are imported only once the config has been
+read: a command that only reads the config (--help, --cfg, --info, tab completion) imports none
+of them, taking the scenario plugins' config schemas from their cache (flockrl.app.schema_cache).
 """
 
 from __future__ import annotations
@@ -27,26 +26,24 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app.config import register_configs, unknown_keys
+from flockrl.app.config import unknown_keys
+from flockrl.app.store import register_configs
 from flockrl.errors import BadInput
 
 # Hydra 1.3 deep-copies its config repository, and with it the ConfigStore singleton and every
-# node stored there, for each config group it lists: about 85 copies for one --help, twice the
-# time of everything else. The deep copy of a singleton is the singleton itself (which is what
-# Hydra's upstream fix, reading ConfigStore.instance() on each use, amounts to); ConfigStore.load
-# still copies each node it hands out.
+# node stored there, for each config group it lists (about 85 copies for one --help). The deep
+# copy of a singleton is the singleton itself (what Hydra's upstream fix amounts to).
 ConfigStore.__deepcopy__ = lambda self, memo: self
 
 #: Options only the other app reads: set for this one, they would be silently ignored.
-OTHER_APP = {
-    "train": ("checkpoint",),
-    "evaluate": ("trainer", "collector", "archive"),
-}
+OTHER_APP = {"train": ("checkpoint",), "evaluate": ("trainer", "collector", "archive")}
 APP_NAMES = {"train": "flockrl-train", "evaluate": "flockrl-eval"}
+#: The groups whose option names itself (``name``): it must be the option chosen.
+NAMED_GROUPS = ("scenario", "policy", "expert", "comms", "collector", "record", "logger")
 
 
-def _check_options(cfg: DictConfig, task: str, overrides: list[str]) -> None:
-    """Refuse keys no schema has and options of the other app: both would be ignored."""
+def check_command_line(cfg: DictConfig, task: str, overrides: list[str], choices: dict) -> None:
+    """Refuse keys no schema has, options of the other app and a group's ``name`` other than its option's."""
     unknown = unknown_keys(cfg)
     if unknown:
         key = unknown[0]
@@ -63,49 +60,32 @@ def _check_options(cfg: DictConfig, task: str, overrides: list[str]) -> None:
         if group in OTHER_APP[task] and value != "null":
             other = APP_NAMES["train" if task == "evaluate" else "evaluate"]
             raise BadInput(f"{override} is not allowed: {key} is an option of {other}, which {APP_NAMES[task]} ignores")
+    for group in NAMED_GROUPS:
+        name, chosen = OmegaConf.select(cfg, f"{group}.name"), choices.get(group)
+        if chosen is not None and name != chosen:
+            raise BadInput(
+                f"{group}.name={name!r} is not allowed: expected the name of the chosen {group} option, {chosen!r} "
+                f"(choose another with {group}=NAME)"
+            )
 
 
-def _run(cfg: DictConfig, task: str):
-    """The typed config of this job as a Run."""
-    from flockrl.app import loggers
+def make_run(cfg: DictConfig, task: str):
+    """The Run of this job, from its config and its command line."""
+    from flockrl.app import eval_app, loggers
+    from flockrl.app.factory import Run
 
     hydra_cfg = HydraConfig.get()
     overrides = [o.lstrip("+~") for o in hydra_cfg.overrides.task]
-    _check_options(cfg, task, overrides)
+    check_command_line(cfg, task, overrides, dict(hydra_cfg.runtime.choices))
     loggers.check(cfg.logger)  # a tracker that cannot be had fails before the run's modules load
-
-    from flockrl.app.factory import Run
-
     asked = frozenset(o.split("=", 1)[0].split(".", 1)[1] for o in overrides if o.startswith("policy."))
     jobs = OmegaConf.select(hydra_cfg, "launcher.n_jobs", default=None)
     if jobs is not None and jobs < 1:  # joblib's -1: as many jobs as cores
         jobs = os.cpu_count()
     checkpoint = None
     if task == "evaluate" and cfg.checkpoint is not None and cfg.policy.name == "gnn":
-        cfg, checkpoint = _under_checkpoint(cfg, hydra_cfg.job.config_name, overrides, asked)
+        cfg, checkpoint = eval_app.configure(cfg, hydra_cfg.job.config_name, overrides, asked)
     return Run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), asked, jobs, checkpoint)
-
-
-def _under_checkpoint(cfg: DictConfig, config_name: str, overrides: list[str], asked_policy: frozenset[str]):
-    """flockrl-eval's config for the checkpoint it evaluates: the checkpoint's protocol, with
-    what the command line asked for on top (flockrl.app.protocol); and the checkpoint read."""
-    from hydra import compose
-    from omegaconf.errors import OmegaConfBaseException
-
-    from flockrl.app import checkpoint, protocol
-
-    path = checkpoint.resolve(cfg.checkpoint, cfg.policy, asked_policy)
-    data = checkpoint.load(path)
-    composed = OmegaConf.to_container(cfg, resolve=True)
-    defaults = OmegaConf.to_container(compose(config_name=config_name), resolve=True)
-    asked = protocol.asked(composed, defaults, [o.split("=", 1)[0] for o in overrides])
-    updates = protocol.from_checkpoint(composed, data["config"], asked)
-    try:
-        cfg = OmegaConf.merge(cfg, updates)
-    except OmegaConfBaseException as err:  # a checkpoint of an older flockrl, whose options differ
-        reason = str(err).splitlines()[0]
-        raise BadInput(f"checkpoint={str(path)!r}: its config does not fit this flockrl's ({reason})") from None
-    return cfg, (path, data)
 
 
 def _app(task: str, config_name: str) -> None:
@@ -114,14 +94,14 @@ def _app(task: str, config_name: str) -> None:
     def main(cfg: DictConfig):
         started.append(task)
         try:
-            run = _run(cfg, task)
+            run = make_run(cfg, task)
             if task == "train":
-                from flockrl.app.train_app import train
+                from flockrl.app import train_app
 
-                return train(run)
-            from flockrl.app.factory import evaluate_checkpoint
+                return train_app.main(run)
+            from flockrl.app import eval_app
 
-            return evaluate_checkpoint(run)
+            return eval_app.main(run)
         except BadInput as err:
             print(f"flockrl: error: {err}", file=sys.stderr)
             sys.exit(2)
@@ -167,11 +147,11 @@ def _reads_config_only(argv: list[str]) -> bool:
     return bool(args.help or args.hydra_help or args.cfg or args.info or args.shell_completion)
 
 
-def train() -> None:
-    """Console script ``flockrl-train``: DAgger (or offline) training, then the evaluation."""
+def flockrl_train() -> None:
+    """Console script ``flockrl-train``: DAgger (or offline) training, then the final test."""
     _app("train", "train")
 
 
-def evaluate() -> None:
+def flockrl_eval() -> None:
     """Console script ``flockrl-eval``: a checkpoint or an expert against the baselines."""
     _app("evaluate", "eval")

@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from flockrl.errors import BadInput, require
+from flockrl.options import LOGGERS
 
-KINDS = ("none", "csv", "tensorboard", "wandb", "mlflow")
 log = logging.getLogger(__name__)
 PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}  # logger -> the package it needs
 
@@ -41,7 +41,7 @@ def tracker(cfg, out: Path, config: dict) -> Iterator[Any]:
 def check(cfg) -> None:
     """That the tracker of ``cfg`` can be had (its name is known, its package installed); cheap,
     so that the apps say so before anything heavy loads."""
-    require(cfg.name in KINDS, "logger.name", cfg.name, f"one of {KINDS}")
+    require(cfg.name in LOGGERS, "logger.name", cfg.name, f"one of {LOGGERS}")
     package = PACKAGES.get(cfg.name)
     if package is not None and importlib.util.find_spec(package) is None:
         raise BadInput(f"logger={cfg.name} needs the {package} package: pip install 'flockrl[{cfg.name}]'")

@@ -9,7 +9,7 @@ estimate adds up the three things that grow with the run's size:
   ``env.neighbours=dense``) with N^2 per flock;
 * buffer: the replay buffer, allocated whole at its first write: capacity x N x (6K + 2) x 4 bytes;
 * batches: the collector's batches (DAgger: B whole episodes, held in a few copies) and the
-  evaluation's chunks (at most :data:`EVAL_CHUNK_BYTES` of steps at a time) with their measures.
+  evaluation's chunks (at most :data:`flockrl.learn.evaluate.CHUNK_BYTES` of steps at a time) with their measures.
 
 The per-pair and per-agent constants are measured peaks (``benchmarks/bench_memory.py`` prints
 the estimate beside the measured peak RSS); the estimate aims at within 2x of the truth.
@@ -23,8 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flockrl.errors import BadInput
-from flockrl.sim.env import NEIGHBOUR_SKIN
-from flockrl.sim.neighbours import CANDIDATE_BLOCK, DENSE_MAX_AGENTS
+from flockrl.learn.evaluate import bytes_per_agent_step, chunk_steps
+from flockrl.sim.cell_list import CANDIDATE_BLOCK
+from flockrl.sim.dynamics import NEIGHBOUR_SKIN
+from flockrl.sim.neighbours import DENSE_MAX_AGENTS
 
 GB = 1024**3
 #: The interpreter with torch, TorchRL, Hydra and matplotlib loaded (flockrl-eval's RSS at N = 100).
@@ -37,30 +39,13 @@ DENSE_PAIR_BYTES = 44
 AGENT_BYTES = 500
 #: The cell list's candidate blocks (flockrl.sim.neighbours.CANDIDATE_BLOCK, ~32 bytes each), once.
 CANDIDATE_BYTES = CANDIDATE_BLOCK * 32
-#: An evaluation's collector batch holds at most about this much; the collector keeps
-#: ``BATCH_COPIES`` of a batch (its per-step list, its buffer, the copy it yields).
-EVAL_CHUNK_BYTES = 128 * 1024**2
-CHUNK_STEPS = 100
+#: The collector keeps ``BATCH_COPIES`` of a batch (its per-step list, its stacks, the batch it yields).
 BATCH_COPIES = 3
-
-
-def bytes_per_agent_step(K: int) -> int:
-    """One agent's share of one collected step: the state and ``next`` (position, velocity,
-    features, history of K x 6, both experts), the action and the reward, float32."""
-    return 4 * (31 + 12 * K)
 
 
 def buffer_bytes(capacity: int, n_agents: int, K: int) -> int:
     """The replay buffer: every step's history ``[N, K, 6]`` and label ``[N, 2]``."""
     return capacity * n_agents * (6 * K + 2) * 4
-
-
-def chunk_steps(n_flocks: int, n_agents: int, K: int, steps: int) -> int:
-    """Steps per evaluation batch: a divisor of ``steps`` (whole episodes), at most
-    ``CHUNK_STEPS`` and about ``EVAL_CHUNK_BYTES`` of collected data."""
-    fit = EVAL_CHUNK_BYTES // max(1, n_flocks * n_agents * bytes_per_agent_step(K))
-    limit = max(1, min(CHUNK_STEPS, steps, fit))
-    return max(d for d in range(1, limit + 1) if steps % d == 0)
 
 
 def env_bytes(n_flocks: int, n_agents: int, K: int, pairs: float, dense: bool) -> int:

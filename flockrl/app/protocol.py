@@ -19,7 +19,8 @@ Torch-free: the apps read this before anything heavy loads.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Any
+
+from flockrl.app.config import flatten
 
 #: The groups whose option, when another than the checkpoint's, brings its own defaults.
 GROUPS = ("scenario", "comms")
@@ -36,17 +37,6 @@ EVAL_KEYS = (
     "validation_seed",
 )
 _MISSING = object()
-
-
-def flatten(config: dict, prefix: str = "") -> dict[str, Any]:
-    """``{"trainer": {"lr": 1e-3}}`` as ``{"trainer.lr": 1e-3}`` (lists and empty dicts stay values)."""
-    flat = {}
-    for key, value in config.items():
-        if isinstance(value, dict) and value:
-            flat |= flatten(value, f"{prefix}{key}.")
-        else:
-            flat[f"{prefix}{key}"] = value
-    return flat
 
 
 def asked(composed: dict, defaults: dict, named: Iterable[str]) -> set[str]:

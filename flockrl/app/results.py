@@ -1,18 +1,133 @@
-"""One evaluation's output: ``results.json``, the plots and the table printed at the end.
+"""A run's final test and its output: the controller under test and the baselines on the same
+test flocks (:func:`score`), then ``results.json``, the plots and the table printed at the end.
 
-``results.json`` holds the scenario, the policy (name and what it observes), the evaluation's
-settings, the radio and, per controller, the cost mean, std and per episode and the per-step
-curves (velocity difference, nearest-neighbour distance).
+``results.json`` holds the protocol (the test scenario, the evaluation's settings, the radio and
+what the controller was trained under: see :mod:`flockrl.app.protocol`), the policy (name and
+what it observes) and, per controller, the cost mean, std and per episode and the per-step
+curves (velocity difference, nearest-neighbour distance); with validation flocks, the
+controller under test on them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
 
-from flockrl.app import plots, protocol
-from flockrl.learn.evaluate import ControllerResult
+import torch
+
+from flockrl.app import checkpoint, plots, protocol, threads
+from flockrl.errors import BadInput
+from flockrl.learn.evaluate import ControllerResult, evaluate, measure
+from flockrl.learn.experts import EXPERTS, Expert
+from flockrl.sim.comms import bytes_per_packet
+
+
+def score(run, name: str, policy, archive=None) -> dict:
+    """The final test of ``run`` (a :class:`~flockrl.app.factory.Run`): ``policy`` (called
+    ``name``) and the baselines on the same test flocks; results.json and plots written, the
+    table printed. With an ``archive``, every test episode of every controller is recorded
+    (source ``eval/<name>``)."""
+    from flockrl.archive import Recorder
+
+    e = run.cfg.eval
+    controllers = {name: policy}
+    for baseline in e.baselines:
+        if baseline != name:
+            controllers[baseline] = EXPERTS[baseline]()
+    steps = run.test_scenario.config.max_steps
+    snapshot_steps = tuple(sorted({min(n, steps) for n in e.snapshot_steps}))  # beyond the end: the last step
+
+    def recorder(controller: str) -> Recorder:
+        return Recorder(
+            archive,
+            run.test_scenario,
+            source=f"eval/{controller}",
+            policy=controller,
+            label_key=run.expert_cls.label_key,
+            aggregation=controllers[controller].aggregation,
+            episode_steps=steps,
+            expert_acts=isinstance(controllers[controller], Expert),
+        )
+
+    outcome = evaluate(
+        controllers,
+        lambda aggregation: run.env(
+            e.episodes, aggregation, seed=e.seed, test=True, flock_steps=e.episodes * steps * len(controllers)
+        ),
+        steps,
+        e.seed,
+        snapshot_steps,
+        recorder if archive is not None else None,
+        hook=threads.apply,  # the cores the machine has free now, where the policy is on
+    )
+    for controller, result in outcome.items():
+        _check_costs(run, controller, result.costs)
+    made = summary(
+        outcome,
+        policy={"name": name, **policy.aggregation.as_dict()},
+        packet=bytes_per_packet(policy.aggregation.K),
+        validation=_validation(run, name, policy) if e.validation_episodes else None,
+        **protocol_of(run),
+    )
+    write(run.out, made)
+    if e.plots:
+        draw(run.out, outcome, made, name)
+    print_table(made)
+    return made
+
+
+def _validation(run, name: str, policy) -> dict:
+    """The controller under test on the validation flocks (``eval.validation_episodes`` of
+    ``eval.validation_seed``, the test's scenario): results.json's ``validation``."""
+    e, steps = run.cfg.eval, run.test_scenario.config.max_steps
+    env = run.env(
+        e.validation_episodes,
+        policy.aggregation,
+        seed=e.validation_seed,
+        test=True,
+        flock_steps=e.validation_episodes * steps,
+    )
+    threads.apply()
+    outcome = measure(env, policy, steps, e.validation_seed, snapshot_steps=())
+    _check_costs(run, name, outcome.costs)
+    result = outcome.summary()
+    return {
+        "episodes": e.validation_episodes,
+        "seed": e.validation_seed,
+        "steps": steps,
+        "controllers": {name: {k: result[k] for k in ("cost_mean", "cost_std", "costs", "seconds")}},
+    }
+
+
+def _check_costs(run, controller: str, costs: torch.Tensor) -> None:
+    if not torch.isfinite(costs).all():
+        s = run.test_scenario.config
+        raise BadInput(
+            f"the evaluation's cost of {controller} is not finite ({costs.tolist()[:4]}): the velocity variance "
+            f"overflowed float32; lower scenario.v_init, scenario.u_max or scenario.dt (now dt={s.dt:g}, "
+            f"u_max={s.u_max:g})"
+        )
+
+
+def protocol_of(run) -> dict:
+    """What ``run``'s evaluation measures on, and what its controller was trained under: the
+    ``scenario``, ``eval``, ``comms`` and ``training`` entries of results.json."""
+    e, test = run.cfg.eval, run.test_scenario.config
+    if run.checkpoint is not None:
+        path, data = run.checkpoint
+        training = protocol.training(data["config"], str(path))
+    elif run.cfg.policy.name == "gnn":  # flockrl-train's own
+        training = protocol.training(run.config_dict(), str(run.out / checkpoint.NAME))
+    else:  # an expert alone
+        training = None
+    return {
+        "scenario": dataclasses.asdict(test),
+        "eval": {"episodes": e.episodes, "steps": test.max_steps, "seed": e.seed},
+        "comms": dataclasses.asdict(run.cfg.comms),
+        "training": training,
+    }
 
 
 def summary(

@@ -1,21 +1,21 @@
 """Torch's thread count: every idle core while the machine is quiet, one thread while it is not.
 
-Measured on the 2-core machine flockrl is developed on (``benchmarks/bench_dagger.py``; the README's
-"Speed and threads" has the figures): with torch's defaults (a thread per core; OpenMP threads that spin
-for a while after each parallel region) collection and updates are fastest on a quiet machine,
-and collapse, 8 to 40 times slower, beside one other busy process: each of the many small
-parallel regions waits for its preempted thread, and the spinning thread takes the core the main
-thread needs. One thread is steady under load, but 1.2 to 1.4 times slower when alone. OpenMP's
-other waits (``OMP_WAIT_POLICY=PASSIVE``, ``GOMP_SPINCOUNT=1000``) are 1.5 to 2 times slower
-alone (waking a sleeping thread costs more than these regions), so OpenMP is left as it is.
+Collection and updates are many small parallel regions. With torch's defaults (a thread per
+core; OpenMP threads that spin for a while after each region) they are fastest on a quiet
+machine and collapse beside one other busy process: each region waits for its preempted thread,
+and the spinning thread takes the core the main thread needs. One thread is steady under load
+but slower alone; OpenMP's other waits (``OMP_WAIT_POLICY=PASSIVE``) are slower still alone, so
+OpenMP is left as it is (``benchmarks/bench_dagger.py`` measures the settings side by side; the
+README's "Speed and threads" has the figures).
 
 So by default :func:`apply` gives torch the cores the rest of the machine left idle over the
 last quarter second or more (at least one; at the first look, the cores not claimed by threads
-ready to run): all of them on a quiet machine, one beside a busy process.
-``ImitationLearner.update`` calls it before and while it updates and once more after (which sets
-the next round's collection); :func:`configure` (``flockrl.app.factory.configure_torch``) calls it first.
-Kernels compiled by inductor read the count when they run (``cpp.dynamic_threads``) instead of
-keeping the one they were compiled with. ``configure(threads=N)`` fixes N threads instead.
+ready to run): all of them on a quiet machine, one beside a busy process. The apps hand it as
+the ``hook`` of the learner (called every few updates and after the last, which sets the next
+round's collection) and of the evaluation (before each controller); :func:`configure`
+(``flockrl.app.machine.setup``) calls it first. Kernels compiled by inductor read the count when
+they run (``cpp.dynamic_threads``) instead of keeping the one they were compiled with.
+``configure(threads=N)`` fixes N threads instead.
 """
 
 from __future__ import annotations

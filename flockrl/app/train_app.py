@@ -1,17 +1,17 @@
-"""The training loop of flockrl-train, top to bottom (in the manner of TorchRL's
-sota-implementations): build the policy, learner and collector, then one ``for batch in
-collector`` loop that adds, updates, logs, evaluates and checkpoints; then the evaluation.
+"""flockrl-train, top to bottom (in the manner of TorchRL's sota-implementations): decide how the
+run starts in its directory, build the policy, learner and collector, then one ``for batch in
+collector`` loop that adds, updates, logs, evaluates and checkpoints; then the final test.
 
 Every round writes one line to ``metrics.jsonl`` (beta, loss, the expert's share, the training
 cost, buffer size, timings, the quick evaluation's cost when one ran); a checkpoint (see
-:mod:`flockrl.app.checkpoint`) is committed every ``trainer.checkpoint_every`` episodes, at the end,
+:mod:`flockrl.app.resume`) is committed every ``trainer.checkpoint_every`` episodes, at the end,
 and when the run is asked to stop.
 
-A run continues where it stands (see :mod:`flockrl.app.rundir`): rerun into its directory, it
-resumes from its checkpoint and its result is the uninterrupted run's, bit for bit at a fixed
-thread count (weights, metrics but their timings, archived episodes). SIGTERM (Slurm's
-preemption, ``kill``) and Ctrl-C end the round in flight, commit a checkpoint, close the archive
-and exit with one line; a second one stops at once.
+A run continues where it stands: rerun into its directory, it resumes from its checkpoint and
+its result is the uninterrupted run's, bit for bit at a fixed thread count (weights, metrics but
+their timings, archived episodes). SIGTERM (Slurm's preemption, ``kill``) and Ctrl-C end the
+round in flight, commit a checkpoint, close the archive and exit with one line; a second one
+stops at once.
 """
 
 from __future__ import annotations
@@ -19,63 +19,48 @@ from __future__ import annotations
 import json
 import math
 import sys
-import time
-from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
-from flockrl.app import checkpoint, loggers, results, rundir
+from flockrl.app import checkpoint, loggers, memory, results, resume, rundir
 from flockrl.app.factory import Run
-from flockrl.app.memory import check_run
+from flockrl.app.signals import Stop, StopSignals
 from flockrl.errors import BadInput
 from flockrl.keys import BETA, EXPERT_ACTED, HISTORY, REWARD
-from flockrl.learn.evaluate import evaluate_controller
+from flockrl.learn.evaluate import measure
 
 
-def train(run: Run) -> dict:
+def main(run: Run) -> dict:
     out = run.out
-    with rundir.lock(out), rundir.StopSignals() as stop:
-        start = rundir.start_training(out, run.config_dict())
+    with rundir.lock(out), StopSignals() as stop:
+        start = resume.start_training(out, run.config_dict())
         if start.done:
             print(f"flockrl: {out} holds this run complete ({start.episode} episodes, {rundir.RESULTS}): nothing to do")
             return json.loads((out / rundir.RESULTS).read_text())
         try:
-            return _train(run, start, stop)
-        except rundir.Stop as stopped:
-            name = stopped.args[0]
-            where = _last_checkpoint(out)
-            print(f"flockrl: stopped by {name}; {where}; run the same command again to continue", file=sys.stderr)
+            return train(run, start, stop)
+        except Stop as stopped:
+            where = resume.last_checkpoint(out)
+            print(
+                f"flockrl: stopped by {stopped.args[0]}; {where}; run the same command again to continue",
+                file=sys.stderr,
+            )
             raise SystemExit(128 + stopped.signum) from None
 
 
-def _last_checkpoint(out: Path) -> str:
-    """What a failure or a stop leaves: the last committed checkpoint, said truthfully."""
-    path = out / checkpoint.NAME
-    if not path.is_file():
-        return "no checkpoint of this run was written yet"
-    try:
-        episode = torch.load(path, map_location="cpu", weights_only=True)["episode"]
-    except Exception:  # noqa: BLE001 - what it says then is only that the file is there
-        return f"the last checkpoint is {path}"
-    return f"the last complete checkpoint, {path} at episode {episode}, is intact"
-
-
-def _train(run: Run, start: rundir.Continuation, stop: rundir.StopSignals) -> dict:
+def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
     cfg, out = run.cfg, run.out
     t = cfg.trainer
     policy = run.gnn()
-    check_run(run, "train", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
+    memory.check_run(run, "train", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
     learner = run.learner(policy)
-    replay = checkpoint.ReplayLog(out, t.buffer_capacity)
-    quick_evaluations = t.episodes // t.eval_every + 1
     quick_env = run.env(
         t.eval_episodes,
         policy.aggregation,
         seed=cfg.eval.seed,
-        flock_steps=t.eval_episodes * run.scenario.config.max_steps * quick_evaluations,
+        flock_steps=t.eval_episodes * run.scenario.config.max_steps * (t.episodes // t.eval_every + 1),
     )
-    data, elapsed = start.data, 0.0
     if start.here:
         rundir.continue_metrics(out, start.episode)
     with (
@@ -83,31 +68,23 @@ def _train(run: Run, start: rundir.Continuation, stop: rundir.StopSignals) -> di
         run.tracking() as tracker,
     ):
         collector = run.collector(policy, archive)
-        if data is not None:
-            restore(run, data, start.source, policy, learner, collector, replay)
-            elapsed = data["elapsed_s"]
+        replay = checkpoint.ReplayLog(out, t.buffer_capacity)
+        state = resume.TrainingState(out, run.config_dict(), policy, learner, collector, replay)
+        if start.data is not None:
+            state.restore(start)
         bar = tqdm(total=collector.total_episodes, initial=collector.episodes, desc="training", unit="ep")
-        clock = time.perf_counter() - elapsed
-        round_start = time.perf_counter()
         eval_cost, saved_at = math.nan, collector.episodes
-
-        def save() -> None:
-            state = {"learner": learner.state_dict(), "torch_rng": torch.get_rng_state()}
-            state["collector"] = None if getattr(collector, "remote", False) else collector.state_dict()
-            state["elapsed_s"] = time.perf_counter() - clock
-            last = _last_checkpoint(out)
-            checkpoint.save(out, policy, run.config_dict(), collector.episodes, replay, last, **state)
-
         with open(out / rundir.METRICS, "a") as metrics:
             stop.deferred = True
+            round_start = state.elapsed
             for batch in collector:
-                collect_s = time.perf_counter() - round_start
+                collect_s = state.elapsed - round_start
                 episode, B = collector.episodes, batch.batch_size[0]
                 steps = batch.select(HISTORY, run.expert_cls.label_key).reshape(-1)
                 check_finite(run, steps, episode - B, episode)
                 learner.add(steps)
-                replay.append(episode, steps, _last_checkpoint(out))
-                update_start = time.perf_counter()
+                replay.append(episode, steps, resume.last_checkpoint(out))
+                update_start = state.elapsed
                 loss = learner.update(t.updates_per_episode * B)
                 check_loss(run, loss, episode)
                 row = {
@@ -118,37 +95,35 @@ def _train(run: Run, start: rundir.Continuation, stop: rundir.StopSignals) -> di
                     "train_cost": float(-batch["next"][REWARD][..., 0, 0].sum(-1).mean()),
                     "buffer_steps": len(learner.buffer),
                     "collect_s": collect_s,
-                    "update_s": time.perf_counter() - update_start,
+                    "update_s": state.elapsed - update_start,
                 }
                 last = episode == collector.total_episodes
                 if episode % t.eval_every < B or last:
-                    quick = evaluate_controller(
-                        quick_env, policy, quick_env.max_steps, cfg.eval.seed, snapshot_steps=()
-                    )
+                    quick = measure(quick_env, policy, quick_env.max_steps, cfg.eval.seed, snapshot_steps=())
                     eval_cost = row["eval_cost"] = float(quick.costs.mean())
                     row["eval_s"] = quick.seconds
-                row["elapsed_s"] = time.perf_counter() - clock
+                row["elapsed_s"] = state.elapsed
                 metrics.write(json.dumps(row, allow_nan=False) + "\n")
                 metrics.flush()
                 loggers.log_round(tracker, row)
                 bar.update(episode - bar.n)
                 bar.set_postfix(beta=f"{row['beta']:.3f}", loss=f"{loss:.3g}", eval_cost=f"{eval_cost:.4g}")
                 if episode % t.checkpoint_every < B or last or stop.received:
-                    save()
+                    state.save()
                     saved_at = episode
                 if stop.received:
                     break
-                round_start = time.perf_counter()
+                round_start = state.elapsed
             stop.deferred = False
         bar.close()
         if saved_at != collector.episodes:  # nothing was collected after the resumed checkpoint
-            save()
+            state.save()
         collector.shutdown()
         if stop.received:
-            raise rundir.Stop(stop.received)
-        train_seconds = time.perf_counter() - clock
+            raise Stop(stop.received)
+        train_seconds = state.elapsed
         print(f"trained in {train_seconds:.1f} s; checkpoint: {out / checkpoint.NAME}")
-        summary = run.evaluate("gnn", policy, archive)
+        summary = results.score(run, "gnn", policy, archive)
         loggers.log_evaluation(tracker, summary, step=collector.episodes)
     summary["train_seconds"] = train_seconds
     results.write(out, summary)
@@ -174,16 +149,3 @@ def check_loss(run: Run, loss: float, episode: int) -> None:
             f"the training loss became {loss} at episode {episode}: the weights diverged; trainer.lr={lr} is too "
             f"large for these batches (try trainer.lr={lr / 10:g})"
         )
-
-
-def restore(run: Run, data: dict, source: Path, policy, learner, collector, replay) -> None:
-    """Continue from a loaded checkpoint: weights, optimizer (at the config's learning rate and schedule),
-    collector (schedule, random streams, pending flocks), torch's random stream and the buffer."""
-    kind, now = data["config"]["collector"]["name"], run.cfg.collector.name
-    if kind != now:
-        raise BadInput(f"the checkpoint {source} continues a collector={kind} run, not collector={now}")
-    policy.load_state_dict(checkpoint.policy_from(data, source).state_dict())
-    learner.load_state_dict(data["learner"])  # at the config's lr and schedule: they may change
-    collector.load_state_dict(data["collector"])
-    replay.load(data["replay"], source, lambda steps: learner.add(steps, observe=False))  # seen before
-    torch.set_rng_state(data["torch_rng"])

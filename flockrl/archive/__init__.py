@@ -22,7 +22,7 @@ episode), and for Foxglove ``/flockrl/agents`` (``foxglove.PointCloud``: x, y, s
 from flockrl.archive.check import archive_info, validate_archive
 from flockrl.archive.reader import ArchiveDamageWarning, iter_episodes, load_into_buffer, read_archive
 from flockrl.archive.recorder import Recorder
-from flockrl.archive.scan import CorruptArchive
+from flockrl.archive.records import CorruptArchive
 from flockrl.archive.writer import ArchiveWriter
 
 __all__ = [

@@ -17,7 +17,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_protobuf.decoder import DecoderFactory
 
 from flockrl.archive.reader import EpisodeReport, Filters, archive_files, file_episodes
-from flockrl.archive.scan import CorruptArchive, ScanReport, data_section_crc_checks
+from flockrl.archive.records import CorruptArchive
+from flockrl.archive.scan import ScanReport, data_section_crc_checks
 
 
 @dataclass

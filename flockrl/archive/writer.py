@@ -1,6 +1,6 @@
 """The archive file being written: its channels, metadata, the config attachment, the timeline.
 
-:meth:`ArchiveWriter.recorder` gives a :class:`~flockrl.archive.recorder.Recorder`, the TorchRL
+:class:`~flockrl.archive.recorder.Recorder` (``Recorder(writer, scenario, ...)``) is the TorchRL
 way in: a collector ``postproc`` that writes every step it sees (see that module); the Foxglove
 messages are encoded in :mod:`flockrl.archive.foxglove`.
 
@@ -34,9 +34,7 @@ from mcap_protobuf.schema import register_schema as register_protobuf_schema
 
 from flockrl.archive import schemas
 from flockrl.archive.foxglove import FOXGLOVE_MESSAGES
-from flockrl.archive.recorder import Recorder
 from flockrl.errors import BadInput
-from flockrl.sim.scenario import Scenario
 
 TOPIC_SETS = {"all": schemas.TRAINING_TOPICS + schemas.VIEW_TOPICS, "training": schemas.TRAINING_TOPICS}
 #: Chunks close at this size (and at every episode's end): bounds what the writer holds in memory.
@@ -167,10 +165,6 @@ class ArchiveWriter:
                 encoding = MessageEncoding.Protobuf
             channels[topic] = self._mcap.register_channel(topic, encoding, sid)
         return channels
-
-    def recorder(self, scenario: Scenario, **kwargs) -> Recorder:
-        """A collector post-processing step recording into this archive; see :class:`Recorder`."""
-        return Recorder(self, scenario, **kwargs)
 
     # ----------------------------------------------------------- used by the recorders
     def new_episode(self, steps: int, tick_ns: int, source: str) -> Episode:

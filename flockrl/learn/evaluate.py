@@ -2,8 +2,9 @@
 
 For each controller the env is re-seeded with the same evaluation seed, so every controller
 starts from the same initial flocks (and, with a stochastic dt, sees the same sequence of step
-lengths). Rollouts go through TorchRL's Collector in chunks, so memory stays bounded and any
-collector post-processing (the MCAP recorder, for one) attaches the usual way.
+lengths). The flights are collected through :class:`~flockrl.learn.rollout.FlockRollout` (any
+other env: :class:`~flockrl.learn.env_rollout.EnvRollout`) in chunks of whole steps, so that
+memory stays bounded; a ``postproc`` (the MCAP recorder, for one) sees every chunk.
 
 The measures per test episode and step (the paper's Fig. 2) are :mod:`flockrl.sim.measures`'s.
 """
@@ -15,13 +16,17 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from torch import Tensor
-from torchrl.collectors import Collector
 
-from flockrl.app import threads
-from flockrl.app.memory import chunk_steps
 from flockrl.keys import Aggregation
+from flockrl.learn.env_rollout import EnvRollout
+from flockrl.learn.rollout import FlockRollout
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.measures import FlightMeasures
+
+#: An evaluation collects at most about this many bytes of steps at a time, in chunks of at most
+#: CHUNK_STEPS steps (whole steps dividing the episode).
+CHUNK_BYTES = 128 * 1024**2
+CHUNK_STEPS = 100
 
 
 @dataclass
@@ -45,27 +50,34 @@ class ControllerResult:
         }
 
 
-def evaluate_controller(
+def bytes_per_agent_step(K: int) -> int:
+    """One agent's share of one collected step: the state and ``next`` (position, velocity,
+    features, history of K x 6, both experts), the action and the reward, float32."""
+    return 4 * (31 + 12 * K)
+
+
+def chunk_steps(n_flocks: int, n_agents: int, K: int, steps: int) -> int:
+    """Steps per evaluation chunk: a divisor of ``steps`` (whole episodes), at most
+    ``CHUNK_STEPS`` and about ``CHUNK_BYTES`` of collected data."""
+    fit = CHUNK_BYTES // max(1, n_flocks * n_agents * bytes_per_agent_step(K))
+    limit = max(1, min(CHUNK_STEPS, steps, fit))
+    return max(d for d in range(1, limit + 1) if steps % d == 0)
+
+
+def measure(
     env: FlockingEnv, policy, steps: int, seed: int, snapshot_steps=(0, 300), postproc=None
 ) -> ControllerResult:
     """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed``."""
     env.set_seed(seed)
-    threads.apply()  # the cores the machine has free now (flockrl.app.threads), where the policy is on
     start = time.perf_counter()
     B = env.batch_size[0]
     chunk = chunk_steps(B, env.n_agents, env.aggregation.K, steps)
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=B * chunk,
-        total_frames=B * steps,
-        postproc=postproc,
-        auto_register_policy_transforms=False,
-    )
+    fast = FlockRollout.unsupported(env, policy, chunk) is None and steps <= env.max_steps
+    rollout = FlockRollout(env, policy) if fast else EnvRollout(env, policy)
     measures = FlightMeasures(B, snapshot_steps, env.radius)
-    for batch in collector:
-        measures.add(batch)
-    collector.shutdown()
+    for _ in range(steps // chunk):
+        batch = rollout.collect(chunk)
+        measures.add(batch if postproc is None else postproc(batch))
     return ControllerResult(
         measures.costs,
         measures.velocity_difference,
@@ -82,11 +94,13 @@ def evaluate(
     seed: int,
     snapshot_steps=(0, 300),
     postproc_for=None,
+    hook: Callable[[], object] | None = None,
 ) -> dict[str, ControllerResult]:
     """Evaluate ``{name: policy}`` on the same flocks; ``make_env(policy.aggregation)`` builds the
     test env for what a policy observes (one env per distinct aggregation).
 
-    ``postproc_for(name)`` may give a collector post-processing step per controller.
+    ``postproc_for(name)`` may give a collector post-processing step per controller; ``hook()`` is
+    called before each controller (flockrl's apps set torch's thread count there).
     """
     results = {}
     envs: dict[Aggregation, FlockingEnv] = {}
@@ -94,6 +108,8 @@ def evaluate(
         aggregation = policy.aggregation
         if aggregation not in envs:
             envs[aggregation] = make_env(aggregation)
+        if hook is not None:
+            hook()
         post = postproc_for(name) if postproc_for is not None else None
-        results[name] = evaluate_controller(envs[aggregation], policy, steps, seed, snapshot_steps, post)
+        results[name] = measure(envs[aggregation], policy, steps, seed, snapshot_steps, post)
     return results

@@ -17,9 +17,10 @@ from torchrl.modules import MLP
 
 from flockrl.errors import BadInput, require
 from flockrl.keys import ACTION, HISTORY, N_FEATURES, Aggregation
+from flockrl.options import ACTIVATIONS, INPUT_NORMS
 
-ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
-INPUT_NORMS = ("none", "running", "symlog")
+#: The activation modules, in the order of flockrl.options.ACTIVATIONS.
+ACTIVATION_CLASSES = dict(zip(ACTIVATIONS, (nn.Tanh, nn.ReLU, nn.ELU, nn.GELU, nn.SiLU), strict=True))
 
 
 class RunningNorm(nn.Module):
@@ -69,7 +70,7 @@ class AggregationGNN(TensorDictModuleBase):
     Args:
         K: slots of the aggregation sequence it expects (K - 1 neighbour exchanges).
         hidden: widths of the hidden layers (the paper: two of 32).
-        activation: one of :data:`ACTIVATIONS` (the paper: tanh).
+        activation: one of :data:`flockrl.options.ACTIVATIONS` (the paper: tanh).
         shift: the graph shift operator the env builds its history with (``"mean"``, ``"sum"``).
         input_norm: what is done to z_i before the MLP (the paper: ``"none"``): ``"running"``
             standardizes each input with the statistics of the training data (:class:`RunningNorm`,
@@ -89,7 +90,7 @@ class AggregationGNN(TensorDictModuleBase):
     ):
         super().__init__()
         self.aggregation = Aggregation(K=K, shift=shift)
-        require(activation in ACTIVATIONS, "activation", activation, f"one of {sorted(ACTIVATIONS)}")
+        require(activation in ACTIVATIONS, "activation", activation, f"one of {ACTIVATIONS}")
         hidden = list(hidden)
         require(all(isinstance(h, int) and h >= 1 for h in hidden), "hidden", hidden, "a list of layer widths >= 1")
         require(input_norm in INPUT_NORMS, "input_norm", input_norm, f"one of {INPUT_NORMS}")
@@ -103,7 +104,7 @@ class AggregationGNN(TensorDictModuleBase):
             in_features=n_inputs,
             out_features=n_actions,
             num_cells=self.hidden,
-            activation_class=ACTIVATIONS[activation],
+            activation_class=ACTIVATION_CLASSES[activation],
         )
 
     @property

@@ -1,18 +1,23 @@
-"""DAgger batches of a FlockingEnv without per-step overhead: bit for bit TorchRL's Collector's.
+"""Rollouts of a FlockingEnv without per-step TensorDict plumbing: DAgger's rounds and the
+evaluations both collect through :class:`FlockRollout`.
 
-Through TorchRL's Collector every step assembles TensorDicts (the env's output, ``step_mdp``, the
-carrier, the copies each policy is handed) around the flocking math; at one flock of 100 agents
-that plumbing costs several times the math. :class:`FlockRollout` collects the same batch from a
-bare :class:`~flockrl.sim.env.FlockingEnv` when the batch is whole episodes (rows of T = the env's
-episode length, from a reset): per step it calls the mixture on a small TensorDict of just the
-keys its policies read and the env's pure step, :meth:`~flockrl.sim.env.FlockingEnv.transition`
-(compiled with the env), and keeps the step's tensors; after the last step each entry is
-stacked once into ``[B, T + 1]`` (the observations after step t are both the ``"next"`` of step
-t and the root of step t + 1: one tensor, two views) and :meth:`FlockingEnv._output` assembles
-the batch's TensorDict once. The random streams are drawn in the same order as through the
-Collector (the mixture's coins, the env's dt, its resets), and the carrier left for the next
-batch and TorchRL's trajectory ids are the same, so the batches are the Collector's bit for bit
-(``tests/test_collector.py`` checks it on several scenarios).
+Through TorchRL's per-step plumbing every step assembles TensorDicts (the env's output,
+``step_mdp``, the carrier, the copies each policy is handed) around the flocking math; at one
+flock of 100 agents that costs several times the math. :class:`FlockRollout` steps a bare
+:class:`~flockrl.sim.env.FlockingEnv` through its pure step,
+:meth:`~flockrl.sim.env.FlockingEnv.transition` (compiled with the env), handing the policy a small
+TensorDict of the keys it reads; after the last step each entry is stacked once into
+``[B, T + 1]`` (the observations after step t are both the ``"next"`` of step t and the root of
+step t + 1: one tensor, two views) and :meth:`FlockingEnv._output` assembles the batch.
+
+The batch is what TorchRL's Collector yields for the same env and policy, bit for bit: the same
+keys and layout, trajectory ids under ``("collector", "traj_ids")``, the random streams drawn in
+the same order (the policy's, the env's dt, its resets). The rollout owns what carries over from
+one batch to the next, its carrier (the flocks' state and observations where the last batch
+ended) and its trajectory counter, and :meth:`state_dict` saves them with the env's random
+streams, so a resumed rollout continues bit for bit. Every flock of the env is at the same step
+(they start together and are truncated together), so a batch of T steps lies within an episode
+when T divides the episode length; after the episode's last step the flocks are reset.
 """
 
 from __future__ import annotations
@@ -21,10 +26,10 @@ from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.collectors import Collector
 
-from flockrl.keys import DT, GROUP, STATE, STEP_COUNT
-from flockrl.learn.dagger import TRAJ_IDS, MixturePolicy
+from flockrl.errors import BadInput
+from flockrl.keys import DT, GROUP, STATE, STEP_COUNT, TRAJ_IDS
+from flockrl.learn.mixture import MixturePolicy
 from flockrl.sim.env import OBSERVED, FlockingEnv
 
 #: What a policy may read, as a function of the step's (carried, observed, flock, dt, trajectories).
@@ -32,7 +37,7 @@ Source = Callable[[dict, dict, dict, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def _source(key, env: FlockingEnv) -> Source | None:
-    """Where the fast rollout finds the entry ``key`` of the tensordict a policy sees (None: nowhere)."""
+    """Where the rollout finds the entry ``key`` of the tensordict a policy sees (None: nowhere)."""
     if key == TRAJ_IDS:
         return lambda carried, observed, flock, dt, trajectories: trajectories
     if key == STEP_COUNT:
@@ -48,62 +53,87 @@ def _source(key, env: FlockingEnv) -> Source | None:
     return None
 
 
-class FlockRollout:
-    """Collects :class:`~flockrl.learn.dagger.DAggerCollector`'s batches of a bare FlockingEnv; see the
-    module docstring. It shares the Collector's carrier and trajectory pool, so batches of either
-    path follow one another."""
+def _policy_reads(policy) -> list:
+    """The keys a policy reads: a mixture's are its two policies' (it hands each a view)."""
+    if isinstance(policy, MixturePolicy):
+        return sorted(set(policy.expert.in_keys) | set(policy.learner.in_keys), key=str)
+    return list(policy.in_keys)
 
-    def __init__(self, env: FlockingEnv, mixture: MixturePolicy, collector: Collector, steps: int):
-        self.env, self.mixture, self.collector, self.steps = env, mixture, collector, steps
-        reads = sorted(set(mixture.expert.in_keys) | set(mixture.learner.in_keys), key=str)
-        self.inputs = [(key, _source(key, env)) for key in reads]
+
+class FlockRollout:
+    """Batches ``[B, T]`` of ``env`` under ``policy`` (any TensorDict module: a mixture, the GNN,
+    an expert); see the module docstring. It resets the env when it is made."""
+
+    def __init__(self, env: FlockingEnv, policy):
+        why_not = self.unsupported(env, policy)
+        if why_not is not None:
+            raise BadInput(f"FlockRollout cannot run this: {why_not}")
+        self.env, self.policy = env, policy
+        self.inputs = [(key, _source(key, env)) for key in _policy_reads(policy)]
+        self.out_keys = list(policy.out_keys)
+        self.next_trajectory = 0
+        self.carrier = self._reset()
 
     @staticmethod
-    def unsupported(env, mixture: MixturePolicy, steps: int) -> str | None:
-        """Why the fast rollout cannot collect these batches, or None when it can."""
+    def unsupported(env, policy, steps: int | None = None) -> str | None:
+        """Why the rollout cannot collect batches of ``steps`` steps here, or None when it can."""
         if type(env) is not FlockingEnv:
             return f"the env is a {type(env).__name__}, not a bare FlockingEnv"
-        if steps != env.max_steps:
-            return f"episode_length={steps} is not the env's episode length, {env.max_steps}"
-        unknown = [key for key in mixture.in_keys if _source(key, env) is None]
+        if steps is not None and env.max_steps % steps:
+            return f"batches of {steps} steps do not divide the env's episodes of {env.max_steps}"
+        unknown = [key for key in _policy_reads(policy) if _source(key, env) is None]
         if unknown:
-            return f"the policies read {unknown}, which the fast rollout does not hand them"
-        if mixture.action_key in mixture.in_keys:
-            return f"a policy reads the action {mixture.action_key}, which the other one writes"
+            return f"the policy reads {unknown}, which the fast rollout does not hand it"
+        action = env.action_key
+        if action in _policy_reads(policy):
+            return f"the policy reads the action {action}, which it writes"
         return None
 
-    def starts_here(self) -> bool:
-        """Whether the next batch starts with every env at the start of an episode."""
-        return not self.collector._carrier[STEP_COUNT].any()
+    def _reset(self) -> TensorDictBase:
+        """New flocks, on new trajectories (TorchRL's numbering: env order)."""
+        carrier = self.env.reset()
+        B = self.env.batch_size[0]
+        ids = torch.arange(self.next_trajectory, self.next_trajectory + B, device=carrier.device)
+        self.next_trajectory += B
+        carrier.set(TRAJ_IDS, ids)
+        return carrier
+
+    def _act(self, policy_input: TensorDict) -> list[torch.Tensor]:
+        """The policy's outputs, in ``out_keys`` order (a mixture runs the learner only where it acts)."""
+        policy = self.policy
+        if isinstance(policy, MixturePolicy):
+            key = policy.action_key
+            return policy.act(
+                policy_input.batch_size,
+                lambda: policy.expert(policy_input).get(key),
+                lambda: policy.learner(policy_input).get(key),
+            )
+        out = policy(policy_input)
+        return [out.get(key) for key in self.out_keys]
 
     @torch.no_grad()
-    def collect(self) -> TensorDictBase:
-        env, mixture, T = self.env, self.mixture, self.steps
-        carrier = self.collector._carrier
-        state = carrier[STATE]
+    def collect(self, steps: int) -> TensorDictBase:
+        """The next ``steps`` steps of every flock (within one episode), as one TorchRL batch."""
+        env, T = self.env, steps
+        state = self.carrier[STATE]
         carried = {key: state[GROUP, key] for key in state[GROUP].keys()}
         flock = {key: state[key] for key in state.keys() if key != GROUP}
-        observed = {name: carrier[GROUP, name] for name in OBSERVED if name not in ("position", "velocity")}
-        dt, truncated = carrier[DT], carrier["truncated"]
-        trajectories = carrier[TRAJ_IDS]
+        observed = {name: self.carrier[GROUP, name] for name in OBSERVED if name not in ("position", "velocity")}
+        dt, truncated = self.carrier[DT], self.carrier["truncated"]
+        trajectories = self.carrier[TRAJ_IDS]
         B = trajectories.shape[0]
+        at = int(flock["step"][0])
+        if at + T > env.max_steps:
+            raise BadInput(f"steps={T} from step {at} run past the episodes of {env.max_steps} steps")
         frames = [(carried, observed, flock, dt, truncated)]  # the state before each step, and after the last
-        acted = []  # what the mixture wrote at each step
-        if mixture.schedule is not None:
-            mixture.begin_episodes(trajectories, torch.Size([B]))  # trajectories change at resets only
+        acted = []  # what the policy wrote at each step
+        if isinstance(self.policy, MixturePolicy) and self.policy.schedule is not None:
+            self.policy.begin_episodes(trajectories, torch.Size([B]))  # trajectories change at resets only
         policy_input = TensorDict(batch_size=[B])  # each policy reads its keys and writes the action
-        action_key = mixture.action_key
-
-        def expert_action():
-            return mixture.expert(policy_input).get(action_key)
-
-        def learner_action():
-            return mixture.learner(policy_input).get(action_key)
-
         for t in range(T):
             for name, source in self.inputs:
                 policy_input.set(name, source(carried, observed, flock, dt, trajectories))
-            acted.append(mixture.act(policy_input.batch_size, expert_action, learner_action))
+            acted.append(self._act(policy_input))
             # Every step of a batch has the first step's shapes, dtypes and devices: once that one
             # has passed (and compiled) the guards, the rest skips dynamo's guard evaluation.
             with torch.compiler.set_stance("default", skip_guard_eval_unsafe=t > 0):
@@ -117,23 +147,32 @@ class FlockRollout:
         trajectory = env._output(carried, observed, flock, dt, truncated)  # [B, T + 1]
         batch, after = trajectory[:, :T], trajectory[:, 1:]
         after.set((GROUP, "reward"), stack([frame[1]["reward"] for frame in frames[1:]]))
-        for k, key in enumerate(mixture.out_keys):
+        for k, key in enumerate(self.out_keys):
             batch.set(key, stack([step[k] for step in acted]))
         batch.set(TRAJ_IDS, trajectories.unsqueeze(1).expand(B, T).clone())
         batch.set("next", after)
-
-        # The Collector's carrier after the last step: the reset flocks, what the mixture wrote
-        # at the last step besides the env's own entries (step_mdp keeps it), the next trajectory ids.
-        following = env.reset()
-        for key, value in zip(mixture.out_keys, acted[-1]):
-            if key not in following.keys(True):
-                following.set(key, value)
-        following.set(TRAJ_IDS, self.collector._traj_pool.get_traj_and_increment(B, device=trajectories.device))
-        if carrier.device is None:
-            batch.clear_device_()
-            following.clear_device_()
-        self.collector._carrier = following
+        if at + T == env.max_steps:
+            self.carrier = self._reset()
+        else:
+            self.carrier = after[:, -1].clone()
+            self.carrier.set(TRAJ_IDS, trajectories)
         return batch
+
+    def state_dict(self) -> dict:
+        """The carrier, the trajectory counter and the env's state (random streams, module state)."""
+        return {
+            "carrier": self.carrier.to_dict(),
+            "next_trajectory": self.next_trajectory,
+            "env_streams": {"rng": self.env.rng.get_state(), "comms_rng": self.env.comms_rng.get_state()},
+            "env": self.env.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.carrier = self.carrier.update(state["carrier"])  # plain tensors into the carrier's layout
+        self.next_trajectory = state["next_trajectory"]
+        self.env.rng.set_state(state["env_streams"]["rng"])
+        self.env.comms_rng.set_state(state["env_streams"]["comms_rng"])
+        self.env.load_state_dict(state["env"])
 
 
 class _Stacker:

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from flockrl.keys import N_FEATURES, Aggregation
-from flockrl.sim.comms import Channel, link_uniform
+from flockrl.sim.channel import Channel, link_uniform
 
 
 class Agent:

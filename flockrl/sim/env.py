@@ -20,15 +20,13 @@ from torchrl.envs import EnvBase
 
 from flockrl.errors import BadInput, require
 from flockrl.keys import GROUP, N_FEATURES, Aggregation
-from flockrl.sim.comms import Channel, CommsConfig
-from flockrl.sim.delay import DelayLine
-from flockrl.sim.flocking import aggregate, flock_terms, global_expert_action, velocity_variance
-from flockrl.sim.neighbours import NeighbourList, find_pairs, resolve_backend
+from flockrl.sim.channel import Channel
+from flockrl.sim.comms import CommsConfig
+from flockrl.sim.diagnose import check_finite, check_observed, check_step
+from flockrl.sim.dynamics import FlockDynamics
+from flockrl.sim.neighbours import resolve_backend
 from flockrl.sim.scenario import Scenario, make_scenario
 
-#: The cell list's Verlet skin, as a fraction of the cut-off: larger means fewer rebuilds of the
-#: neighbour list but more candidate pairs per step.
-NEIGHBOUR_SKIN = 0.25
 #: What the agents observe of the state, besides the scenario's own state.
 OBSERVED = ("position", "velocity", "observation", "history", "expert_action", "local_expert_action")
 
@@ -44,9 +42,8 @@ class FlockingEnv(EnvBase):
             the policy's, ``policy.aggregation``.
         neighbours: neighbour back-end, ``"auto"``, ``"dense"`` or ``"cell_list"``.
         compile: TorchRL's constructor flag (``True`` or a dict of :meth:`compile` arguments):
-            ``torch.compile`` the dense transition (about 4x faster per step at N = 100 on CPU,
-            after a one-off compilation per shape of a few seconds with a warm inductor cache and
-            15-45 s without). The cell list does not compile.
+            ``torch.compile`` the dense transition, after a one-off compilation per shape
+            (``benchmarks/bench_env.py`` measures both). The cell list does not compile.
         comms: the radio between neighbours (:class:`~flockrl.sim.comms.CommsConfig`: loss, delay,
             failures); None is the ideal channel.
         device: where the flocks live. seed: the env's own random stream.
@@ -84,11 +81,9 @@ class FlockingEnv(EnvBase):
         self.aggregation = aggregation
         self.max_steps = cfg.max_steps
         self.backend = resolve_backend(neighbours, cfg.n_agents)
-        cutoff = max(self.radius, self.rho) / scenario.command_scale
-        self._neighbours = NeighbourList(cutoff, NEIGHBOUR_SKIN * cutoff) if self.backend == "cell_list" else None
         self.channel = None if comms is None else Channel(comms)
-        d = scenario.observation_delay
-        self.observation_delay = DelayLine(d) if d else None  # the true (position, velocity) d steps ago
+        self.dynamics = FlockDynamics(scenario, aggregation, self.backend, self.channel)
+        self.observation_delay = self.dynamics.observation_delay
         self._compiled_transition, self._compile_after = None, 0
         self.transitions = 0  # steps made so far (compile's warm-up counts them)
         self.rng = torch.Generator(device=self.device)
@@ -111,7 +106,7 @@ class FlockingEnv(EnvBase):
             # One graph per (B, N, K): a sweep builds a few envs per job (training, quick and full
             # evaluation), more than dynamo's default of 8 graphs per function before it gives up.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-            self._compiled_transition = torch.compile(self._transition, dynamic=False, **kwargs)
+            self._compiled_transition = torch.compile(self.dynamics.transition, dynamic=False, **kwargs)
             self._compile_after = self.transitions + (warmup or 0)
         return self
 
@@ -124,7 +119,7 @@ class FlockingEnv(EnvBase):
         self.transitions += 1
         if self._compiled_transition is not None and self.transitions > self._compile_after:
             return self._compiled_transition(*args)
-        return self._transition(*args)
+        return self.dynamics.transition(*args)
 
     def get_extra_state(self) -> dict:
         """The step count, in ``state_dict()``: a resumed env compiles where the first one did."""
@@ -203,91 +198,6 @@ class FlockingEnv(EnvBase):
         self.full_done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(), shape=(B,))
 
     # ------------------------------------------------------------------------- stepping
-    def _observe(self, state: dict[str, Tensor], step: Tensor, key: Tensor | None) -> tuple[dict, dict]:
-        """What the agents observe at the carried ``state`` (at ``step``, ``[B]``): features,
-        history and both experts, in the policy's units; and the carried entries that changed
-        (delay lines). ``state["history"]`` is the previous step's history (zeros at reset)."""
-        s = self.scenario
-        scale, K = s.command_scale, self.aggregation.K
-        radius, rho, u_max = self.radius / scale, self.rho / scale, s.config.u_max / scale
-        cutoff = max(radius, rho)
-        updates = {}
-        position, velocity = state["position"], state["velocity"]
-        if self.observation_delay is not None:  # the agents see the state of d steps ago
-            seen, updates["past_states"] = self.observation_delay.push(
-                state["past_states"], torch.cat([position, velocity], -1)
-            )
-            position, velocity = seen[..., 0:2], seen[..., 2:4]
-        position, velocity = position / scale, velocity / scale
-        messages = state["history"][..., : K - 1, :].flatten(-2) if K > 1 else None
-        pairs = find_pairs(position, cutoff, self.backend, self._neighbours)
-        if self.channel is None:
-            terms = flock_terms(pairs, velocity, radius, rho, u_max, messages)
-            global_action = terms.global_action
-        else:
-            global_action = global_expert_action(pairs, velocity, rho, u_max)
-            packet = torch.cat([position, velocity] + ([messages] if messages is not None else []), -1)
-            heard, radio = self.channel.transmit(
-                state,
-                key,
-                step,
-                packet,
-                pairs,
-                lambda senders: find_pairs(position, cutoff, self.backend, senders=senders),
-            )
-            updates |= radio
-            terms = flock_terms(
-                heard.pairs,
-                velocity,
-                radius,
-                rho,
-                u_max,
-                heard.messages,
-                heard.delivered,
-                heard.velocity,
-                with_global=False,
-            )
-        slots = [terms.features.unsqueeze(-2)]
-        if K > 1:
-            shifted = aggregate(terms.received, terms.degree, self.aggregation.shift)
-            slots.append(shifted.unflatten(-1, (K - 1, N_FEATURES)))
-        observed = {
-            "observation": terms.features,
-            "history": torch.cat(slots, -2),
-            "expert_action": global_action,
-            "local_expert_action": terms.local_action,
-        }
-        return observed, updates
-
-    def _transition(
-        self, state: dict[str, Tensor], action: Tensor, dt: Tensor, key: Tensor | None, step: Tensor
-    ) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
-        """One step as a pure function of tensors (compiled on request).
-
-        ``state`` holds the carried per-agent entries, ``step`` ``[B]`` counts the steps before
-        this one. Returns the new carried entries, the new observations (sharing tensors with
-        them) and whether the action and the new state are finite.
-        """
-        s = self.scenario
-        command = (action * s.command_scale).clamp(-s.config.u_max, s.config.u_max)
-        radio_obeys = None if self.channel is None else self.channel.obeys(state["fails"], step)
-        for obeys in (s.obeys_commands(state), radio_obeys):
-            if obeys is not None:  # leaders, crashed agents: their commands do nothing
-                command = command * obeys.unsqueeze(-1)
-        moved = s.move(state, command, dt)
-        carried = {**state, **moved}
-        observed, updates = self._observe(carried, step + 1, key)
-        carried |= updates
-        carried["history"] = observed["history"]
-        cost = velocity_variance(carried["velocity"])
-        observed["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
-        finite = torch.isfinite(action).all() & torch.isfinite(cost).all()
-        for name in ("position", "velocity"):
-            finite = finite & torch.isfinite(moved[name]).all()
-        for name in ("history", "expert_action", "local_expert_action"):
-            finite = finite & torch.isfinite(observed[name]).all()
-        return carried, observed, finite
-
     def _state_of(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = tensordict.get("state", None)
         if state is None:
@@ -321,8 +231,8 @@ class FlockingEnv(EnvBase):
         with torch.no_grad():  # one grad mode: a compiled step would recompile on the other
             carried, observed, finite = self._transition_step(carried, action, dt, key, step.squeeze(-1))
         if not finite:
-            self._check_finite("action", action=action)
-            self._check_step(carried, observed, int(step.max()) + 1)
+            check_finite("action", action=action)
+            check_step(self.scenario, carried, observed, int(step.max()) + 1)
         step = step + 1
         return carried, observed, {**flock, "step": step}, dt.unsqueeze(-1), step >= self.max_steps
 
@@ -350,57 +260,6 @@ class FlockingEnv(EnvBase):
             device=device,
         )
 
-    def _check_finite(self, what: str, because: str = "states and actions must be finite", **tensors: Tensor) -> None:
-        for name, value in tensors.items():
-            if not torch.isfinite(value).all():
-                bad = (~torch.isfinite(value)).flatten(1).any(-1).nonzero().flatten().tolist()
-                raise BadInput(f"non-finite {what} {name!r} in flock(s) {bad[:10]}: {because}")
-
-    def _settings(self) -> str:
-        """The scenario settings that make states and costs grow (what to lower when they overflow)."""
-        c = self.scenario.config
-        names = ["dt", "u_max"] + [n for n in ("v_init", "v_bias", "speed", "radial_gain") if hasattr(c, n)]
-        return ", ".join(f"scenario.{n}={getattr(c, n)!r}" for n in names if getattr(c, n) is not None)
-
-    def _coincident(self, position: Tensor) -> str | None:
-        """Where two agents of a flock share a position (the features divide by their distance)."""
-        if self.n_agents > 1024:
-            return None
-        itself = torch.eye(self.n_agents, dtype=torch.bool, device=position.device)
-        position = position.double()  # far-flung flocks overflow float32 distances, and would look coincident
-        d = torch.cdist(position, position).nan_to_num(nan=torch.inf).masked_fill(itself, torch.inf)
-        flock = int(d.flatten(1).min(-1).values.argmin())
-        nearest = d[flock]
-        if float(nearest.min()) > 1e-6 * self.radius:
-            return None
-        i, j = divmod(int(nearest.argmin()), self.n_agents)
-        return f"agents {i} and {j} of flock {flock} are at the same position ({float(nearest.min()):.3g} m apart)"
-
-    def _check_observed(self, observed: dict, position: Tensor, when: str) -> None:
-        """Observations and experts must be finite: say whether agents met, or what overflowed."""
-        names = ("observation", "history", "expert_action", "local_expert_action")
-        if all(bool(torch.isfinite(observed[name]).all()) for name in names):
-            return
-        # Beyond ~1e15 m float32 positions lose the metres between agents: that is an overflow, not a meeting.
-        met = self._coincident(position) if float(position.abs().max()) < 1e15 else None
-        because = (
-            f"{met} {when}: the features divide by their distance (a scenario must keep its agents apart)"
-            if met
-            else f"{when}, the flocks' state overflowed float32; lower {self._settings()}"
-        )
-        for name in names:
-            self._check_finite("observation", because, **{name: observed[name]})
-
-    def _check_step(self, carried: dict, observed: dict, step: int) -> None:
-        overflow = f"at step {step} the dynamics overflowed float32; lower {self._settings()}"
-        self._check_finite("state", overflow, position=carried["position"], velocity=carried["velocity"])
-        self._check_observed(observed, carried["position"], f"at step {step}")
-        self._check_finite(
-            "reward",
-            f"at step {step} the velocity variance overflowed float32; lower {self._settings()}",
-            reward=observed["reward"],
-        )
-
     # ---------------------------------------------------------------------------- reset
     def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool = False, **kwargs) -> TensorDictBase:
         B, N = self.batch_size[0], self.n_agents
@@ -413,7 +272,7 @@ class FlockingEnv(EnvBase):
             carried = {k: given[k] for k in ("position", "velocity", *self.scenario.extra_state)}
         else:
             carried = self.scenario.initial_state(n_new, self.rng, self.device)
-        self._check_finite("initial state", position=carried["position"], velocity=carried["velocity"])
+        check_finite("initial state", position=carried["position"], velocity=carried["velocity"])
         if tuple(carried["position"].shape) != (n_new, N, 2):
             raise BadInput(
                 f"scenario {self.scenario.name!r} gave positions of shape {tuple(carried['position'].shape)}, "
@@ -434,8 +293,8 @@ class FlockingEnv(EnvBase):
             carried |= channel_agent
             flock |= channel_flock
             key = flock["comms_key"].squeeze(-1)
-        observed, updates = self._observe(carried, step.squeeze(-1), key)
-        self._check_observed(observed, position, "at reset")
+        observed, updates = self.dynamics.observe(carried, step.squeeze(-1), key)
+        check_observed(self.scenario, observed, position, "at reset")
         carried |= updates
         carried["history"] = observed["history"]
         new = self._output(

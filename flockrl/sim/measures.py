@@ -21,7 +21,8 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from flockrl.keys import POSITION, REWARD, VELOCITY
-from flockrl.sim.neighbours import DENSE_MAX_AGENTS, CellStructure
+from flockrl.sim.cell_list import CellStructure
+from flockrl.sim.neighbours import DENSE_MAX_AGENTS
 
 #: The dense path compares the pairs of this many flocks' worth of N^2 at once.
 _DENSE_BLOCK = 1 << 22

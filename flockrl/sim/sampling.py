@@ -24,12 +24,13 @@ import torch
 from torch import Tensor
 
 from flockrl.errors import BadInput
-from flockrl.sim.neighbours import CellListPairs, find_pairs, pairs_within
+from flockrl.options import INIT_METHODS
+from flockrl.sim.cell_list import CellListPairs
+from flockrl.sim.neighbours import find_pairs, pairs_within
 
 #: Above this flock size ``method="auto"`` redraws offending agents instead of whole flocks: at
 #: N = 160 and R = 1 whole-flock acceptance is about 1 in 10^4, and it falls ~10x per 15 agents.
 WHOLE_FLOCK_MAX_AGENTS = 160
-METHODS = ("auto", "flock", "agent")
 
 # Candidate flocks examined per call: enough for a few thousand times the expected cost at
 # N = 150 (1 in 5,500), small enough to fail within seconds when the rule cannot be met.
@@ -164,8 +165,8 @@ def sample_flock_positions(
     ``max_tries`` bounds the work before a ValueError: candidate flocks for ``"flock"`` (default
     max(200,000, 50,000 per flock)), redraw rounds for ``"agent"`` (default 1,000).
     """
-    if method not in METHODS:
-        raise BadInput(f"init_method={method!r} is not one of {METHODS}")
+    if method not in INIT_METHODS:
+        raise BadInput(f"init_method={method!r} is not allowed: expected one of {INIT_METHODS}")
     if n_agents < 3:
         raise BadInput(f"n_agents={n_agents}: the random flock needs n_agents >= 3 (two neighbours each)")
     if method == "auto":

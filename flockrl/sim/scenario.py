@@ -14,7 +14,7 @@ A scenario decides, and only decides:
 The env does everything else: neighbours, features, experts, history, cost, specs, resets.
 
 Scenarios are found through the Python entry-point group ``flockrl.scenarios`` (name -> class;
-the registry and its config schema cache are in :mod:`flockrl.app.plugins`); the built-in ones in
+the registry and its config schema cache are in flockrl.sim.plugins and flockrl.app.schema_cache); the built-in ones in
 ``scenarios/`` are registered exactly that way, in flockrl's own ``pyproject.toml``.
 """
 
@@ -27,10 +27,9 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from flockrl.app.config import integer, number
-from flockrl.app.plugins import available_scenarios, load_plugin, scenario_entry_points
-from flockrl.errors import BadInput, PluginError, require
+from flockrl.errors import BadInput, PluginError, integer, number, require
 from flockrl.sim.flocking import point_mass_step
+from flockrl.sim.plugins import available_scenarios, load_plugin, scenario_entry_points
 
 __all__ = [
     "Scenario",

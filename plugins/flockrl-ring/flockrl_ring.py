@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from flockrl.app.config import number
+from flockrl.errors import number
 from flockrl.sim.scenario import MAX_LENGTH, MAX_SPEED, Scenario, ScenarioConfig
 
 

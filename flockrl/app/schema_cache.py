@@ -1,6 +1,5 @@
-"""The scenario plugins' registry: the entry points of ``flockrl.scenarios`` and each one's
-config schema, cached so that reading the apps' config (``--help``, tab completion, ``--cfg``)
-imports no plugin, and so no torch.
+"""The scenario plugins' config schemas, cached so that reading the apps' config (``--help``,
+tab completion, ``--cfg``) imports no plugin, and so no torch.
 
 The cache is one JSON file per Python environment (``$FLOCKRL_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/flockrl`` or ``~/.cache/flockrl``). Per entry point it holds the ``Config``
@@ -24,40 +23,15 @@ import sys
 import types
 import typing
 from collections.abc import Callable
-from importlib.metadata import EntryPoint, entry_points
+from importlib.metadata import EntryPoint
 from pathlib import Path
 from typing import Any
 
-from flockrl.app.help import class_doc, field_docs
-from flockrl.errors import BadInput, PluginError
+from flockrl.app.fielddocs import class_doc, field_docs
+from flockrl.sim.plugins import scenario_entry_points
 
-ENTRY_POINT_GROUP = "flockrl.scenarios"
 CACHE_FORMAT = 1
 _TYPES = {"int": int, "float": float, "str": str, "bool": bool, "bytes": bytes, "Path": Path, "Any": Any}
-
-
-def scenario_entry_points() -> dict[str, EntryPoint]:
-    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
-
-
-def available_scenarios() -> list[str]:
-    """Names of every installed scenario plugin (whether or not it imports)."""
-    return sorted(scenario_entry_points())
-
-
-def load_plugin(name: str) -> Any:
-    """The object the entry point ``name`` names, imported, with a clear error when it cannot be had."""
-    eps = scenario_entry_points()
-    if name not in eps:
-        raise BadInput(f"unknown scenario {name!r}; available scenarios: {', '.join(sorted(eps)) or 'none'}")
-    ep = eps[name]
-    try:
-        return ep.load()
-    except Exception as err:  # a broken plugin must not look like a flockrl bug
-        raise PluginError(
-            f"scenario plugin {name!r} (entry point '{ep.value}' in group {ENTRY_POINT_GROUP!r}) "
-            f"failed to import: {type(err).__name__}: {err}"
-        ) from err
 
 
 def scenario_configs(load: Callable[[str], type], cached: bool) -> tuple[dict[str, type], dict[str, str]]:

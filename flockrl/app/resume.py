@@ -1,0 +1,226 @@
+"""How a training run continues: from the checkpoint of its directory (the same command again,
+a requeued Slurm job) or of another run (``trainer.resume``), with what may change applied and
+said, and what may not refused; and the training state a checkpoint carries, saved and restored
+as one (:class:`TrainingState`).
+
+The state is the policy's weights, the learner's (Adam's moments and steps, the batches' random
+stream), the collector's (the beta schedule's position, every random stream, the carrier of the
+next batch, on every collector backend), torch's global random stream, the elapsed time and the
+replay buffer's files: a resumed run is the uninterrupted run, bit for bit at a fixed thread
+count.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+
+from flockrl.app import checkpoint, rundir
+from flockrl.app.config import differences, listing
+from flockrl.errors import BadInput
+
+#: Config keys (and groups of keys) a continued training run may change: from the resumed
+#: episode on, they take their new values. Every other key must be the run's.
+MAY_CHANGE = (
+    "trainer.episodes",
+    "trainer.lr",
+    "trainer.lr_schedule",
+    "trainer.lr_final",
+    "trainer.updates_per_episode",
+    "trainer.batch_size",
+    "trainer.eval_every",
+    "trainer.eval_episodes",
+    "trainer.checkpoint_every",
+    "trainer.resume",
+    "collector.beta_start",
+    "collector.beta_decay",
+    "collector.beta_min",
+    "eval",
+    "record",
+    "logger",
+    "env",
+    "device",
+    "threads",
+    "checkpoint",
+)
+
+
+def _under(key: str, prefixes) -> bool:
+    return any(key == p or key.startswith(p + ".") for p in prefixes)
+
+
+class Continuation:
+    """How a training run starts in its directory: afresh, or from a checkpoint.
+
+    ``data`` is the checkpoint to continue from (None: from scratch), ``source`` its run
+    directory; ``here``: the directory held this run already (its archive gets a new segment);
+    ``done``: the run is complete (trained and evaluated), nothing is left to do.
+    """
+
+    def __init__(self, data: dict | None = None, source: Path | None = None, here: bool = False, done: bool = False):
+        self.data, self.source, self.here, self.done = data, source, here, done
+
+    @property
+    def episode(self) -> int:
+        return 0 if self.data is None else self.data["episode"]
+
+
+def start_training(directory: Path, config: dict) -> Continuation:
+    """Decide how flockrl-train starts in ``directory`` with ``config`` (the resolved config);
+    refuse what it cannot do there. Writes the manifest of the run it starts or continues."""
+    manifest, found = rundir.look(directory, "train")
+    resume = config["trainer"]["resume"]
+    own = directory / checkpoint.NAME
+    branch = resume is not None and checkpoint.path_of(resume).parent.resolve() != directory.resolve()
+    if branch and manifest is not None and manifest["config"]["trainer"]["resume"] != resume:
+        raise BadInput(
+            f"trainer.resume={resume!r} continues another run, but hydra.run.dir={str(directory)!r} holds a run "
+            f"already ({', '.join(found)}): give a new hydra.run.dir to branch off {resume}"
+        )
+    # Its own checkpoint first; else a new branch off another run (or this one stopped before its first).
+    given, option = (directory, "hydra.run.dir") if own.is_file() else (resume, "trainer.resume")
+    path = checkpoint.path_of(given) if given is not None else None
+    if not own.is_file() and not branch:  # from scratch, or again after a stop before the first checkpoint
+        if manifest is not None:
+            _check_continuation(directory / rundir.MANIFEST, {"config": manifest["config"], "episode": 0}, config)
+        rundir.write_manifest(directory, "train", config)
+        return Continuation(here=manifest is not None)
+    data = checkpoint.load(given, option)
+    changes = _check_continuation(path, data, config)
+    if path == own and _trained(data, config) and (directory / rundir.RESULTS).is_file():
+        return Continuation(data, directory, here=True, done=True)
+    data = _resumable(given, data, option)
+    _say(path, data, config, changes)
+    rundir.write_manifest(directory, "train", config)
+    return Continuation(data, path.parent, here=path == own or manifest is not None)
+
+
+def _check_continuation(path: Path, data: dict, config: dict) -> dict:
+    """Refuse a continuation whose config changes what cannot change; return what it changes."""
+    diffs = differences(data["config"], config)
+    fixed = {k: v for k, v in diffs.items() if not _under(k, MAY_CHANGE)}
+    if fixed:
+        raise BadInput(
+            f"{path} holds a run with another config: {listing(fixed)} cannot change when a run continues; "
+            f"set them back, or give a new hydra.run.dir for a new run"
+        )
+    episodes = config["trainer"]["episodes"]
+    if config["collector"]["name"] != "offline" and episodes < data["episode"]:
+        raise BadInput(
+            f"trainer.episodes={episodes} is not allowed: expected >= {data['episode']}, the episodes {path} has "
+            f"done already"
+        )
+    return {k: v for k, v in diffs.items() if k != "trainer.resume"}
+
+
+def _trained(data: dict, config: dict) -> bool:
+    """Whether the checkpoint ends the training (an offline run's ends where its archive does:
+    its results are written only then)."""
+    return config["collector"]["name"] == "offline" or data["episode"] == config["trainer"]["episodes"]
+
+
+def _say(path: Path, data: dict, config: dict, changes: dict) -> None:
+    applied = f", applying {listing(changes)}" if changes else ""
+    total = "" if config["collector"]["name"] == "offline" else f" of {config['trainer']['episodes']}"
+    print(f"flockrl: continuing {path} from episode {data['episode']}{total}{applied}")
+
+
+def load_training(path: str | Path, option: str = "trainer.resume") -> tuple[Path, dict]:
+    """A checkpoint a run can continue from: its file and its content; ``option`` names it in errors."""
+    return checkpoint.path_of(path), _resumable(path, checkpoint.load(path, option), option)
+
+
+def _resumable(given, data: dict, option: str) -> dict:
+    """A loaded checkpoint, checked to hold what an exact resume needs (an older format's converted);
+    ``given`` is where ``option`` said it is."""
+    path = checkpoint.path_of(given)
+    if data["flockrl_checkpoint"] not in RESUMABLE or "replay" not in data:
+        raise BadInput(
+            f"{option}={str(given)!r}: {path} is a checkpoint of an older flockrl (format "
+            f"{data['flockrl_checkpoint']}), which lacks what an exact resume needs: evaluate it with flockrl-eval"
+        )
+    if data.get("collector") is None:
+        backend = data["config"]["collector"].get("backend")
+        raise BadInput(
+            f"{option}={str(given)!r} holds a run of collector.backend={backend}, whose workers' state the flockrl "
+            f"that wrote it did not save: it cannot continue exactly; start it again"
+        )
+    if data["flockrl_checkpoint"] == 3 and "source" not in data["collector"]:
+        data["collector"] = _collector_state_of_format_3(data["collector"])
+    return data
+
+
+#: Checkpoint formats a run continues from (format 3: its collector's state is converted).
+RESUMABLE = (3, checkpoint.FORMAT)
+
+
+def _collector_state_of_format_3(state: dict) -> dict:
+    """A DAggerCollector state as format 3 saved it (TorchRL's carrier and trajectory pool beside
+    the mixture's state), in today's layout: the same carrier, counter and streams."""
+    rollout = {
+        "carrier": state["carrier"],
+        "next_trajectory": int(state["traj_pool"]["traj_id"]),
+        "env_streams": state["env_streams"],
+        "env": state["env"],
+    }
+    return {
+        "episodes": state["episodes"],
+        "trajectories": state["trajectories"],
+        "source": {"mixture": state["mixture"], "rollout": rollout},
+    }
+
+
+def last_checkpoint(out: Path) -> str:
+    """What a failure or a stop leaves: the last committed checkpoint, said truthfully."""
+    path = out / checkpoint.NAME
+    if not path.is_file():
+        return "no checkpoint of this run was written yet"
+    try:
+        episode = torch.load(path, map_location="cpu", weights_only=True)["episode"]
+    except Exception:  # noqa: BLE001 - what it says then is only that the file is there
+        return f"the last checkpoint is {path}"
+    return f"the last complete checkpoint, {path} at episode {episode}, is intact"
+
+
+class TrainingState:
+    """A training run's state, as its checkpoints hold it: the ``policy``, ``learner``,
+    ``collector`` and ``replay`` log of the run in ``out`` with the resolved ``config``, its
+    clock (the elapsed time survives a resume) and torch's global random stream."""
+
+    def __init__(self, out: Path, config: dict, policy, learner, collector, replay: checkpoint.ReplayLog):
+        self.out, self.config = out, config
+        self.policy, self.learner, self.collector, self.replay = policy, learner, collector, replay
+        self.clock = time.perf_counter()
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.clock
+
+    def restore(self, start: Continuation) -> None:
+        """Continue from ``start``'s checkpoint: weights, optimizer (at the config's learning rate
+        and schedule, which may change), collector, torch's random stream, the buffer and the clock."""
+        data, source = start.data, start.source
+        kind, now = data["config"]["collector"]["name"], self.config["collector"]["name"]
+        if kind != now:
+            raise BadInput(f"the checkpoint {source} continues a collector={kind} run, not collector={now}")
+        self.policy.load_state_dict(checkpoint.policy_from(data, source).state_dict())
+        self.learner.load_state_dict(data["learner"])
+        self.collector.load_state_dict(data["collector"])
+        self.replay.load(data["replay"], source, lambda steps: self.learner.add(steps, observe=False))  # seen before
+        torch.set_rng_state(data["torch_rng"])
+        self.clock = time.perf_counter() - data["elapsed_s"]
+
+    def save(self) -> None:
+        """Commit the checkpoint of the run at the collector's episode (see flockrl.app.checkpoint)."""
+        data = {
+            "policy": {"arch": self.policy.config(), "state_dict": self.policy.state_dict()},
+            "config": self.config,
+            "episode": self.collector.episodes,
+            "learner": self.learner.state_dict(),
+            "collector": self.collector.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "elapsed_s": self.elapsed,
+        }
+        checkpoint.save(self.out, data, self.replay, last_checkpoint(self.out))

@@ -1,0 +1,49 @@
+"""What Hydra's ConfigStore holds for the apps: every schema, by its class name, and every
+installed scenario plugin's ``Config`` as ``scenario/<name>``; and the resolver the ``--help``
+template calls.
+
+A scenario plugin that fails to import is reported on stderr and stored as a bare node, so that
+the other scenarios keep working and choosing the broken one fails with its error. Torch-free:
+for a command that only reads the config (``--help``, ``--cfg``, tab completion), the scenarios'
+configs come from the plugin schema cache and no plugin is imported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+
+from flockrl.app import help, schema_cache
+from flockrl.app.config import SCHEMAS, AppConfig
+from flockrl.errors import BadInput
+from flockrl.sim.plugins import load_plugin, scenario_entry_points
+
+
+def register_configs(cached: bool = False) -> dict[str, str]:
+    """Store the schemas and the installed scenarios' configs (``cached``: from the schema cache,
+    importing no plugin); returns the plugins that failed to import (name -> error)."""
+    OmegaConf.register_new_resolver(help.RESOLVER, help.options, replace=True)
+    cs = ConfigStore.instance()
+    for schema in (AppConfig, *SCHEMAS):  # at the root, not a group: kept out of --help's groups
+        cs.store(name=schema.__name__, node=schema)
+    configs, broken = schema_cache.scenario_configs(_scenario_class, cached)
+    for name, err in broken.items():
+        print(f"flockrl: {err}", file=sys.stderr)
+        cs.store(group="scenario", name=name, node={"name": name})
+    for name, config in configs.items():
+        if not (dataclasses.is_dataclass(config) and "name" in {f.name for f in dataclasses.fields(config)}):
+            ep = scenario_entry_points()[name]
+            raise BadInput(f"scenario plugin {name!r} ({ep.value}): its Config must be a ScenarioConfig dataclass")
+        # The entry point's name is the scenario's one name: the config node carries it.
+        cs.store(group="scenario", name=name, node=dataclasses.replace(config(), name=name))
+    return broken
+
+
+def _scenario_class(name: str) -> type:
+    load_plugin(name)  # the plugin alone first: one that cannot be imported costs no torch
+    from flockrl.sim.scenario import load_scenario_class
+
+    return load_scenario_class(name)

@@ -1,0 +1,145 @@
+"""DAgger's mixture for any TorchRL env: the beta schedule and the policy that executes, per env
+and step, the expert's action with probability beta and the learner's otherwise. Nothing here
+knows about flocking.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from flockrl.errors import require
+from flockrl.keys import BETA, EXPERT_ACTED, TRAJ_IDS
+
+
+@dataclass(frozen=True)
+class BetaSchedule:
+    """The k-th episode (0-based) flies with beta = max(start * decay^(k + 1), minimum)."""
+
+    start: float = 1.0
+    decay: float = 0.993
+    minimum: float = 0.5
+
+    def __post_init__(self):
+        for name, value in (("start", self.start), ("minimum", self.minimum)):
+            require(0.0 <= value <= 1.0, f"beta {name}", value, "a probability in [0, 1]")
+        require(0.0 < self.decay <= 1.0, "beta decay", self.decay, "0 < decay <= 1")
+
+    def value(self, episode: int) -> float:
+        """beta during episode ``episode`` (0-based)."""
+        return max(self.start * self.decay ** (episode + 1), self.minimum)
+
+
+class MixturePolicy(TensorDictModuleBase):
+    """Per env and per step: the expert's action with probability beta, else the learner's.
+
+    Writes ``action_key``, ``"expert_acted"`` (``[*batch, 1]`` bool) and ``"beta"`` (``[*batch, 1]``);
+    with ``label_key``, also the expert's action, whichever acted.
+
+    beta is per env (``beta``, ``[*batch]`` or a scalar; :meth:`set_beta`). With a ``schedule``,
+    each episode takes the schedule's next beta when it begins, which the mixture sees where an
+    env's ``("collector", "traj_ids")`` changes (every TorchRL collector writes it): an env that
+    ends its episode early starts the next with the next beta. Episode k of worker ``offset``
+    among ``stride`` (remote collectors) is the schedule's episode ``k * stride + offset``.
+    ``action_bounds`` (``(low, high)``, broadcast against the action) clamp the learner's action,
+    never the expert's. The coin flips come from the mixture's own generator (``seed``).
+    """
+
+    def __init__(
+        self,
+        expert,
+        learner,
+        beta: float | torch.Tensor = 1.0,
+        action_key="action",
+        label_key=None,
+        batch_dims: int = 1,
+        seed: int = 0,
+        *,
+        schedule: BetaSchedule | None = None,
+        action_bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
+        stride: int = 1,
+        offset: int = 0,
+    ):
+        super().__init__()
+        self.expert, self.learner = expert, learner
+        self.action_key, self.label_key, self.batch_dims = action_key, label_key, batch_dims
+        self.schedule, self.action_bounds, self.stride, self.offset = schedule, action_bounds, stride, offset
+        # A plain tensor (on the CPU, with the coins' generator), not a buffer: the weights sent to
+        # remote workers are the learner's alone.
+        self.beta = torch.as_tensor(beta, dtype=torch.float32, device="cpu").clone()
+        self.rng = torch.Generator().manual_seed(seed)
+        self.episodes = 0  # episodes begun under the schedule
+        self.trajectories = None  # [*batch]: the trajectory each env was on at the last step
+        keys = set(expert.in_keys) | set(learner.in_keys) | ({TRAJ_IDS} if schedule is not None else set())
+        self.in_keys = sorted(keys, key=str)
+        self.out_keys = [action_key, EXPERT_ACTED, BETA] + ([label_key] if label_key is not None else [])
+
+    def set_beta(self, beta: float | torch.Tensor) -> None:
+        self.beta = torch.as_tensor(beta, dtype=torch.float32, device="cpu").clone()
+
+    def begin_episodes(self, trajectories: torch.Tensor, batch: torch.Size) -> None:
+        """Envs on a new trajectory take the next betas of the schedule, in env order."""
+        trajectories = trajectories.reshape(batch).to(self.beta.device)
+        begun = (
+            trajectories != self.trajectories
+            if self.trajectories is not None
+            else torch.ones_like(trajectories, dtype=torch.bool)
+        )
+        self.trajectories = trajectories.clone()
+        if not begun.any():
+            return
+        n = int(begun.sum())
+        betas = [self.schedule.value((self.episodes + k) * self.stride + self.offset) for k in range(n)]
+        beta = self.beta.expand(batch).clone()
+        beta[begun] = torch.tensor(betas, device=beta.device)
+        self.beta = beta
+        self.episodes += n
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size[: self.batch_dims]
+        if self.schedule is not None and TRAJ_IDS in tensordict.keys(True):
+            self.begin_episodes(tensordict.get(TRAJ_IDS), batch)
+        outputs = self.act(
+            batch,
+            lambda: self.expert(tensordict.copy()).get(self.action_key),
+            lambda: self.learner(tensordict.copy()).get(self.action_key),
+        )
+        for key, value in zip(self.out_keys, outputs):
+            tensordict.set(key, value)
+        return tensordict
+
+    def act(self, batch: torch.Size, expert_action: Callable, learner_action: Callable) -> list[torch.Tensor]:
+        """The mixture's outputs, in ``out_keys``' order, from the policies' actions (thunks: the
+        learner runs only when it acts somewhere)."""
+        expert = expert_action()
+        use_expert = (torch.rand(batch, generator=self.rng) < self.beta).to(expert.device)
+        if use_expert.all():
+            action = expert
+        else:
+            learner = learner_action()
+            if self.action_bounds is not None:
+                learner = learner.clamp(*self.action_bounds)
+            mask = use_expert.reshape(*batch, *([1] * (expert.ndim - len(batch))))
+            action = torch.where(mask, expert, learner)
+        beta = self.beta.expand(batch).unsqueeze(-1).to(expert.device, copy=True)
+        outputs = [action, use_expert.unsqueeze(-1), beta]
+        return outputs + ([expert] if self.label_key is not None else [])
+
+    def get_extra_state(self) -> dict:
+        """What an exact resume needs: the coin flips' stream, the betas in flight, the schedule's
+        position and the trajectories seen."""
+        return {
+            "rng": self.rng.get_state(),
+            "beta": self.beta,
+            "episodes": self.episodes,
+            "trajectories": self.trajectories,
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        self.rng.set_state(state["rng"])
+        self.beta, self.episodes, self.trajectories = state["beta"], state["episodes"], state["trajectories"]

@@ -1,0 +1,124 @@
+"""One step of B flocks as a pure function of tensors (what :class:`~flockrl.sim.env.FlockingEnv`
+compiles): the vehicles move under the commands, then what the agents observe at the new state
+(features, the aggregation history, both experts) is computed, through the radio where there is
+one. The env wraps it in TorchRL's TensorDicts, specs and resets.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from flockrl.keys import N_FEATURES, Aggregation
+from flockrl.sim.cell_list import NeighbourList
+from flockrl.sim.channel import Channel
+from flockrl.sim.delay import DelayLine
+from flockrl.sim.flocking import aggregate, flock_terms, global_expert_action, velocity_variance
+from flockrl.sim.neighbours import find_pairs
+from flockrl.sim.scenario import Scenario
+
+#: The cell list's Verlet skin, as a fraction of the cut-off: larger means fewer rebuilds of the
+#: neighbour list but more candidate pairs per step.
+NEIGHBOUR_SKIN = 0.25
+
+
+class FlockDynamics:
+    """The step of ``scenario``'s flocks for a controller observing ``aggregation``, with pairs
+    found by ``backend`` ("dense" or "cell_list"), the radio ``channel`` (None: ideal) and the
+    scenario's observation delay."""
+
+    def __init__(self, scenario: Scenario, aggregation: Aggregation, backend: str, channel: Channel | None):
+        cfg = scenario.config
+        self.scenario, self.aggregation, self.backend, self.channel = scenario, aggregation, backend, channel
+        self.n_agents = cfg.n_agents
+        self.radius = cfg.radius
+        self.rho = cfg.radius if cfg.rho is None else cfg.rho
+        cutoff = max(self.radius, self.rho) / scenario.command_scale
+        self.neighbours = NeighbourList(cutoff, NEIGHBOUR_SKIN * cutoff) if backend == "cell_list" else None
+        d = scenario.observation_delay
+        self.observation_delay = DelayLine(d) if d else None  # the true (position, velocity) d steps ago
+
+    def observe(self, state: dict[str, Tensor], step: Tensor, key: Tensor | None) -> tuple[dict, dict]:
+        """What the agents observe at the carried ``state`` (at ``step``, ``[B]``): features,
+        history and both experts, in the policy's units; and the carried entries that changed
+        (delay lines). ``state["history"]`` is the previous step's history (zeros at reset)."""
+        s = self.scenario
+        scale, K = s.command_scale, self.aggregation.K
+        radius, rho, u_max = self.radius / scale, self.rho / scale, s.config.u_max / scale
+        cutoff = max(radius, rho)
+        updates = {}
+        position, velocity = state["position"], state["velocity"]
+        if self.observation_delay is not None:  # the agents see the state of d steps ago
+            seen, updates["past_states"] = self.observation_delay.push(
+                state["past_states"], torch.cat([position, velocity], -1)
+            )
+            position, velocity = seen[..., 0:2], seen[..., 2:4]
+        position, velocity = position / scale, velocity / scale
+        messages = state["history"][..., : K - 1, :].flatten(-2) if K > 1 else None
+        pairs = find_pairs(position, cutoff, self.backend, self.neighbours)
+        if self.channel is None:
+            terms = flock_terms(pairs, velocity, radius, rho, u_max, messages)
+            global_action = terms.global_action
+        else:
+            global_action = global_expert_action(pairs, velocity, rho, u_max)
+            packet = torch.cat([position, velocity] + ([messages] if messages is not None else []), -1)
+            heard, radio = self.channel.transmit(
+                state,
+                key,
+                step,
+                packet,
+                pairs,
+                lambda senders: find_pairs(position, cutoff, self.backend, senders=senders),
+            )
+            updates |= radio
+            terms = flock_terms(
+                heard.pairs,
+                velocity,
+                radius,
+                rho,
+                u_max,
+                heard.messages,
+                heard.delivered,
+                heard.velocity,
+                with_global=False,
+            )
+        slots = [terms.features.unsqueeze(-2)]
+        if K > 1:
+            shifted = aggregate(terms.received, terms.degree, self.aggregation.shift)
+            slots.append(shifted.unflatten(-1, (K - 1, N_FEATURES)))
+        observed = {
+            "observation": terms.features,
+            "history": torch.cat(slots, -2),
+            "expert_action": global_action,
+            "local_expert_action": terms.local_action,
+        }
+        return observed, updates
+
+    def transition(
+        self, state: dict[str, Tensor], action: Tensor, dt: Tensor, key: Tensor | None, step: Tensor
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
+        """One step as a pure function of tensors (compiled on request).
+
+        ``state`` holds the carried per-agent entries, ``step`` ``[B]`` counts the steps before
+        this one. Returns the new carried entries, the new observations (sharing tensors with
+        them) and whether the action and the new state are finite.
+        """
+        s = self.scenario
+        command = (action * s.command_scale).clamp(-s.config.u_max, s.config.u_max)
+        radio_obeys = None if self.channel is None else self.channel.obeys(state["fails"], step)
+        for obeys in (s.obeys_commands(state), radio_obeys):
+            if obeys is not None:  # leaders, crashed agents: their commands do nothing
+                command = command * obeys.unsqueeze(-1)
+        moved = s.move(state, command, dt)
+        carried = {**state, **moved}
+        observed, updates = self.observe(carried, step + 1, key)
+        carried |= updates
+        carried["history"] = observed["history"]
+        cost = velocity_variance(carried["velocity"])
+        observed["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
+        finite = torch.isfinite(action).all() & torch.isfinite(cost).all()
+        for name in ("position", "velocity"):
+            finite = finite & torch.isfinite(moved[name]).all()
+        for name in ("history", "expert_action", "local_expert_action"):
+            finite = finite & torch.isfinite(observed[name]).all()
+        return carried, observed, finite
