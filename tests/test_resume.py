@@ -323,3 +323,37 @@ def test_a_damaged_checkpoint_gets_a_clear_error(tmp_path):
     outcome = run_app("flockrl-train", TINY, tmp_path)
     assert outcome.code == 2 and "is not a readable flockrl checkpoint" in outcome.stderr
     assert "Traceback" not in outcome.stderr
+
+
+#: A run the flockrl before the app-layer redesign wrote (checkpoint format 3: its collector's
+#: state in TorchRL's layout), 4 episodes of this small setting.
+FORMAT_3_RUN = Path(__file__).parent / "data" / "format3_run"
+SMALL = [
+    "threads=1",
+    "env.compile=false",
+    "scenario.n_agents=8",
+    "scenario.max_steps=16",
+    "eval.episodes=2",
+    "eval.plots=false",
+    "collector.num_envs=2",
+    "trainer.updates_per_episode=5",
+    "trainer.batch_size=4",
+    "trainer.eval_every=2",
+    "trainer.eval_episodes=2",
+    "record=off",
+]
+
+
+def test_a_run_of_the_previous_checkpoint_format_continues_exactly(tmp_path):
+    continued = tmp_path / "continued"
+    shutil.copytree(FORMAT_3_RUN, continued)
+    assert torch.load(continued / checkpoint.NAME, weights_only=True)["flockrl_checkpoint"] == 3
+    proc = run("flockrl-train", *SMALL, "trainer.episodes=6", f"hydra.run.dir={continued}")
+    assert "continuing" in proc.stdout and "from episode 4 of 6" in proc.stdout
+    uninterrupted = tmp_path / "uninterrupted"
+    run("flockrl-train", *SMALL, "trainer.episodes=6", f"hydra.run.dir={uninterrupted}")
+    wa, wb = (
+        torch.load(d / checkpoint.NAME, weights_only=True)["policy"]["state_dict"] for d in (uninterrupted, continued)
+    )
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert metrics(uninterrupted) == metrics(continued)
