@@ -1,0 +1,156 @@
+"""What a flight leaves: its MCAP archive (flockrl's own format) and the figures of flight.json.
+
+:class:`FlightRecord` writes the flight as one episode through flockrl's archive writer and
+recorder (``flockrl-archive info|validate|render`` and Foxglove read it as any archive), with
+``source="flight/<mode>"``, the applied action in the policy's units (command / l, as training
+archives record the policy's output), the global expert's action as the label and the batched
+env's aggregation history of the flown states. It adds one JSON topic per robot,
+``/flockrl/flight/robot/<id>``: per period, inference and step time (us), neighbours, messages
+used and dropped, their largest age, and whether the robot missed the period's deadline.
+:class:`FlightStats` gathers the same telemetry into flight.json's percentiles.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from tensordict import TensorDict
+
+from flockrl.archive.writer import ArchiveWriter
+from flockrl.flight import wire
+from flockrl.flight.fleet import percentiles
+from flockrl.keys import EXPERT_ACTION, Aggregation
+from flockrl.scenario import Scenario
+
+ROBOT_TOPIC = "/flockrl/flight/robot/{}"
+ROBOT_SCHEMA = {
+    "title": "flockrl.FlightRobotPeriod",
+    "description": "One robot's control period in a flight, from its telemetry and the world's deadline.",
+    "type": "object",
+    "properties": {
+        "robot": {"type": "integer"},
+        "period": {"type": "integer"},
+        "inference_us": {"type": ["number", "null"], "description": "the model's call alone"},
+        "step_us": {"type": ["number", "null"], "description": "state arrival to output published"},
+        "neighbours": {"type": ["integer", "null"], "description": "robots within R"},
+        "messages_used": {"type": ["integer", "null"]},
+        "messages_dropped": {"type": ["integer", "null"], "description": "missing or older than max_age"},
+        "max_age_periods": {"type": ["integer", "null"]},
+        "max_age_ms": {"type": ["number", "null"]},
+        "deadline_miss": {"type": "boolean", "description": "no output by the period's end: last action kept"},
+        "active": {"type": "boolean", "description": "the world expected an output (not killed)"},
+    },
+}
+
+
+class FlightRecord:
+    """The flight's archive; :meth:`step` per period, :meth:`robot_period` per robot and period."""
+
+    def __init__(self, path: Path, scenario: Scenario, aggregation: Aggregation, steps: int, mode: str, metadata: dict):
+        self.writer = ArchiveWriter(path, metadata={"flight": mode, **metadata})
+        self.recorder = self.writer.recorder(
+            scenario,
+            source=f"flight/{mode}",
+            policy="gnn/onnx",
+            label_key=EXPERT_ACTION,
+            aggregation=aggregation,
+            episode_steps=steps,
+            expert_acts=False,
+        )
+        self.scenario, self.tick_ns = scenario, round(scenario.config.dt * 1e9)
+        sid = self.writer._mcap.register_schema(
+            ROBOT_SCHEMA["title"], SchemaEncoding.JSONSchema, json.dumps(ROBOT_SCHEMA).encode()
+        )
+        for i in range(scenario.config.n_agents):  # the writer's own table of channels: write() finds them
+            topic = ROBOT_TOPIC.format(i)
+            self.writer._channels[topic] = self.writer._mcap.register_channel(topic, MessageEncoding.JSON, sid)
+
+    def step(self, period: int, observed: dict, action: torch.Tensor, after: dict, dt: torch.Tensor, done: bool):
+        """Period ``period``: the observations before it (``observed``: the env's agent entries), the
+        applied ``action`` (policy units, ``[1, N, 2]``), and what the env returned after it."""
+        agents = {
+            k: observed[k] for k in ("position", "velocity", "history", "expert_action", *self.scenario.extra_state)
+        }
+        flag = torch.tensor([[done]])
+        batch = TensorDict(
+            {
+                "agents": TensorDict({**agents, "action": action}, batch_size=[1, action.shape[1]]),
+                "step_count": torch.tensor([[period]]),
+                "next": {
+                    "agents": TensorDict({"reward": after["reward"]}, batch_size=[1, action.shape[1]]),
+                    "done": flag,
+                    "terminated": torch.zeros_like(flag),
+                    "truncated": flag,
+                    "dt": dt.reshape(1, 1),
+                },
+            },
+            batch_size=[1],
+        )
+        self.recorder(batch)
+
+    def robot_period(self, record: dict) -> None:
+        log_time = self.writer.start_ns + record["period"] * self.tick_ns
+        self.writer.write(ROBOT_TOPIC.format(record["robot"]), log_time, json.dumps(record).encode(), record["period"])
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class FlightStats:
+    """The telemetry of every robot and the world's deadlines, summarized for flight.json."""
+
+    def __init__(self):
+        self.by_period: dict[tuple[int, int], wire.Telemetry] = {}
+        self.expected = 0  # robot-periods the world waited for
+        self.missed: dict[int, int] = defaultdict(int)
+        self.late_periods = 0  # realtime: periods whose tick came after their deadline
+        self.rss_kb: dict[int, int] = {}
+
+    def add(self, telemetry: wire.Telemetry) -> None:
+        self.by_period[(telemetry.header.source, telemetry.header.period)] = telemetry
+        r = telemetry.header.source
+        self.rss_kb[r] = max(self.rss_kb.get(r, 0), telemetry.rss_kb)
+
+    def record(self, robot: int, period: int, active: bool, missed: bool) -> dict:
+        """The per-robot timing record of a closed period (what its telemetry said, if it came)."""
+        t = self.by_period.get((robot, period))
+        ages = t.messages if t is not None else None
+        return {
+            "robot": robot,
+            "period": period,
+            "inference_us": None if t is None else t.inference_us,
+            "step_us": None if t is None else t.step_us,
+            "neighbours": None if t is None else t.neighbours,
+            "messages_used": None if t is None else t.used,
+            "messages_dropped": None if t is None else t.dropped,
+            "max_age_periods": int(ages["age_periods"].max()) if ages is not None and len(ages) else None,
+            "max_age_ms": float(ages["age_ms"].max()) if ages is not None and len(ages) else None,
+            "deadline_miss": missed,
+            "active": active,
+        }
+
+    def summary(self) -> dict:
+        t = list(self.by_period.values())
+        ages = np.concatenate([x.messages for x in t]) if t else np.zeros(0, wire.used_messages(0).dtype)
+        missed = sum(self.missed.values())
+        return {
+            "compute_us": percentiles(x.inference_us for x in t),
+            "step_us": percentiles(x.step_us for x in t),
+            "message_age_ms": percentiles(ages["age_ms"]),
+            "message_age_periods": {
+                **percentiles(ages["age_periods"]),
+                "max": int(ages["age_periods"].max()) if len(ages) else None,
+            },
+            "messages_used": int(sum(x.used for x in t)),
+            "messages_dropped": int(sum(x.dropped for x in t)),
+            "neighbour_overflow": int(sum(x.overflow for x in t)),
+            "deadline_misses": missed / self.expected if self.expected else 0.0,
+            "deadline_misses_per_robot": {str(r): n for r, n in sorted(self.missed.items()) if n},
+            "robot_peak_rss_mb": max(self.rss_kb.values()) / 1024 if self.rss_kb else None,
+            "telemetry_periods": len(t),
+        }
