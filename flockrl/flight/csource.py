@@ -21,6 +21,7 @@ It returns the count of neighbours within R. With K = 1 the three message pointe
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import shutil
 import subprocess
 from pathlib import Path
@@ -121,7 +122,7 @@ def c_source(spec) -> str:
     if S:
         out += [f"    for (k = 0; k < {S * 6}; ++k) message[k] = z[k];"]
     else:
-        out += ["    (void)messages; (void)message_mask; (void)message;"]
+        out += ["    (void)messages; (void)message_mask; (void)message; (void)k;"]
     if spec.norm == "running":
         out += [f"    for (k = 0; k < {K * 6}; ++k) z[k] = (z[k] - NORM_MEAN[k]) / NORM_STD[k];"]
     elif spec.norm == "symlog":
@@ -158,9 +159,14 @@ def c_source(spec) -> str:
 
 
 def compile_shared(c_file: str | Path, out: str | Path | None = None, compiler: str = "cc") -> Path:
-    """Build ``c_file`` into a shared library (``-O2 -std=c99``, no fast math) with the machine's compiler."""
+    """Build ``c_file`` into a shared library (``-O2 -std=c99``, no fast math) with the machine's compiler.
+
+    By default the library is named after the source's hash (``controller-<sha>.so``): a process
+    that loaded one library keeps it for that path (``dlopen``), so a rebuilt model needs a new name.
+    """
     c_file = Path(c_file)
-    out = Path(out) if out is not None else c_file.with_suffix(".so")
+    digest = hashlib.sha256(c_file.read_bytes()).hexdigest()[:12]
+    out = Path(out) if out is not None else c_file.with_name(f"{c_file.stem}-{digest}.so")
     cc = shutil.which(compiler) or shutil.which("gcc")
     if cc is None:
         raise BadInput(f"compiler={compiler!r} is not on PATH: install a C compiler (gcc) to build {c_file}")

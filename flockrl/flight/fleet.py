@@ -138,7 +138,7 @@ class Fleet:
         self.procs: dict[int, subprocess.Popen] = {}
         self.started: dict[int, float] = {}  # robot -> monotonic time of its (latest) start
         self.start_times: list[tuple[int, float]] = []  # (robot, start-to-hello seconds), filled by ready()
-        self.peak_rss_kb: dict[int, int] = {}
+        self.killed: dict[int, int] = {}  # robot -> exit status of the process kill_at ended
 
     def start(self, robot: int) -> None:
         cmd = [
@@ -172,7 +172,7 @@ class Fleet:
         if proc is None:
             raise BadInput(f"kill_at names robot {robot}, which this world did not start: it can kill only its own")
         proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        self.killed[robot] = proc.wait()
 
     def exited(self) -> dict[int, int]:
         """The robots whose process has ended, and its exit status."""

@@ -6,7 +6,7 @@ recorder (``flockrl-archive info|validate|render`` and Foxglove read it as any a
 archives record the policy's output), the global expert's action as the label and the batched
 env's aggregation history of the flown states. It adds one JSON topic per robot,
 ``/flockrl/flight/robot/<id>``: per period, inference and step time (us), neighbours, messages
-used and dropped, their largest age, and whether the robot missed the period's deadline.
+used (and whose) and dropped, their largest age, and whether the robot missed the period's deadline.
 :class:`FlightStats` gathers the same telemetry into flight.json's percentiles.
 """
 
@@ -40,6 +40,7 @@ ROBOT_SCHEMA = {
         "neighbours": {"type": ["integer", "null"], "description": "robots within R"},
         "messages_used": {"type": ["integer", "null"]},
         "messages_dropped": {"type": ["integer", "null"], "description": "missing or older than max_age"},
+        "senders": {"type": ["array", "null"], "description": "the robots whose messages were used"},
         "max_age_periods": {"type": ["integer", "null"]},
         "max_age_ms": {"type": ["number", "null"]},
         "deadline_miss": {"type": "boolean", "description": "no output by the period's end: last action kept"},
@@ -128,6 +129,7 @@ class FlightStats:
             "neighbours": None if t is None else t.neighbours,
             "messages_used": None if t is None else t.used,
             "messages_dropped": None if t is None else t.dropped,
+            "senders": None if t is None else [int(j) for j in ages["sender"]],
             "max_age_periods": int(ages["age_periods"].max()) if ages is not None and len(ages) else None,
             "max_age_ms": float(ages["age_ms"].max()) if ages is not None and len(ages) else None,
             "deadline_miss": missed,

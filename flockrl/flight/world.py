@@ -290,7 +290,7 @@ def fly(
             "max": max((s for _, s in fleet.start_times), default=None),
         },
         "robot_start_s_reported": percentiles(h["start_s"] for h in hellos.values() if h.get("start_s") is not None),
-        "killed": {str(i): p for i, p in kill_at.items()},
+        "killed": {str(i): {"period": p, "exit_code": fleet.killed.get(i)} for i, p in kill_at.items()},
         "restarted": {str(i): p for i, p in restart_at.items()},
         "lost": sorted(set(lost)),
         "exit_codes": {str(i): c for i, c in sorted(exit_codes.items())},
