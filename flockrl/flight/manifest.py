@@ -137,7 +137,7 @@ def write(folder: Path, manifest: dict) -> Path:
 
 def read(path: str | Path) -> dict:
     """The manifest of an exported controller: ``path`` is the manifest, its folder or the model file."""
-    path = Path(path)
+    given = path = Path(path)
     if path.is_dir():
         path = path / NAME
     elif path.suffix != ".json":
@@ -146,7 +146,7 @@ def read(path: str | Path) -> dict:
         manifest = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise BadInput(
-            f"model={str(path)!r} has no readable {NAME} ({type(err).__name__}): "
+            f"model={str(given)!r}: {path} cannot be read ({type(err).__name__}): "
             f"give the folder python -m flockrl.flight.export wrote"
         ) from None
     if not isinstance(manifest, dict) or manifest.get("flockrl_flight") != FORMAT:

@@ -10,7 +10,7 @@ token ``alive/<id>`` and says hello; then, each control period n, on the world's
    older than ``max_age`` periods (age n - p; 1 is the previous period's, what Algorithm 1 uses);
    at n = 0 every neighbour's message is zeros, as the env's history at reset. In lockstep it
    first waits (up to ``wait_timeout``) for the period n - 1 messages of the neighbours the world
-   says sent one;
+   says sent one (unless it flew no period n - 1 itself: a robot that just joined heard none);
 3. it runs the model and publishes its action and message (``robot/<id>``), then its telemetry
    (inference and step time, peak RSS, the ages of the messages it used).
 
@@ -199,7 +199,7 @@ class Robot:
                 state, arrival = self.state, self.state_arrival_ns
                 n = state.header.period
                 near = self.inputs.fill(self.id, state.position, state.velocity)
-                if self.lockstep and n > 0:
+                if self.lockstep and n > 0 and self.last == n - 1:  # a robot that just joined heard nothing yet
                     self._wait_messages(state, near)
                 used = wire.used_messages(len(near))
                 count, dropped, now_ns = 0, 0, time.time_ns()

@@ -1,0 +1,166 @@
+"""Flights of robot processes: lockstep equals the batched env, faults, realtime, endpoint groups."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections import defaultdict
+
+import pytest
+from mcap.reader import make_reader
+
+from flockrl.archive import archive_info, validate_archive
+from flockrl.errors import BadInput
+from flockrl.flight.fleet import free_endpoint
+from flockrl.flight.world import fly, main
+from tests.flight_support import TRAINED
+
+
+def _robot_periods(path) -> dict[int, dict[int, dict]]:
+    """The per-robot timing topics of a flight archive: robot -> period -> record."""
+    out = defaultdict(dict)
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic.startswith("/flockrl/flight/robot/"):
+                record = json.loads(message.data)
+                out[record["robot"]][record["period"]] = record
+    return out
+
+
+def _archive_sound(summary, steps):
+    info = archive_info(summary["archive"])[0]
+    assert info.episodes == 1 and info.steps == steps and info.sources == {f"flight/{summary['mode']}": 1}
+    assert info.topics["/flockrl/flight/robot/0"] == steps
+    assert not validate_archive(summary["archive"])[0].problems
+
+
+def test_lockstep_flight_of_10_robot_processes_equals_the_batched_env(tmp_path):
+    summary = fly(TRAINED, mode="lockstep", robots=10, steps=100, out_dir=tmp_path)
+    assert summary["cost_rel_diff"] <= 1e-3, (summary["cost"], summary["batched_cost"])
+    assert summary["robot_imports_torch"] is False and summary["robot_imports"] == []
+    assert summary["deadline_misses"] == 0 and summary["messages_dropped"] == 0 and summary["neighbour_overflow"] == 0
+    assert summary["message_age_periods"]["max"] == 1  # every message used is the previous period's
+    assert summary["telemetry_periods"] == 10 * 100 and summary["messages_used"] > 0
+    assert summary["robot_peak_rss_mb"] < 100
+    assert set(summary["exit_codes"].values()) == {0}
+    assert json.loads((tmp_path / "flight.json").read_text())["batched_cost"] == summary["batched_cost"]
+    _archive_sound(summary, 100)
+
+
+def test_killed_robot_is_dropped_after_max_age_and_rejoins_after_restart(tmp_path):
+    summary = fly(TRAINED, robots=6, steps=50, max_age=2, kill_at={2: 10}, restart_at={2: 30}, out_dir=tmp_path)
+    assert summary["killed"] == {"2": {"period": 10, "exit_code": -9}} and summary["exit_codes"]["2"] == 0
+    assert summary["deadline_misses"] == 0  # the killed robot is not waited for
+    periods = _robot_periods(summary["archive"])
+    heard_before = {j for j in periods if j != 2 and 2 in periods[j][9]["senders"]}
+    assert heard_before  # robot 2 had neighbours that used its messages
+    for j in heard_before:
+        assert 2 in periods[j][11]["senders"]  # its last message (period 9) is 2 periods old: still used
+    for j in periods:
+        for n in range(12, 31):  # 3 periods old and more: dropped, until it rejoins at 30
+            assert 2 not in (periods[j][n]["senders"] or []), (j, n)
+    assert not periods[2][20]["active"] and periods[2][20]["inference_us"] is None  # silent while dead
+    assert any(2 in periods[j][n]["senders"] for j in periods if j != 2 for n in range(31, 50))
+    assert all(periods[2][n]["inference_us"] is not None for n in range(30, 50))
+    _archive_sound(summary, 50)
+
+
+def test_any_scenario_plugin_flies_through_its_hooks(tmp_path):
+    # The quadrotor: its own vehicle model, dt drawn per step, l = 6, u_max = 3, observations one step late.
+    summary = fly(TRAINED, "quadrotor_lite", robots=6, steps=40, out_dir=tmp_path)
+    assert summary["scenario"] == "quadrotor_lite" and summary["cost_rel_diff"] <= 1e-3
+    manifest = json.loads((tmp_path / "model" / "manifest.json").read_text())
+    assert (manifest["command_scale"], manifest["u_max"], manifest["radius"]) == (6.0, 3.0, 9.0)
+
+
+@pytest.mark.slow
+def test_lockstep_200_steps_float16_messages(tmp_path):
+    exact = fly(TRAINED, robots=10, steps=200, out_dir=tmp_path / "f32")
+    assert exact["cost_rel_diff"] <= 1e-3
+    half = fly(TRAINED, robots=10, steps=200, message_dtype="float16", out_dir=tmp_path / "f16")
+    assert half["cost_rel_diff"] <= 1e-2  # 11-bit mantissas on the wire: close, not equal
+
+
+@pytest.mark.slow
+def test_realtime_flight_keeps_its_rate(tmp_path):
+    summary = fly(TRAINED, mode="realtime", robots=6, seconds=2.0, rate_hz=20.0, out_dir=tmp_path)
+    assert summary["steps"] == 40 and 1.9 <= summary["wall_s"] <= 2.6
+    assert summary["deadline_misses"] <= 0.05
+    assert summary["message_age_periods"]["p50"] == 1 and 0 < summary["message_age_ms"]["p50"] < 100
+    _archive_sound(summary, 40)
+
+
+@pytest.mark.slow
+def test_two_endpoint_separated_groups_fly_together(tmp_path):
+    """Robots 0-4 connect to the world's endpoint; 5-9, "on another host", to a router of their own
+    that links to the world's: the groups share no endpoint, and the flight is still the batched one."""
+    world_ep, site_ep = free_endpoint(), free_endpoint("127.0.0.2")
+    router = subprocess.Popen(
+        [sys.executable, "-m", "flockrl.flight.transport", "--listen", site_ep, "--connect", world_ep],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    swarm, model = "two-sites", tmp_path / "model"
+    from flockrl.flight.export import export
+
+    export(TRAINED, model, n_agents=10, max_steps=40)
+    remote = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "flockrl.flight.robot",
+                "--id",
+                str(i),
+                "--model",
+                str(model),
+                "--swarm",
+                swarm,
+                "--connect",
+                site_ep,
+                "--lockstep",
+                "--max-age",
+                "3",
+            ]
+        )
+        for i in range(5, 10)
+    ]
+    try:
+        summary = fly(
+            TRAINED, robots=10, steps=40, start=list(range(5)), listen=[world_ep], swarm=swarm, out_dir=tmp_path
+        )
+        assert [p.wait(20) for p in remote] == [0] * 5
+    finally:
+        router.terminate()
+        router.wait(10)
+        for p in remote:
+            p.kill()
+    assert summary["cost_rel_diff"] <= 1e-3 and summary["telemetry_periods"] == 400
+
+
+@pytest.mark.parametrize(
+    "kwargs,named",
+    [
+        ({"mode": "fast", "steps": 10}, "mode='fast'"),
+        ({"robots": 1, "steps": 10}, "robots=1"),
+        ({"steps": 0}, "steps=0"),
+        ({"steps": 10, "seconds": 2.0}, "seconds=2.0"),
+        ({"mode": "realtime", "seconds": 1.0, "rate_hz": 0}, "rate_hz=0"),
+        ({"steps": 10, "kill_at": {12: 3}}, "kill_at={12: 3}"),
+        ({"steps": 10, "restart_at": {1: 5}}, "restart_at={1: 5}"),
+        ({"steps": 10, "kill_at": {1: 5}, "start": [0, 2]}, "kill_at={1: 5}"),
+        ({"steps": 10, "max_age": 0}, "max_age=0"),
+    ],
+)
+def test_bad_flight_arguments_are_one_clear_error(tmp_path, kwargs, named):
+    with pytest.raises(BadInput, match=named.replace("{", r"\{").replace("}", r"\}")):
+        fly(TRAINED, out_dir=tmp_path, **kwargs)
+    assert not (tmp_path / "robots").exists()  # refused before anything started
+
+
+def test_world_command_line_refuses_bad_faults(capsys):
+    assert main([str(TRAINED), "--kill", "3"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "flockrl.flight.world: --kill '3' is not allowed: expected ROBOT@PERIOD, e.g. 3@40"
+    )
