@@ -54,9 +54,12 @@ def test_state_round_trip_and_layout():
 def test_telemetry_and_hello_round_trip():
     used = wire.used_messages(2)
     used[0], used[1] = (4, 1, 12.5), (6, 3, 150.0)
-    t = wire.decode_telemetry(wire.encode_telemetry(2, 8, 5, 31.5, 80.0, 70000, 5, 3, 0, used))
-    assert (t.inference_us, t.step_us, t.rss_kb, t.neighbours, t.used, t.dropped, t.overflow) == (
+    data = wire.encode_telemetry(2, 8, 5, 31.5, 30.25, 80.0, 70000, 5, 3, 0, used)
+    assert len(data) == 40 + 8 * 2 and struct.unpack_from("<f", data, 24)[0] == 80.0
+    t = wire.decode_telemetry(data)
+    assert (t.inference_us, t.inference_cpu_us, t.step_us, t.rss_kb, t.neighbours, t.used, t.dropped, t.overflow) == (
         31.5,
+        30.25,
         80.0,
         70000,
         5,

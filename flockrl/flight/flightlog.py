@@ -7,12 +7,14 @@ archives record the policy's output), the global expert's action as the label an
 env's aggregation history of the flown states. It adds one JSON topic per robot,
 ``/flockrl/flight/robot/<id>``: per period, inference and step time (us), neighbours, messages
 used (and whose) and dropped, their largest age, and whether the robot missed the period's deadline.
-:class:`FlightStats` gathers the same telemetry into flight.json's percentiles.
+:class:`FlightStats` gathers the same telemetry into flight.json's percentiles;
+:func:`batched_flight` flies the batched env on the same flock for ``batched_cost``.
 """
 
 from __future__ import annotations
 
 import json
+import subprocess
 from collections import defaultdict
 from pathlib import Path
 
@@ -22,6 +24,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from tensordict import TensorDict
 
 from flockrl.archive.writer import ArchiveWriter
+from flockrl.env import FlockingEnv
 from flockrl.flight import wire
 from flockrl.flight.fleet import percentiles
 from flockrl.keys import EXPERT_ACTION, Aggregation
@@ -35,7 +38,8 @@ ROBOT_SCHEMA = {
     "properties": {
         "robot": {"type": "integer"},
         "period": {"type": "integer"},
-        "inference_us": {"type": ["number", "null"], "description": "the model's call alone"},
+        "inference_us": {"type": ["number", "null"], "description": "the model's call alone (wall clock)"},
+        "inference_cpu_us": {"type": ["number", "null"], "description": "the same, the robot thread's CPU time"},
         "step_us": {"type": ["number", "null"], "description": "state arrival to output published"},
         "neighbours": {"type": ["integer", "null"], "description": "robots within R"},
         "messages_used": {"type": ["integer", "null"]},
@@ -125,6 +129,7 @@ class FlightStats:
             "robot": robot,
             "period": period,
             "inference_us": None if t is None else t.inference_us,
+            "inference_cpu_us": None if t is None else t.inference_cpu_us,
             "step_us": None if t is None else t.step_us,
             "neighbours": None if t is None else t.neighbours,
             "messages_used": None if t is None else t.used,
@@ -142,6 +147,7 @@ class FlightStats:
         missed = sum(self.missed.values())
         return {
             "compute_us": percentiles(x.inference_us for x in t),
+            "compute_cpu_us": percentiles(x.inference_cpu_us for x in t),
             "step_us": percentiles(x.step_us for x in t),
             "message_age_ms": percentiles(ages["age_ms"]),
             "message_age_periods": {
@@ -156,3 +162,26 @@ class FlightStats:
             "robot_peak_rss_mb": max(self.rss_kb.values()) / 1024 if self.rss_kb else None,
             "telemetry_periods": len(t),
         }
+
+
+def batched_flight(scenario, policy, seed: int, steps: int):
+    """The batched env's flight of the same initial flock: its cost, initial positions and top degree."""
+    env = FlockingEnv(scenario, aggregation=policy.aggregation, seed=seed)
+    with torch.no_grad():
+        traj = env.rollout(steps, policy, break_when_any_done=False)
+    cost = float(-traj["next", "agents", "reward"][0, :, 0, 0].double().sum())
+    position = traj["agents", "position"][0]
+    near = (torch.cdist(position, position) < scenario.config.radius).sum(-1) - 1
+    return cost, position[0], int(near.max())
+
+
+def cpu_name() -> str:
+    """The CPU's model name, as lscpu gives it."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=5).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+    return "unknown"

@@ -214,9 +214,9 @@ class Robot:
                     self.inputs.set_message(slot, m.message)
                     used[count] = (j, n - m.header.period, (now_ns - m.header.send_ns) / 1e6)
                     count += 1
-            t0 = time.perf_counter_ns()
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             self.model.run()
-            t1 = time.perf_counter_ns()
+            t1, c1 = time.perf_counter_ns(), time.thread_time_ns()
             msg = self.model.message[0] if self.model.message is not None else None
             self.out.put(wire.encode_output(self.id, n, time.time_ns(), self.model.action[0], msg, self.dtype))
             t2 = time.perf_counter_ns()
@@ -227,6 +227,7 @@ class Robot:
                     n,
                     time.time_ns(),
                     (t1 - t0) / 1e3,
+                    (c1 - c0) / 1e3,
                     (t2 - arrival) / 1e3,
                     rss,
                     len(near),

@@ -40,14 +40,15 @@ Crazyflie's 60-byte packet).
 
 Robot telemetry (kind 3, key ``telemetry/<id>``), after each output::
 
-    16     4    f32   inference time (us): the model's call alone
-    20     4    f32   step time (us): from the state's arrival to the output's publication
-    24     4    u32   peak RSS of the robot process (kB)
-    28     2    u16   neighbours within R
-    30     2    u16   messages used
-    32     2    u16   messages dropped as older than max_age periods (or missing)
-    34     2    u16   neighbours left out beyond the model's M slots
-    36     8U   per message used: u16 sender id, u16 age (periods; 1 = the previous period's,
+    16     4    f32   inference time (us, wall clock): the model's call alone
+    20     4    f32   inference CPU time (us, the robot thread's): the call without preemption
+    24     4    f32   step time (us): from the state's arrival to the output's publication
+    28     4    u32   peak RSS of the robot process (kB, VmHWM)
+    32     2    u16   neighbours within R
+    34     2    u16   messages used
+    36     2    u16   messages dropped as older than max_age periods (or missing)
+    38     2    u16   neighbours left out beyond the model's M slots
+    40     8U   per message used: u16 sender id, u16 age (periods; 1 = the previous period's,
                       the ideal), f32 age (ms: use time minus send time)
 
 Robot hello (kind 4, key ``hello/<id>``): the header, then UTF-8 JSON: ``pid``, ``host``,
@@ -71,7 +72,7 @@ STATE, OUTPUT, TELEMETRY, HELLO = 1, 2, 3, 4
 HEADER = struct.Struct("<BBHIq")
 _STATE = struct.Struct("<HBBd")
 _OUTPUT = struct.Struct("<BBH2f")
-_TELEMETRY = struct.Struct("<ffIHHHH")
+_TELEMETRY = struct.Struct("<fffIHHHH")
 _USED = np.dtype([("sender", "<u2"), ("age_periods", "<u2"), ("age_ms", "<f4")])
 DTYPES = {"float32": (0, np.dtype("<f4")), "float16": (1, np.dtype("<f2"))}
 _CODES = {code: (name, dtype) for name, (code, dtype) in DTYPES.items()}
@@ -183,6 +184,7 @@ def decode_output(data: bytes) -> Output:
 class Telemetry:
     header: Header
     inference_us: float
+    inference_cpu_us: float
     step_us: float
     rss_kb: int
     neighbours: int
@@ -192,10 +194,12 @@ class Telemetry:
     messages: np.ndarray  # structured: sender, age_periods, age_ms
 
 
-def encode_telemetry(robot, period, send_ns, inference_us, step_us, rss_kb, neighbours, dropped, overflow, used):
+def encode_telemetry(
+    robot, period, send_ns, inference_us, inference_cpu_us, step_us, rss_kb, neighbours, dropped, overflow, used
+):
     """``used``: a structured array of (sender, age_periods, age_ms), see :data:`_USED`."""
     used = np.asarray(used, _USED)
-    fields = (inference_us, step_us, rss_kb, neighbours, len(used), dropped, overflow)
+    fields = (inference_us, inference_cpu_us, step_us, rss_kb, neighbours, len(used), dropped, overflow)
     return _head(TELEMETRY, robot, period, send_ns) + _TELEMETRY.pack(*fields) + used.tobytes()
 
 
@@ -207,9 +211,9 @@ def decode_telemetry(data: bytes) -> Telemetry:
     h = header(data, TELEMETRY)
     fields = _TELEMETRY.unpack_from(data, HEADER.size)
     start = HEADER.size + _TELEMETRY.size
-    if len(data) != start + _USED.itemsize * fields[4]:
-        raise BadInput(f"robot {h.source}'s telemetry is {len(data)} bytes for {fields[4]} messages")
-    return Telemetry(h, *fields, np.frombuffer(data, _USED, fields[4], start))
+    if len(data) != start + _USED.itemsize * fields[5]:
+        raise BadInput(f"robot {h.source}'s telemetry is {len(data)} bytes for {fields[5]} messages")
+    return Telemetry(h, *fields, np.frombuffer(data, _USED, fields[5], start))
 
 
 # ---------------------------------------------------------------------- hello

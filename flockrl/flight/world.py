@@ -34,7 +34,6 @@ import argparse
 import hashlib
 import json
 import os
-import subprocess
 import sys
 import time
 import uuid
@@ -50,24 +49,12 @@ from flockrl.errors import BadInput, require
 from flockrl.flight import wire
 from flockrl.flight.export import checkpoint_scenario, export
 from flockrl.flight.fleet import Fleet, WorldLink, free_endpoint, percentiles
-from flockrl.flight.flightlog import FlightRecord, FlightStats
+from flockrl.flight.flightlog import FlightRecord, FlightStats, batched_flight, cpu_name
 from flockrl.flight.manifest import model_path
 from flockrl.flight.manifest import read as read_manifest
 from flockrl.flocking import velocity_variance
 
 MODES = ("lockstep", "realtime")
-
-
-def cpu_name() -> str:
-    """The CPU's model name, as lscpu gives it."""
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=5).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.TimeoutExpired):
-        pass
-    return "unknown"
 
 
 def _faults(name: str, faults, robots: int) -> dict[int, int]:
@@ -76,17 +63,6 @@ def _faults(name: str, faults, robots: int) -> dict[int, int]:
         require(isinstance(robot, int) and 0 <= robot < robots, name, faults, f"robot ids in [0, {robots - 1}]")
         require(isinstance(period, int) and period >= 1, name, faults, "periods >= 1 (robot: period)")
     return faults
-
-
-def _batched(scenario, policy, seed: int, steps: int):
-    """The batched env's flight of the same initial flock: its cost, initial positions and top degree."""
-    env = FlockingEnv(scenario, aggregation=policy.aggregation, seed=seed)
-    with torch.no_grad():
-        traj = env.rollout(steps, policy, break_when_any_done=False)
-    cost = float(-traj["next", "agents", "reward"][0, :, 0, 0].double().sum())
-    position = traj["agents", "position"][0]
-    near = (torch.cdist(position, position) < scenario.config.radius).sum(-1) - 1
-    return cost, position[0], int(near.max())
 
 
 def fly(
@@ -117,7 +93,8 @@ def fly(
     """Fly ``checkpoint``'s controller as ``robots`` processes; returns what flight.json holds.
 
     ``steps`` periods in lockstep, ``seconds`` of wall clock at ``rate_hz`` in realtime; ``live``
-    is a :class:`flockrl.flight.live.LiveView` (or anything with its ``show``), shown each period.
+    is a :class:`flockrl.flight.live.LiveView` (or anything with its ``show``), shown each period,
+    or a port number: a LiveView at the scenario's R is served there for the flight.
     """
     require(mode in MODES, "mode", mode, f"one of {MODES}")
     require(isinstance(robots, int) and robots >= 2, "robots", robots, "an integer >= 2")
@@ -153,7 +130,7 @@ def fly(
     export(checkpoint, model_dir, scenario=scen, max_neighbours=max_neighbours, message_dtype=message_dtype)
     model_sha = hashlib.sha256(model_path(read_manifest(model_dir)).read_bytes()).hexdigest()
     scale = scen.command_scale
-    batched_cost, batched_start, max_degree = _batched(scen, policy, seed, n_steps)
+    batched_cost, batched_start, max_degree = batched_flight(scen, policy, seed, n_steps)
 
     env = FlockingEnv(scen, aggregation=policy.aggregation, seed=seed)
     td = env.reset()
@@ -177,6 +154,11 @@ def fly(
         {"scenario": scen.name, "n_agents": robots, "K": policy.K, "seed": seed},
     )
     stats = FlightStats()
+    own_view = isinstance(live, int) and not isinstance(live, bool)
+    if own_view:
+        from flockrl.flight.live import LiveView
+
+        live = LiveView(radius=scen.config.radius, port=live)
     try:
         for i in start:
             fleet.start(i)
@@ -261,6 +243,8 @@ def fly(
         if closed:
             _robot_records(record, stats, *closed.pop())
     finally:
+        if own_view:
+            live.close()
         record.close()
         fleet.stop(timeout=2.0)
         link.close()
@@ -350,11 +334,6 @@ def main(argv: list[str] | None = None) -> int:
             if not (first.isdigit() and (not last or last.isdigit())):
                 raise BadInput(f"--start {args.start!r} is not allowed: expected an id or a range such as 0-4")
             start = list(range(int(first), int(last or first) + 1))
-        live = None
-        if args.live is not None:
-            from flockrl.flight.live import LiveView
-
-            live = LiveView(port=args.live)
         summary = fly(
             args.checkpoint,
             args.scenario,
@@ -373,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             listen=args.listen,
             start=start,
-            live=live,
+            live=args.live,
         )
     except BadInput as err:
         print(f"flockrl.flight.world: {err}", file=sys.stderr)

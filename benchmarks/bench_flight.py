@@ -1,0 +1,178 @@
+"""flight's figures: inference per call (ONNX, C), robot start and memory, lockstep and realtime flights.
+
+    python benchmarks/bench_flight.py [CHECKPOINT] [--out DIR] [--skip-flights]
+
+Inference: one agent with 6 neighbours in the M = 32 slots, K = 3, timed per call over 20,000 calls
+(wall and this thread's CPU time: on a shared machine the CPU time is the call's own cost, the wall
+time adds what other processes took). ONNX through onnxruntime's IOBinding (what the robot runs)
+and through ``session.run``; C through a compiled driver that times the function in a loop, and
+through ctypes. Robot start: five robot processes started one at a time, from spawn to their
+hello. Flights: lockstep, 10 robots, 200 periods; realtime, 10 robots, 5 s at 20 Hz. Prints JSON,
+with lscpu's CPU name and the load average before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from flockrl.flight import csource
+from flockrl.flight.controller import OnnxController
+from flockrl.flight.export import export
+from flockrl.flight.fleet import WorldLink, free_endpoint
+from flockrl.flight.flightlog import cpu_name
+from flockrl.flight.world import fly
+
+DEFAULT = Path(__file__).parents[1] / "tests" / "data" / "flight_gnn_k3.pt"
+CALLS = 20_000
+DRIVER = r"""#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <time.h>
+int flockrl_step(const float *, const float *, const float *, const unsigned char *, const float *,
+                 const unsigned char *, float *, float *);
+static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec * 1e9 + t.tv_nsec; }
+int main(void) {
+    static float v[2] = {0.5f, -0.2f}, p[32 * 2], w[32 * 2], m[32 * 12], a[2], out[12];
+    static unsigned char mask[32], fresh[32];
+    static double per[2000];
+    int k, r;
+    for (k = 0; k < 6; ++k) { p[2 * k] = 0.3f + 0.1f * k; p[2 * k + 1] = -0.2f + 0.05f * k; mask[k] = fresh[k] = 1; }
+    for (k = 0; k < 32 * 12; ++k) m[k] = 0.01f * (k % 7);
+    for (r = 0; r < 2000; ++r) {
+        double t = now();
+        for (k = 0; k < 100; ++k) flockrl_step(v, p, w, mask, m, fresh, a, out);
+        per[r] = (now() - t) / 100.0;
+    }
+    for (r = 0; r < 2000; ++r) printf("%.1f\n", per[r]);
+    return a[0] == 12345.0f;
+}
+"""
+
+
+def _timed(call, n=CALLS) -> dict:
+    for _ in range(500):
+        call()
+    wall, cpu = np.empty(n), np.empty(n)
+    for k in range(n):
+        t, c = time.perf_counter_ns(), time.thread_time_ns()
+        call()
+        cpu[k], wall[k] = time.thread_time_ns() - c, time.perf_counter_ns() - t
+    return {
+        "median_us": float(np.median(wall) / 1e3),
+        "p99_us": float(np.percentile(wall, 99) / 1e3),
+        "median_cpu_us": float(np.median(cpu) / 1e3),
+    }
+
+
+def inference(checkpoint: Path, out: Path) -> dict:
+    export(checkpoint, out / "onnx")
+    export(checkpoint, out / "c", format="c")
+    controller = OnnxController(out / "onnx")
+    inputs = controller.inputs()
+    rng = np.random.default_rng(0)
+    positions = np.concatenate([[[0, 0]], rng.uniform(-0.6, 0.6, (6, 2))]).astype(np.float32)
+    near = inputs.fill(0, positions, rng.normal(size=(7, 2)).astype(np.float32))
+    for slot in range(len(near)):
+        inputs.set_message(slot, rng.normal(size=(2, 6)).astype(np.float32))
+    bound = controller.bind(inputs)
+    arrays = inputs.arrays()
+    library = csource.compile_shared(out / "c" / "controller.c")
+    c = csource.CController(library, controller.K, controller.M)
+    c_arrays = [a[0] for a in arrays]
+    driver = out / "c" / "driver.c"
+    driver.write_text(DRIVER)
+    exe = out / "c" / "driver"
+    subprocess.run(
+        ["cc", "-O2", "-std=c99", "-o", str(exe), str(driver), str(out / "c" / "controller.c"), "-lm"], check=True
+    )
+    per = np.array([float(x) for x in subprocess.run([str(exe)], capture_output=True, text=True).stdout.split()])
+    return {
+        "neighbours": len(near),
+        "onnx_iobinding": _timed(bound.run),
+        "onnx_session_run": _timed(lambda: controller.step(*arrays)),
+        "c_ctypes": _timed(lambda: c.step(*c_arrays)),
+        "c_native": {"median_us": float(np.median(per) / 1e3), "p99_us": float(np.percentile(per, 99) / 1e3)},
+    }
+
+
+def robot_start(model: Path, starts: int = 5) -> dict:
+    endpoint = free_endpoint()
+    link = WorldLink(f"bench-{uuid.uuid4().hex[:8]}", [endpoint])
+    times, rss = [], []
+    try:
+        for _ in range(starts):
+            cmd = [
+                sys.executable,
+                "-m",
+                "flockrl.flight.robot",
+                "--id",
+                "0",
+                "--model",
+                str(model),
+                "--swarm",
+                link.keys.swarm,
+                "--connect",
+                endpoint,
+            ]
+            started = time.monotonic()
+            proc = subprocess.Popen(cmd)
+            if link.wait_hellos([0], {0: started}, 30.0):
+                raise RuntimeError("the robot did not say hello")
+            arrival, info = link.hellos[0]
+            times.append(arrival - started)
+            rss.append(info["rss_kb"] / 1024)
+            link.publish_state(0, 0.0, np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2, np.uint8), end=True)
+            proc.wait(10)
+    finally:
+        link.close()
+    return {"start_to_ready_s": times, "median_s": float(np.median(times)), "rss_at_ready_mb": max(rss)}
+
+
+KEYS = (
+    "cost",
+    "batched_cost",
+    "cost_rel_diff",
+    "compute_us",
+    "step_us",
+    "message_age_ms",
+    "message_age_periods",
+    "deadline_misses",
+    "late_periods",
+    "robot_peak_rss_mb",
+    "robot_imports_torch",
+    "robot_start_s",
+    "wall_s",
+    "load_avg",
+)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("checkpoint", nargs="?", default=str(DEFAULT))
+    parser.add_argument("--out", default="outputs/bench_flight")
+    parser.add_argument("--skip-flights", action="store_true")
+    args = parser.parse_args()
+    out = Path(args.out)
+    report = {"cpu": cpu_name(), "cores": os.cpu_count(), "load_before": os.getloadavg()}
+    report["inference"] = inference(Path(args.checkpoint), out)
+    report["robot"] = robot_start(out / "onnx")
+    if not args.skip_flights:
+        lockstep = fly(args.checkpoint, robots=10, steps=200, out_dir=out / "lockstep")
+        report["lockstep"] = {k: lockstep[k] for k in KEYS}
+        realtime = fly(args.checkpoint, mode="realtime", robots=10, seconds=5.0, rate_hz=20.0, out_dir=out / "realtime")
+        report["realtime"] = {k: realtime[k] for k in KEYS}
+    report["load_after"] = os.getloadavg()
+    print(json.dumps(report, indent=1))
+    (out / "bench_flight.json").write_text(json.dumps(report, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
