@@ -3,8 +3,9 @@
     python benchmarks/bench_flight.py [CHECKPOINT] [--out DIR] [--skip-flights]
 
 Inference: one agent with 6 neighbours in the M = 32 slots, K = 3, timed per call over 20,000 calls
-(wall and this thread's CPU time: on a shared machine the CPU time is the call's own cost, the wall
-time adds what other processes took). ONNX through onnxruntime's IOBinding (what the robot runs)
+back to back (wall and this thread's CPU time: on a shared machine the CPU time is the call's own
+cost, the wall time adds what other processes took), and over 100 calls 50 ms apart, as a robot at
+20 Hz makes them (caches cool in between). ONNX through onnxruntime's IOBinding (what the robot runs)
 and through ``session.run``; C through a compiled driver that times the function in a loop, and
 through ctypes. Robot start: five robot processes started one at a time, from spawn to their
 hello. Flights: lockstep, 10 robots, 200 periods; realtime, 10 robots, 5 s at 20 Hz. Prints JSON,
@@ -72,6 +73,17 @@ def _timed(call, n=CALLS) -> dict:
     }
 
 
+def _cold(call, gap_s: float = 0.05, n: int = 100) -> dict:
+    """Calls one period apart (20 Hz), as a robot makes them: caches cool down in between."""
+    wall, cpu = np.empty(n), np.empty(n)
+    for k in range(n):
+        time.sleep(gap_s)
+        t, c = time.perf_counter_ns(), time.thread_time_ns()
+        call()
+        cpu[k], wall[k] = time.thread_time_ns() - c, time.perf_counter_ns() - t
+    return {"median_us": float(np.median(wall) / 1e3), "median_cpu_us": float(np.median(cpu) / 1e3)}
+
+
 def inference(checkpoint: Path, out: Path) -> dict:
     export(checkpoint, out / "onnx")
     export(checkpoint, out / "c", format="c")
@@ -97,6 +109,7 @@ def inference(checkpoint: Path, out: Path) -> dict:
     return {
         "neighbours": len(near),
         "onnx_iobinding": _timed(bound.run),
+        "onnx_iobinding_at_20hz": _cold(bound.run),
         "onnx_session_run": _timed(lambda: controller.step(*arrays)),
         "c_ctypes": _timed(lambda: c.step(*c_arrays)),
         "c_native": {"median_us": float(np.median(per) / 1e3), "p99_us": float(np.percentile(per, 99) / 1e3)},
@@ -141,6 +154,7 @@ KEYS = (
     "batched_cost",
     "cost_rel_diff",
     "compute_us",
+    "compute_cpu_us",
     "step_us",
     "message_age_ms",
     "message_age_periods",

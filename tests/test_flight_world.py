@@ -164,3 +164,9 @@ def test_world_command_line_refuses_bad_faults(capsys):
     assert capsys.readouterr().err.strip() == (
         "flockrl.flight.world: --kill '3' is not allowed: expected ROBOT@PERIOD, e.g. 3@40"
     )
+
+
+def test_a_flight_with_too_few_slots_says_it_is_not_the_batched_one(tmp_path):
+    summary = fly(TRAINED, robots=5, steps=10, max_neighbours=1, out_dir=tmp_path)
+    assert summary["neighbour_overflow"] > 0 and summary["max_degree"] > 1
+    assert any("max_neighbours=1" in w for w in summary["warnings"])

@@ -248,6 +248,15 @@ def fly(
         record.close()
         fleet.stop(timeout=2.0)
         link.close()
+    warnings = []
+    if max_degree > max_neighbours:
+        warnings.append(
+            f"a robot had {max_degree} neighbours within R in the batched flight, more than the model's "
+            f"max_neighbours={max_neighbours}: the nearest were kept, so the flight is not the batched "
+            "computation; export with a larger max_neighbours"
+        )
+    if message_dtype != "float32":
+        warnings.append(f"messages travel as {message_dtype}: the flight is close to the batched one, not equal")
     summary = {
         "mode": mode,
         "robots": robots,
@@ -279,6 +288,7 @@ def fly(
         "lost": sorted(set(lost)),
         "exit_codes": {str(i): c for i, c in sorted(exit_codes.items())},
         "bad_messages": link.bad[:10],
+        "warnings": warnings,
         "archive": str(record.writer.path),
         "cpu": cpu_name(),
         "load_avg": {"before": load_before, "after": os.getloadavg()},
