@@ -148,6 +148,7 @@ def test_two_endpoint_separated_groups_fly_together(tmp_path):
         ({"steps": 10, "seconds": 2.0}, "seconds=2.0"),
         ({"mode": "realtime", "seconds": 1.0, "rate_hz": 0}, "rate_hz=0"),
         ({"steps": 10, "kill_at": {12: 3}}, "kill_at={12: 3}"),
+        ({"steps": 10, "kill_at": {1: 10}}, r"kill_at={1: 10} is not allowed: expected periods in \[1, 9\]"),
         ({"steps": 10, "restart_at": {1: 5}}, "restart_at={1: 5}"),
         ({"steps": 10, "kill_at": {1: 5}, "start": [0, 2]}, "kill_at={1: 5}"),
         ({"steps": 10, "max_age": 0}, "max_age=0"),

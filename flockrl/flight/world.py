@@ -57,11 +57,16 @@ from flockrl.flocking import velocity_variance
 MODES = ("lockstep", "realtime")
 
 
-def _faults(name: str, faults, robots: int) -> dict[int, int]:
+def _faults(name: str, faults, robots: int, steps: int) -> dict[int, int]:
     faults = dict(faults or {})
     for robot, period in faults.items():
         require(isinstance(robot, int) and 0 <= robot < robots, name, faults, f"robot ids in [0, {robots - 1}]")
-        require(isinstance(period, int) and period >= 1, name, faults, "periods >= 1 (robot: period)")
+        require(
+            isinstance(period, int) and 1 <= period < steps,
+            name,
+            faults,
+            f"periods in [1, {steps - 1}] (robot: period)",
+        )
     return faults
 
 
@@ -108,7 +113,8 @@ def fly(
         require(steps is None, "steps", steps, "None in realtime (give seconds)")
         require(isinstance(seconds, (int, float)) and seconds > 0, "seconds", seconds, "a duration > 0 s in realtime")
         n_steps = max(1, round(seconds * rate_hz))
-    kill_at, restart_at = _faults("kill_at", kill_at, robots), _faults("restart_at", restart_at, robots)
+    kill_at = _faults("kill_at", kill_at, robots, n_steps)
+    restart_at = _faults("restart_at", restart_at, robots, n_steps)
     for robot, period in restart_at.items():
         require(
             robot in kill_at and kill_at[robot] < period,
@@ -216,7 +222,7 @@ def fly(
             stats.expected += len(expected)
             for i in missed:
                 stats.missed[i] += 1
-            if mode == "lockstep" and missed:  # silent for lockstep_timeout: lost until it says hello again
+            if mode == "lockstep" and missed:  # silent for lockstep_timeout: lost for the rest of the flight
                 lost += missed
                 active[missed] = False
             action = torch.from_numpy(last_action / scale).unsqueeze(0)
