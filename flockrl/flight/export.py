@@ -19,7 +19,7 @@ agree to 1e-5. The RunningNorm is two elementwise ops, not merged into the first
 it would cancel catastrophically in float32 where |mean| >> std.
 
 Formats: ``onnx`` (a graph built with the ``onnx`` helper API, opset 17, a free batch dimension:
-about 30 nodes) and ``c`` (:mod:`flockrl.flight.csource`: one dependency-free C99 file, weights
+about 40 nodes) and ``c`` (:mod:`flockrl.flight.csource`: one dependency-free C99 file, weights
 inlined as exact hex floats). Either comes with ``manifest.json`` (:mod:`flockrl.flight.manifest`).
 
 ``python -m flockrl.flight.export CHECKPOINT OUT_DIR [--format onnx|c] [--max-neighbours M]
