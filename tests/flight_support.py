@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flockrl.env import FlockingEnv
 from flockrl.flight.controller import Inputs
-from flockrl.policy import AggregationGNN
-from flockrl.scenario import make_scenario
+from flockrl.learn.policy import AggregationGNN
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.scenario import make_scenario
 
 #: The policy of ``make demo`` (K = 3, mean shift, 2 x 32 tanh; trained 100 DAgger episodes on the
 #: random flock, N = 100): the checkpoint's policy and scenario only.

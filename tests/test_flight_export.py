@@ -11,12 +11,12 @@ import onnx
 import pytest
 import torch
 
-from flockrl.env import FlockingEnv
 from flockrl.errors import BadInput
 from flockrl.flight import csource, wire
 from flockrl.flight.controller import Inputs, OnnxController
 from flockrl.flight.export import export, main
-from flockrl.policy import AggregationGNN
+from flockrl.learn.policy import AggregationGNN
+from flockrl.sim.env import FlockingEnv
 from tests.flight_support import TOLERANCE, TRAINED, mixed_error, replay, rollout, write_checkpoint
 
 

@@ -40,12 +40,12 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
-from flockrl import checkpoint as checkpoints
+from flockrl.app import checkpoint as checkpoints
 from flockrl.errors import BadInput, require
 from flockrl.flight import csource, manifest
 from flockrl.keys import N_FEATURES
-from flockrl.policy import ACTIVATIONS, AggregationGNN, RunningNorm, SymLog
-from flockrl.scenario import Scenario, make_scenario
+from flockrl.learn.policy import ACTIVATIONS, AggregationGNN, RunningNorm, SymLog
+from flockrl.sim.scenario import Scenario, make_scenario
 
 OPSET = 17
 MAX_NEIGHBOURS = 32

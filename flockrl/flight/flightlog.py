@@ -24,11 +24,11 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from tensordict import TensorDict
 
 from flockrl.archive.writer import ArchiveWriter
-from flockrl.env import FlockingEnv
 from flockrl.flight import wire
 from flockrl.flight.fleet import percentiles
 from flockrl.keys import EXPERT_ACTION, Aggregation
-from flockrl.scenario import Scenario
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.scenario import Scenario
 
 ROBOT_TOPIC = "/flockrl/flight/robot/{}"
 ROBOT_SCHEMA = {

@@ -1,6 +1,6 @@
 """The world: physics and motion capture for a flight of robot processes, ``fly(...)``.
 
-The world runs the scenario's dynamics through :class:`~flockrl.env.FlockingEnv` (any scenario
+The world runs the scenario's dynamics through :class:`~flockrl.sim.env.FlockingEnv` (any scenario
 plugin: its initial state, dt, command scale and clipping, which agents obey, its vehicle model,
 its observation delay), and each period n:
 
@@ -43,8 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flockrl import checkpoint as checkpoints
-from flockrl.env import FlockingEnv
+from flockrl.app import checkpoint as checkpoints
 from flockrl.errors import BadInput, require
 from flockrl.flight import wire
 from flockrl.flight.export import checkpoint_scenario, export
@@ -52,7 +51,8 @@ from flockrl.flight.fleet import Fleet, WorldLink, free_endpoint, percentiles
 from flockrl.flight.flightlog import FlightRecord, FlightStats, batched_flight, cpu_name
 from flockrl.flight.manifest import model_path
 from flockrl.flight.manifest import read as read_manifest
-from flockrl.flocking import velocity_variance
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.flocking import velocity_variance
 
 MODES = ("lockstep", "realtime")
 
