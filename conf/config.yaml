@@ -10,6 +10,7 @@ defaults:
   - collector: dagger
   - record: all
   - logger: none
+  - viewer: none
   - _self_
   - experiment: null
   - override hydra/help: flockrl
@@ -52,6 +53,30 @@ eval:
   scenario: {}
   validation_episodes: 0
   validation_seed: 777
+
+# flockrl-export: the per-agent step of a checkpoint's GNN as a standalone controller.
+export:
+  format: onnx
+  max_neighbours: 32
+  out: null
+
+# flockrl-fly: one process per robot over zenoh, a world process for physics and motion capture.
+fly:
+  mode: lockstep
+  robots: 10
+  steps: 200
+  seconds: 30.0
+  rate_hz: 20.0
+  max_age: 3
+  max_neighbours: 32
+  kill_at: {}
+  restart_at: {}
+  start: null
+  listen: []
+  swarm: null
+  live: false
+  ready_timeout: 60.0
+  lockstep_timeout: 10.0
 
 hydra:
   run:

@@ -36,6 +36,8 @@ NATURALS = ["-1", "-7", "1.5", "abc", "null", "true"]  # for an integer >= 0
 NON_FINITE = ["nan", "inf", "-inf"]
 #: flockrl-eval's tiny job: TINY less what only flockrl-train reads.
 TINY_EVAL = [o for o in TINY if not o.startswith(("trainer.", "collector."))]
+#: A trained GNN, for the apps that need one (flockrl-export, flockrl-fly).
+GNN = f"checkpoint={Path(__file__).parent / 'data' / 'flight_gnn_k3.pt'}"
 
 
 @dataclass
@@ -155,6 +157,44 @@ OPTIONS = [
     Option("comms.failure", ["explode", "''", "1"], ["silent", "crash"]),
     Option("comms.fail_step", [*NATURALS, "4", "1000"], ["0", "3"], extra=["comms.failed_agents=1"]),
     Option("comms.name", ["foo", "''"], ["ideal"]),
+    Option("comms.message_dtype", ["float64", "half", "''", "1"], ["float32", "float16"]),
+    # the live viewer
+    Option("viewer", ["foo"], []),
+    Option("viewer.port", ["-1", "70000", "1.5", "abc"], [], extra=["viewer=foxglove"]),
+    Option("viewer.max_hz", ["0", "-1", "2000", *NON_FINITE, "abc"], [], extra=["viewer=foxglove"]),
+    Option("viewer.host", ["''"], [], extra=["viewer=foxglove"]),
+    Option("viewer.name", ["foxglove"], []),
+    # flockrl-export
+    Option("export.format", ["tflite", "''", "1", "ONNX"], ["onnx", "c"], app="flockrl-export", extra=[GNN]),
+    Option("export.max_neighbours", [*COUNTS, "5000"], ["1", "8"], app="flockrl-export", extra=[GNN]),
+    Option("export.out", ["''"], [], app="flockrl-export", extra=[GNN]),
+    Option("policy", ["local_expert"], [], app="flockrl-export"),
+    Option("trainer.lr", ["0.01"], [], app="flockrl-export", extra=[GNN]),
+    Option("fly.robots", ["3"], [], app="flockrl-export", extra=[GNN]),
+    # flockrl-fly: refused before any robot starts
+    Option("fly.mode", ["fast", "''", "1"], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.robots", ["1", "0", "-1", "1.5", "abc"], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.steps", COUNTS, [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.seconds", ["0", "-1", *NON_FINITE, "abc"], [], app="flockrl-fly", extra=[GNN, "fly.mode=realtime"]),
+    Option(
+        "fly.rate_hz", ["0", "-1", "5000", *NON_FINITE, "abc"], [], app="flockrl-fly", extra=[GNN, "fly.mode=realtime"]
+    ),
+    Option("fly.max_age", COUNTS, [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.max_neighbours", [*COUNTS, "5000"], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.kill_at", ["{99:5}", "{1:0}", "{1:1000}", "{-1:3}"], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.restart_at", ["{1:5}"], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.start", ["[99]", "[-1]"], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.listen", ["[foo]", "['']"], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.swarm", ["''"], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.ready_timeout", ["0", "-1", *NON_FINITE], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.lockstep_timeout", ["0", "-1", *NON_FINITE], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.live", ["abc", "2"], [], app="flockrl-fly", extra=[GNN]),
+    Option("policy", ["local_expert"], [], app="flockrl-fly"),
+    Option("collector.num_envs", ["2"], [], app="flockrl-fly", extra=[GNN]),
+    Option("export.format", ["c"], [], app="flockrl-fly", extra=[GNN]),
+    Option("fly.robots", ["3"], [], app="flockrl-eval", extra=["policy=local_expert"]),
+    Option("fly.robots", ["3"], []),
+    Option("export.format", ["c"], []),
     # the random flock (the default scenario)
     _scenario("random_flock", "n_agents", ["2", "1", "0", "-1", "1.5", "abc", str(10**7)], ["3", "8"]),
     _scenario("random_flock", "radius", [*POSITIVE, "1e7"], ["1", "2.5"]),
@@ -244,7 +284,7 @@ def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
     code = 0
     try:
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out_text):
-            (cli.flockrl_train if app == "flockrl-train" else cli.flockrl_eval)()
+            getattr(cli, app.replace("-", "_"))()
     except SystemExit as stop:
         code = stop.code if isinstance(stop.code, int) else 1
     finally:

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).parents[1] / "flockrl"
-LIBRARY = ("flockrl.sim", "flockrl.learn", "flockrl.archive")
+LIBRARY = ("flockrl.sim", "flockrl.learn", "flockrl.archive", "flockrl.flight")
 MAX_LINES = 360
 
 
@@ -117,6 +117,7 @@ def test_the_config_group_files_offer_the_options_the_library_knows():
     conf = ROOT.parent / "conf"
     assert sorted(p.stem for p in (conf / "expert").glob("*.yaml")) == sorted(options.EXPERTS)
     assert sorted(p.stem for p in (conf / "logger").glob("*.yaml")) == sorted(options.LOGGERS)
+    assert sorted(p.stem for p in (conf / "viewer").glob("*.yaml")) == sorted(options.VIEWERS)
 
 
 @pytest.mark.parametrize(

@@ -27,6 +27,7 @@ from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from flockrl.app.flight_config import ExportConfig, FlyConfig, ViewerConfig
 from flockrl.app.groups import (
     MAX_SEED,
     DAggerConfig,
@@ -66,6 +67,7 @@ ADDED_OPTIONS = {
     "trainer.lr_final": 0.0,
     "eval.validation_episodes": 0,
     "eval.validation_seed": 777,
+    "comms.message_dtype": "float32",
 }
 
 
@@ -118,9 +120,12 @@ class AppConfig:
     collector: Any = MISSING  # where training data comes from
     record: RecordConfig = MISSING
     logger: Any = MISSING  # experiment tracking: none, csv, tensorboard, wandb or mlflow
+    viewer: ViewerConfig = MISSING  # watching the run live: none or foxglove
     env: EnvConfig = MISSING
     trainer: TrainerConfig = MISSING
     eval: EvalConfig = MISSING
+    export: ExportConfig = MISSING  # flockrl-export: the controller as ONNX or C
+    fly: FlyConfig = MISSING  # flockrl-fly: the controller flown by robot processes
     checkpoint: str | None = MISSING  # flockrl-eval: a checkpoint.pt, or a folder of runs (the asked policy.K picks)
     archive: str | None = MISSING  # collector=offline: the archive (an .mcap file or a folder) to train from
     seed: int = MISSING
@@ -243,4 +248,5 @@ SCHEMAS = (
     LoggerConfig,
     WandbConfig,
     MLflowConfig,
+    ViewerConfig,
 )

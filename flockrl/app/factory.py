@@ -2,8 +2,9 @@
 BenchMARL's ``Experiment._setup``).
 
 :class:`Run` takes the typed config (:class:`~flockrl.app.config.AppConfig`, each value checked
-when it was read), validates the settings together (``AppConfig.validate``, which derives the
-sizes the run needs), sets up the machine (device, threads, seed) and the scenarios, and then
+when it was read), checks the machine (its device, the packages the options need), validates the
+settings together (``AppConfig.validate``, which derives the sizes the run needs), sets up
+torch's threads and seed and the scenarios, and then
 builds, on request and without side effects beyond the objects themselves: the envs, the
 policy, the learner, the collector, the archive and the experiment tracker. The apps
 (:mod:`~flockrl.app.train_app`, :mod:`~flockrl.app.eval_app`) use these parts.
@@ -18,6 +19,7 @@ from pathlib import Path
 
 from flockrl.app import loggers, machine, rundir, threads
 from flockrl.app.config import AppConfig
+from flockrl.app.results import chained
 from flockrl.errors import BadInput
 from flockrl.keys import ACTION, HISTORY, Aggregation
 from flockrl.learn.collector import DAggerCollector
@@ -51,12 +53,12 @@ class Run:
         jobs: int | None = None,
         checkpoint: tuple[Path, dict] | None = None,
     ):
+        machine.check(cfg)
         self.derived = cfg.validate()
         self.cfg, self.out, self.asked, self.checkpoint = cfg, out, asked, checkpoint
         machine.setup(cfg, jobs)
         self.scenario = scenario_of(cfg.scenario)
         self.test_scenario = scenario_of(self.derived.test_scenario)
-        self.comms = cfg.comms if cfg.comms.faulty else None  # None is exactly the ideal channel, and cheaper
         self.expert_cls = EXPERTS[cfg.expert.name]
 
     # -------------------------------------------------------------------------- envs
@@ -77,7 +79,7 @@ class Run:
             aggregation=aggregation,
             neighbours=self.cfg.env.neighbours,
             compile=self.cfg.env.compile,
-            comms=self.comms,
+            comms=self.cfg.comms,
             device=self.cfg.device,
             seed=self.cfg.seed if seed is None else seed,
         )
@@ -118,8 +120,9 @@ class Run:
             hook=threads.apply,  # the machine's load may change while it updates
         )
 
-    def collector(self, policy: AggregationGNN, archive) -> DAggerCollector | OfflineCollector:
-        """Where the training data comes from: DAgger rounds (recorded into ``archive``) or an archive."""
+    def collector(self, policy: AggregationGNN, archive, view=None) -> DAggerCollector | OfflineCollector:
+        """Where the training data comes from: DAgger rounds (recorded into ``archive``, shown on
+        the live ``view``) or an archive."""
         c = self.cfg.collector
         if c.name == "offline":
             return OfflineCollector(
@@ -156,7 +159,7 @@ class Run:
             total_episodes=episodes,
             action_key=ACTION,
             seed=self.cfg.seed,
-            postproc=recorder,
+            postproc=chained(recorder, view),
             backend=c.backend,
             num_workers=c.num_workers,
         )
@@ -213,6 +216,21 @@ class Run:
         with writer:
             yield writer
         print(f"archive: {path}" + (f" (incomplete: {writer.failure})" if writer.failure else ""))
+
+    # ---------------------------------------------------------------------- watching
+    @contextlib.contextmanager
+    def viewer(self, live: bool = False):
+        """The live view (``viewer=foxglove``, or ``live``: foxglove-sdk's WebSocket server at
+        ``viewer.host``/``viewer.port``), closed however the run ends; None with viewer=none."""
+        v = self.cfg.viewer
+        if v.name != "foxglove" and not live:
+            yield None
+            return
+        from flockrl.flight.live import LiveView  # foxglove-sdk: the [fly] extra (machine.setup checked it)
+
+        with LiveView(self.test_scenario.config.radius, host=v.host, port=v.port, max_hz=v.max_hz) as view:
+            print(f"viewer: ws://{v.host}:{view.port} (in Foxglove: Open connection)")
+            yield view
 
     # ---------------------------------------------------------------------- tracking
     def tracking(self):

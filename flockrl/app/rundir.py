@@ -27,9 +27,21 @@ from flockrl.errors import BadInput
 MANIFEST = "run.json"
 METRICS = "metrics.jsonl"
 RESULTS = "results.json"
+FLIGHT = "flight.json"
 LOCK = ".flockrl.lock"
 #: What a run writes (besides its archive): any of them marks a directory as holding a run.
-OUTPUTS = (MANIFEST, METRICS, RESULTS, "plots", checkpoint.NAME, checkpoint.REPLAY)
+OUTPUTS = (
+    MANIFEST,
+    METRICS,
+    RESULTS,
+    "plots",
+    checkpoint.NAME,
+    checkpoint.REPLAY,
+    FLIGHT,
+    "export.json",
+    "model",
+    "robots",
+)
 
 
 def outputs(directory: Path) -> list[str]:
@@ -81,11 +93,12 @@ def lock(directory: Path) -> Iterator[None]:
         yield
 
 
-APP_NAMES = {"train": "flockrl-train", "eval": "flockrl-eval"}
+APP_NAMES = {"train": "flockrl-train", "eval": "flockrl-eval", "export": "flockrl-export", "fly": "flockrl-fly"}
+VERBS = {"train": "train", "eval": "evaluate", "export": "export", "fly": "fly"}
 
 
 def look(directory: Path, app: str) -> tuple[dict | None, list[str]]:
-    """What ``directory`` holds for ``app`` ("train" or "eval"): its manifest (None: no run yet)
+    """What ``directory`` holds for ``app`` ("train", "eval", "export", "fly"): its manifest (None: no run yet)
     and the run outputs there; another app's run, or outputs without a manifest, are refused."""
     manifest, found = read_manifest(directory), outputs(directory)
     if manifest is None and found:
@@ -94,9 +107,9 @@ def look(directory: Path, app: str) -> tuple[dict | None, list[str]]:
             f"an older flockrl's run): {APP_NAMES[app]} does not overwrite them; give another hydra.run.dir"
         )
     if manifest is not None and manifest["app"] != app:
-        verb = "train" if app == "train" else "evaluate"
         raise BadInput(
-            f"hydra.run.dir={str(directory)!r} holds a flockrl-{manifest['app']} run: {verb} into another hydra.run.dir"
+            f"hydra.run.dir={str(directory)!r} holds a flockrl-{manifest['app']} run: {VERBS[app]} into another "
+            "hydra.run.dir"
         )
     return manifest, found
 

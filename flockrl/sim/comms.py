@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from flockrl.errors import check, integer, number
-from flockrl.options import FAILURES
+from flockrl.options import FAILURES, MESSAGE_DTYPES
 
 #: Bytes per float of a packet's payload.
 DTYPE_BYTES = {"float32": 4, "float16": 2}
@@ -25,6 +25,7 @@ class CommsConfig:
     failed_agents: int = 0  # agents per flock that fail
     failure: str = "silent"  # "silent": stop transmitting; "crash": also stop obeying
     fail_step: int = 0  # the step they fail at
+    message_dtype: str = "float32"  # the messages' floats on the wire: float32, or float16 (half the bytes)
 
     def __post_init__(self):
         check(
@@ -36,6 +37,7 @@ class CommsConfig:
                 (integer(self.failed_agents, 0), "failed_agents", self.failed_agents, "an integer >= 0"),
                 (self.failure in FAILURES, "failure", self.failure, f"one of {FAILURES}"),
                 (integer(self.fail_step, 0), "fail_step", self.fail_step, "an integer >= 0"),
+                (self.message_dtype in MESSAGE_DTYPES, "message_dtype", self.message_dtype, f"one of {MESSAGE_DTYPES}"),
             ],
         )
 
@@ -45,6 +47,11 @@ class CommsConfig:
         return self.loss > 0 or self.delay > 0 or self.failed_agents > 0
 
 
+#: The largest finite float16: a float16 message saturates there (as a careful encoder would), not at inf.
+FLOAT16_MAX = 65504.0
+
+
 def bytes_per_packet(K: int, dtype: str = "float32") -> int:
-    """What one agent broadcasts per step: position, velocity and K - 1 slots of 6 features."""
-    return (2 + 2 + 6 * (K - 1)) * DTYPE_BYTES[dtype]
+    """What one agent broadcasts per step: its position and velocity (float32) and its message,
+    K - 1 slots of 6 features in ``dtype``."""
+    return 4 * 4 + 6 * (K - 1) * DTYPE_BYTES[dtype]

@@ -12,6 +12,7 @@ from torch import Tensor
 from flockrl.keys import N_FEATURES, Aggregation
 from flockrl.sim.cell_list import NeighbourList
 from flockrl.sim.channel import Channel
+from flockrl.sim.comms import FLOAT16_MAX
 from flockrl.sim.delay import DelayLine
 from flockrl.sim.flocking import aggregate, flock_terms, global_expert_action, velocity_variance
 from flockrl.sim.neighbours import find_pairs
@@ -24,12 +25,21 @@ NEIGHBOUR_SKIN = 0.25
 
 class FlockDynamics:
     """The step of ``scenario``'s flocks for a controller observing ``aggregation``, with pairs
-    found by ``backend`` ("dense" or "cell_list"), the radio ``channel`` (None: ideal) and the
-    scenario's observation delay."""
+    found by ``backend`` ("dense" or "cell_list"), the radio ``channel`` (None: ideal), messages
+    whose floats travel as ``message_dtype`` (float16: rounded to it, saturated at its largest
+    finite value) and the scenario's observation delay."""
 
-    def __init__(self, scenario: Scenario, aggregation: Aggregation, backend: str, channel: Channel | None):
+    def __init__(
+        self,
+        scenario: Scenario,
+        aggregation: Aggregation,
+        backend: str,
+        channel: Channel | None,
+        message_dtype: str = "float32",
+    ):
         cfg = scenario.config
         self.scenario, self.aggregation, self.backend, self.channel = scenario, aggregation, backend, channel
+        self.half_messages = message_dtype == "float16"
         self.n_agents = cfg.n_agents
         self.radius = cfg.radius
         self.rho = cfg.radius if cfg.rho is None else cfg.rho
@@ -55,6 +65,8 @@ class FlockDynamics:
             position, velocity = seen[..., 0:2], seen[..., 2:4]
         position, velocity = position / scale, velocity / scale
         messages = state["history"][..., : K - 1, :].flatten(-2) if K > 1 else None
+        if messages is not None and self.half_messages:  # what a neighbour receives of a float16 message
+            messages = messages.clamp(-FLOAT16_MAX, FLOAT16_MAX).to(torch.float16).to(messages.dtype)
         pairs = find_pairs(position, cutoff, self.backend, self.neighbours)
         if self.channel is None:
             terms = flock_terms(pairs, velocity, radius, rho, u_max, messages)
