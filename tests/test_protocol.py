@@ -115,10 +115,12 @@ def test_another_scenario_or_radio_comes_with_its_own_defaults():
     assert "scenario" not in updates and "scenario" not in updates["eval"] and "steps" not in updates["eval"]
 
 
-def _job(root, name, overrides, steps, n_agents=100, cost=10.0):
+def _job(root, name, overrides, steps, n_agents=100, cost=10.0, config=None):
     job = root / name
     (job / ".hydra").mkdir(parents=True)
     (job / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    if config is not None:
+        (job / ".hydra" / "config.yaml").write_text(json.dumps(config))
     scenario = {"name": "random_flock", "n_agents": n_agents, "radius": 1.0, "max_steps": steps}
     results = {
         "scenario": scenario,
@@ -155,3 +157,12 @@ def test_report_states_the_protocol_and_refuses_to_mix_two(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "not measured under one protocol: eval.steps is 1000 in 0; 200 in 1" in proc.stderr
     assert not (mixed / "report.md").exists()
+
+
+def test_report_gives_the_default_a_row_ran_with(tmp_path):
+    """A row that leaves a swept key at its default names the value its resolved config used."""
+    _job(tmp_path, "0", [], 1000, cost=20.0, config={"policy": {"K": 3, "hidden": [128]}})
+    _job(tmp_path, "1", ["policy.K=4"], 1000, cost=21.0, config={"policy": {"K": 4, "hidden": [128]}})
+    run("flockrl-report", str(tmp_path), "--no-figure")
+    rows = [line for line in (tmp_path / "report.md").read_text().splitlines() if line.startswith("| 3 ")]
+    assert rows == ["| 3 | 20 ± 1 | 5 |"]

@@ -52,7 +52,26 @@ def load_jobs(root: Path) -> list[dict]:
             key, _, value = item.lstrip("+~").partition("=")
             params[key] = yaml.safe_load(value) if value else value
         jobs.append({"dir": result.parent, "params": params, "results": json.loads(result.read_text())})
+    # A key one job overrides and another leaves at its default: the default the run used, read
+    # from its resolved config, so that a row says K = 3 rather than nothing.
+    for key in {k for j in jobs for k in j["params"]}:
+        for j in jobs:
+            if key not in j["params"] and (value := _resolved(j["dir"], key)) is not _MISSING:
+                j["params"][key] = value
     return jobs
+
+
+_MISSING = object()
+
+
+def _resolved(job_dir: Path, key: str):
+    config_file = job_dir / ".hydra" / "config.yaml"
+    node = yaml.safe_load(config_file.read_text()) if config_file.is_file() else None
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
 
 
 #: A protocol field (see :func:`protocol_fields`) may differ between jobs where one of these swept.
