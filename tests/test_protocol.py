@@ -166,3 +166,17 @@ def test_report_gives_the_default_a_row_ran_with(tmp_path):
     run("flockrl-report", str(tmp_path), "--no-figure")
     rows = [line for line in (tmp_path / "report.md").read_text().splitlines() if line.startswith("| 3 ")]
     assert rows == ["| 3 | 20 ± 1 | 5 |"]
+
+
+def test_differences_name_each_changed_radio_option():
+    scenario = {"name": "random_flock", "n_agents": 100, "radius": 1.0, "max_steps": 1000}
+    summary = {
+        "scenario": scenario,
+        "eval": {"episodes": 20, "seed": 1234, "steps": 1000},
+        "comms": {"name": "ideal", "loss": 0.0, "message_dtype": "float16"},
+        # A run of an older flockrl recorded no message_dtype: it flew float32.
+        "training": {"scenario": scenario, "comms": {"name": "ideal", "loss": 0.0}},
+    }
+    assert protocol.differences(summary) == ["comms.message_dtype='float16', trained on 'float32'"]
+    summary["comms"] = {"name": "lossy", "loss": 0.3, "message_dtype": "float32"}
+    assert protocol.differences(summary) == ["comms=lossy, trained on ideal", "comms.loss=0.3, trained on 0.0"]

@@ -19,8 +19,10 @@ Torch-free: the apps read this before anything heavy loads.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import asdict
 
 from flockrl.app.config import flatten
+from flockrl.sim.comms import CommsConfig
 
 #: The groups whose option, when another than the checkpoint's, brings its own defaults.
 GROUPS = ("scenario", "comms")
@@ -123,11 +125,14 @@ def differences(summary: dict) -> list[str]:
         if key not in ("name", "max_steps") and key in theirs and value != theirs[key]:
             said.append(f"scenario.{key}={value!r}, trained on {theirs[key]!r}")
     comms, their_comms = summary.get("comms") or {}, trained.get("comms") or {}
-    if their_comms and comms != their_comms:
-        changed = ", ".join(f"comms.{k}={v!r}" for k, v in comms.items() if k != "name" and v != their_comms.get(k))
-        said.append(
-            f"comms={comms.get('name')}{f' ({changed})' if changed else ''}, trained on {their_comms.get('name')}"
-        )
+    if their_comms:
+        # An option a run of an older flockrl did not record had its default then.
+        their_comms = {**asdict(CommsConfig()), **their_comms}
+        if comms.get("name") != their_comms["name"]:
+            said.append(f"comms={comms.get('name')}, trained on {their_comms['name']}")
+        for key, value in comms.items():
+            if key != "name" and key in their_comms and value != their_comms[key]:
+                said.append(f"comms.{key}={value!r}, trained on {their_comms[key]!r}")
     e, test = summary["eval"], trained.get("test") or {}
     if test.get("episodes") is not None and (e["episodes"], e["seed"]) != (test["episodes"], test.get("seed")):
         said.append(
