@@ -1,6 +1,7 @@
 """Runs you can trust: a stopped, killed or requeued run continues to the uninterrupted run's
 result bit for bit; a checkpoint is one unit; nothing a run wrote is lost or overwritten."""
 
+import importlib.util
 import json
 import os
 import random
@@ -107,20 +108,22 @@ def checkpoint_episode(out: Path) -> int:
     return torch.load(out / checkpoint.NAME, weights_only=True)["episode"]
 
 
-#: The same run, collected by two worker processes, one flock each per round.
-WORKERS = ["collector.backend=process", "collector.num_workers=2", "collector.num_envs=1"]
+RAY = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install '.[ray]')")
 
 
-def test_a_run_collected_on_worker_processes_stopped_by_sigterm_continues_exactly(tmp_path):
+@pytest.mark.parametrize("backend", ["process", pytest.param("ray", marks=RAY)])
+def test_a_run_collected_on_workers_stopped_by_sigterm_continues_exactly(tmp_path, backend):
+    # The same run, collected by two workers, one flock each per round.
+    workers = [f"collector.backend={backend}", "collector.num_workers=2", "collector.num_envs=1"]
     uninterrupted = tmp_path / "uninterrupted"
-    run("flockrl-train", *RUN, *WORKERS, f"hydra.run.dir={uninterrupted}")
+    run("flockrl-train", *RUN, *workers, f"hydra.run.dir={uninterrupted}")
     stopped = tmp_path / "stopped"
-    proc = start(stopped, *WORKERS)
+    proc = start(stopped, *workers)
     wait_for_rows(proc, stopped, 3)
     proc.send_signal(signal.SIGTERM)
     proc.communicate(timeout=300)
     assert proc.returncode == 128 + signal.SIGTERM and 3 <= rows(stopped) < 15
-    run("flockrl-train", *RUN, *WORKERS, f"hydra.run.dir={stopped}")
+    run("flockrl-train", *RUN, *workers, f"hydra.run.dir={stopped}")
     assert_same_run(uninterrupted, stopped)
 
 
@@ -305,7 +308,7 @@ def test_nothing_another_run_wrote_is_overwritten(tmp_path):
     outcome = run_app("flockrl-eval", [*EVAL, "eval.episodes=1"], evaluated)
     assert outcome.code == 0 and (evaluated / "results.json").read_bytes() == before
     outcome = run_app("flockrl-eval", [*EVAL, "eval.episodes=2"], evaluated)
-    assert outcome.code == 2 and "holds an evaluation with another config (eval.episodes: 1 -> 2)" in outcome.stderr
+    assert outcome.code == 2 and "holds a flockrl-eval run with another config (eval.episodes: 1 -> 2)" in outcome.stderr
     outcome = run_app("flockrl-train", TINY, evaluated)
     assert outcome.code == 2 and "holds a flockrl-eval run: train into another hydra.run.dir" in outcome.stderr
 

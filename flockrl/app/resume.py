@@ -44,6 +44,10 @@ MAY_CHANGE = (
     "device",
     "threads",
     "checkpoint",
+    # What the other apps read (flockrl-export, flockrl-fly) and the live view: never the training.
+    "export",
+    "fly",
+    "viewer",
 )
 
 

@@ -12,6 +12,7 @@ cross between processes through shared memory (torch.multiprocessing), not pickl
 from __future__ import annotations
 
 import signal
+import threading
 import traceback
 from collections.abc import Callable
 
@@ -117,6 +118,17 @@ class _RayWorker:
         self.local.close()
 
 
+def _keeping_signal_handlers(call: Callable) -> None:
+    """``call()`` with the process's SIGTERM and SIGINT handlers as they were: ray.init installs its
+    own (the driver exits or aborts at once), which would lose a run's stop at the end of its round."""
+    if threading.current_thread() is not threading.main_thread():
+        return call()
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    call()
+    for s, handler in handlers.items():
+        signal.signal(s, handler)
+
+
 class WorkerPool:
     """``num_workers`` collections on ``backend`` ("process" or "ray"); worker w's env is
     ``env_fn(w)``, its coin flips ``seed + 1 + w``. ``make_local(env, seed=, offset=)`` builds a
@@ -133,7 +145,9 @@ class WorkerPool:
             import ray
 
             if not ray.is_initialized():
-                ray.init(num_cpus=max(num_workers, 1), include_dashboard=False, log_to_driver=False)
+                _keeping_signal_handlers(
+                    lambda: ray.init(num_cpus=max(num_workers, 1), include_dashboard=False, log_to_driver=False)
+                )
             actor = ray.remote(num_cpus=1)(_RayWorker)
             self.workers = [actor.remote(make_local, env_fn, w, s) for w, s in enumerate(seeds)]
             infos = ray.get([w.describe.remote() for w in self.workers])
