@@ -308,7 +308,9 @@ def test_nothing_another_run_wrote_is_overwritten(tmp_path):
     outcome = run_app("flockrl-eval", [*EVAL, "eval.episodes=1"], evaluated)
     assert outcome.code == 0 and (evaluated / "results.json").read_bytes() == before
     outcome = run_app("flockrl-eval", [*EVAL, "eval.episodes=2"], evaluated)
-    assert outcome.code == 2 and "holds a flockrl-eval run with another config (eval.episodes: 1 -> 2)" in outcome.stderr
+    assert (
+        outcome.code == 2 and "holds a flockrl-eval run with another config (eval.episodes: 1 -> 2)" in outcome.stderr
+    )
     outcome = run_app("flockrl-train", TINY, evaluated)
     assert outcome.code == 2 and "holds a flockrl-eval run: train into another hydra.run.dir" in outcome.stderr
 
