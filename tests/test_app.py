@@ -242,5 +242,5 @@ def test_every_experiment_preset_composes_into_a_valid_config(preset):
         cfg = compose("train" if app == "flockrl-train" else "eval", overrides=[f"experiment={preset}"])
     config = OmegaConf.to_object(cfg)  # the schemas' checks: a bad preset raises BadInput here
     if preset.startswith("best"):  # the recipes RESULTS.md reports
-        steps = 1000 if preset == "best_reference" else 200
+        steps = 1000 if preset.startswith("best_reference") else 200
         assert (config.policy.hidden, config.trainer.lr_schedule, config.scenario.max_steps) == ([128], "cosine", steps)
