@@ -246,12 +246,13 @@ def test_a_kill_between_the_files_of_a_checkpoint_leaves_the_previous_one_whole(
     log.append(2, round_steps(2), "")  # the next round's file is written ...
     (tmp_path / "checkpoint.pt.tmp").write_bytes(b"half a checkpoint")  # ... and the kill comes mid-commit
     path, data = resume.load_training(tmp_path)
-    assert data["episode"] == 1 and data["replay"] == {"total": 10, "files": [["replay/000000001.pt", 0, 10]]}
+    assert data["episode"] == 1 and data["replay"]["total"] == 10
+    assert [f[:3] for f in data["replay"]["files"]] == [["replay/000000001.pt", 0, 10]]
     buffer = learner()
     checkpoint.ReplayLog(tmp_path, 25).load(data["replay"], tmp_path, buffer.add)
     assert len(buffer.buffer) == 10
     (tmp_path / "replay" / "000000001.pt").write_bytes(b"garbage")
-    with pytest.raises(BadInput, match=r"needs its replay file .*000000001.pt, which cannot be read"):
+    with pytest.raises(BadInput, match=r"replay/000000001.pt is damaged \(its zip layout does not read"):
         checkpoint.ReplayLog(tmp_path, 25).load(data["replay"], tmp_path, buffer.add)
 
 
@@ -321,7 +322,7 @@ def test_a_damaged_checkpoint_gets_a_clear_error(tmp_path):
     (tmp_path / "results.json").unlink()  # not complete: a rerun continues
     (tmp_path / "checkpoint.pt").write_bytes(data[:300])
     outcome = run_app("flockrl-train", TINY, tmp_path)
-    assert outcome.code == 2 and "is not a readable flockrl checkpoint" in outcome.stderr
+    assert outcome.code == 2 and "checkpoint.pt is damaged (its zip layout does not read" in outcome.stderr
     assert "Traceback" not in outcome.stderr
 
 

@@ -7,20 +7,27 @@ A run directory's checkpoint is ``checkpoint.pt`` and the replay files it names:
   (``arch``: K, shift, hidden, activation, input_norm; ``state_dict``), ``config`` (the run's resolved
   config), ``episode``, and the training state: ``learner`` (Adam, the batches' random stream),
   ``collector`` (the beta schedule, every random stream, the pending initial flocks),
-  ``torch_rng`` (torch's global stream), ``elapsed_s`` and ``replay`` (the files below);
+  ``torch_rng`` (torch's global stream), ``elapsed_s``, ``metrics`` (the length and SHA-256 of
+  ``metrics.jsonl`` at the checkpoint) and ``replay`` (the files below, each with its SHA-256);
 * ``replay/<episode>.pt``: the steps one round added to the replay buffer (the learner's input and
   the label), written as the round is added. The buffer is the last ``trainer.buffer_capacity``
   steps of these files, rebuilt exactly as it was (same order, same slots) on resume.
 
 :func:`save` commits a checkpoint by renaming a complete, synced ``checkpoint.pt`` over the old
-one once every replay file it names is on disk; replay files no checkpoint needs any more are
-removed afterwards. A kill at any instant thus leaves the previous checkpoint or the new one,
-each with all its files: never a mixture. A checkpoint is small (the buffer's steps are written
-once, by the round that added them), so one is written after every round by default.
+one once every replay file it names is on disk; the old one stays as ``checkpoint.prev.pt``
+with its replay files, and replay files neither needs are removed afterwards. A kill at any
+instant thus leaves the previous checkpoint or the new one, each with all its files: never a
+mixture. A checkpoint is small (the buffer's steps are written once, by the round that added
+them), so one is written after every round by default.
+
+Every file is read back only once its checksums check (:func:`verified`: the zip records'
+CRC-32s torch writes, and the SHA-256 the checkpoint recorded for each replay file); a damaged
+one is named (:class:`Damaged`) with what is intact and how to go on (:func:`intact`).
 """
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 from pathlib import Path
@@ -28,50 +35,70 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from flockrl import files
 from flockrl.errors import BadInput
 from flockrl.learn.policy import AggregationGNN
 
-FORMAT = 4
+FORMAT = 5
 #: Formats whose policy this flockrl reads (format 2 checkpoints evaluate, but do not resume).
-READABLE = (2, 3, 4)
+READABLE = (2, 3, 4, 5)
 #: The architecture keys a checkpoint fixes, as the policy config names them, with the value an
 #: architecture that does not mention one has.
 ARCH_KEYS = {"K": None, "shift": None, "hidden": None, "activation": None, "input_norm": "none"}
 NAME = "checkpoint.pt"
+#: The checkpoint before the last, kept with its replay files: a damaged checkpoint.pt costs a round.
+PREVIOUS = "checkpoint.prev.pt"
 REPLAY = "replay"
+#: Errors of a disk that is full (or of a file that may not grow): freeing space helps.
+FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
-def write_atomically(data, path: Path, last: str) -> None:
-    """``torch.save`` into ``path`` through a synced temporary file, renamed into place.
+class Damaged(BadInput):
+    """A file a run reads back whose checksum does not check (or that does not read at all)."""
+
+    def __init__(self, path: Path, what: str):
+        super().__init__(f"{path} is damaged ({what})")
+        self.path, self.what = Path(path), what
+
+
+def serialized(data) -> bytes:
+    """``torch.save`` into memory (a failed write then says why; torch's own message does not)."""
+    buffer = io.BytesIO()
+    torch.save(data, buffer)
+    return buffer.getvalue()
+
+
+def write_atomically(blob: bytes, path: Path, last: str) -> None:
+    """``blob`` into ``path`` whole or not at all (:func:`flockrl.files.write_atomically`).
 
     ``last`` says what a failure leaves intact (the previous checkpoint, or that there is none).
     """
-    buffer = io.BytesIO()
-    torch.save(data, buffer)  # in memory first: a failed write then says why (torch's own message does not)
-    tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as file:
-            file.write(buffer.getbuffer())
-            file.flush()
-            os.fsync(file.fileno())
-        tmp.replace(path)
+        files.write_atomically(path, blob)
     except OSError as error:
-        tmp.unlink(missing_ok=True)
-        raise BadInput(f"cannot write {path} ({error.strerror or error}): free some space; {last}") from None
+        advice = "free some space" if error.errno in FULL else "check the disk"
+        raise BadInput(f"cannot write {path} ({files.why(error)}): {advice}; {last}") from None
 
 
-def _sync_directory(path: Path) -> None:
-    """The renames in ``path`` on disk (where the platform allows a directory to be synced)."""
+def verified(path: Path, sha256: str | None = None) -> bytes:
+    """The bytes of a ``torch.save`` file once its checksums check: every zip record's CRC-32
+    and, where given, the SHA-256 it was written with; :class:`Damaged` where they do not."""
+    blob = Path(path).read_bytes()
+    why = files.zip_damage(blob)
+    if why is not None:
+        raise Damaged(path, why)
+    if sha256 is not None and files.digest(blob) != sha256:
+        raise Damaged(path, "its SHA-256 is not the one its checkpoint recorded")
+    return blob
+
+
+def read(path: Path, sha256: str | None = None, blob: bytes | None = None):
+    """A ``torch.save`` file (or its ``blob``, verified already), read once its checksums check."""
+    blob = verified(path, sha256) if blob is None else blob
     try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - sound bytes that are no torch file: foreign, not damaged
+        raise Damaged(path, f"it is not a file torch.save wrote: {type(err).__name__}") from None
 
 
 def _plain(steps: TensorDictBase) -> dict:
@@ -88,37 +115,45 @@ def _steps(data: dict, count: int) -> TensorDict:
     return steps
 
 
+def replay_files(state: dict) -> list[tuple[str, int, int, str | None]]:
+    """A checkpoint's replay files as ``(name, first, steps, sha256)`` (None: an older flockrl
+    recorded no SHA-256; the file's CRC-32s are still checked)."""
+    return [(f[0], f[1], f[2], f[3] if len(f) > 3 else None) for f in state["files"]]
+
+
 class ReplayLog:
     """The replay buffer's steps on disk, one file per round, in the order they were added.
 
-    ``total`` counts every step ever added; ``files`` lists ``(name, first, steps)`` of the
-    rounds still needed (their ``first`` is the step count before them); ``committed`` names the
-    files the last committed checkpoint needs.
+    ``total`` counts every step ever added; ``files`` lists ``(name, first, steps, sha256)`` of
+    the rounds still needed (their ``first`` is the step count before them); ``committed`` names
+    the files the last committed checkpoint needs, ``previous`` those of the one before it (kept
+    with it, see :data:`PREVIOUS`).
     """
 
     def __init__(self, run_dir: Path, capacity: int):
         self.run_dir, self.capacity = Path(run_dir), capacity
-        self.total, self.files, self.committed = 0, [], set()
+        self.total, self.files, self.committed, self.previous = 0, [], set(), set()
 
     def _remove_unneeded(self) -> None:
-        """Delete the files neither the buffer nor the last checkpoint needs (and a killed run's leftovers)."""
+        """Delete the files neither the buffer nor the last two checkpoints need (and a killed run's leftovers)."""
         folder = self.run_dir / REPLAY
-        keep = self.committed | {Path(name).name for name, _, _ in self.files}
+        keep = self.committed | self.previous | {Path(f[0]).name for f in self.files}
         for path in folder.iterdir() if folder.is_dir() else ():
             if path.name not in keep:
                 path.unlink(missing_ok=True)
 
     def commit(self) -> None:
         """A checkpoint naming ``files`` is on disk: what only older checkpoints needed may go."""
-        self.committed = {Path(name).name for name, _, _ in self.files}
+        self.previous, self.committed = self.committed, {Path(f[0]).name for f in self.files}
         self._remove_unneeded()
 
     def append(self, episode: int, steps: TensorDictBase, last: str) -> None:
         """Write the steps of the round that ended at ``episode`` (flat: ``[n]``)."""
         (self.run_dir / REPLAY).mkdir(exist_ok=True)
         name = f"{REPLAY}/{episode:09d}.pt"
-        write_atomically(_plain(steps), self.run_dir / name, last)
-        self.files.append((name, self.total, steps.batch_size[0]))
+        blob = serialized(_plain(steps))
+        write_atomically(blob, self.run_dir / name, last)
+        self.files.append((name, self.total, steps.batch_size[0], files.digest(blob)))
         self.total += steps.batch_size[0]
         # The rounds entirely older than the buffer's window are no longer needed.
         window = self.total - self.capacity
@@ -133,25 +168,28 @@ class ReplayLog:
         return {"total": self.total, "files": [list(f) for f in self.files]}
 
     def load(self, state: dict, source: Path, add) -> None:
-        """Rebuild the buffer from the files ``state`` names in ``source`` (a run directory):
-        ``add(steps)`` extends it. The files are copied here if ``source`` is another run's."""
-        self.total, self.files = state["total"], [tuple(f) for f in state["files"]]
-        self.committed = {Path(name).name for name, _, _ in self.files}
+        """Rebuild the buffer from the files ``state`` names in ``source`` (a run directory),
+        each read once its checksums check: ``add(steps)`` extends it. The files are copied here
+        if ``source`` is another run's."""
+        self.total, self.files = state["total"], replay_files(state)
+        self.committed = {Path(f[0]).name for f in self.files}
+        folder = self.run_dir / REPLAY  # what the checkpoint before this one may need
+        self.previous = {p.name for p in folder.iterdir()} if folder.is_dir() else set()
         source = Path(source)
         rounds = []
-        for name, _, count in self.files:
+        for name, _, count, sha256 in self.files:
             path = source / name
             try:
-                steps = _steps(torch.load(path, map_location="cpu", weights_only=True), count)
-            except Exception as err:  # noqa: BLE001 - missing, truncated or foreign: the same clear message
+                blob = verified(path, sha256)
+            except OSError as err:
                 raise BadInput(
                     f"checkpoint {source / NAME} needs its replay file {path}, which cannot be read "
-                    f"({type(err).__name__}): the checkpoint is incomplete; copy the whole run directory"
+                    f"({files.why(err)}): the checkpoint is incomplete; copy the whole run directory"
                 ) from None
-            rounds.append(steps)
-            if source.resolve() != self.run_dir.resolve():
+            rounds.append(_steps(read(path, blob=blob), count))
+            if source.resolve() != self.run_dir.resolve():  # the same bytes: the same SHA-256
                 (self.run_dir / REPLAY).mkdir(exist_ok=True)
-                write_atomically(_plain(steps), self.run_dir / name, "no checkpoint of this run was written yet")
+                write_atomically(blob, self.run_dir / name, "no checkpoint of this run was written yet")
         if not rounds:
             return
         # The buffer is circular: the uninterrupted run's step g sits in slot g % capacity. The first
@@ -166,9 +204,22 @@ class ReplayLog:
 
 def save(run_dir: Path, data: dict, replay: ReplayLog, last: str) -> None:
     """Commit ``data`` (a training state: see :class:`flockrl.app.resume.TrainingState`) as the
-    checkpoint of ``run_dir``, with the replay files ``replay`` names (see the module docstring)."""
-    write_atomically({"flockrl_checkpoint": FORMAT, **data, "replay": replay.state_dict()}, run_dir / NAME, last)
-    _sync_directory(run_dir)
+    checkpoint of ``run_dir``, with the replay files ``replay`` names (see the module docstring);
+    the checkpoint it replaces stays as :data:`PREVIOUS`, with its replay files."""
+    path = run_dir / NAME
+    blob = serialized({"flockrl_checkpoint": FORMAT, **data, "replay": replay.state_dict()})
+    if path.is_file():  # the checkpoint it replaces becomes the previous one (a hard link, else a copy)
+        previous = path.with_name(PREVIOUS)
+        link = path.with_name(PREVIOUS + ".tmp")
+        link.unlink(missing_ok=True)  # a killed commit's leftover
+        try:
+            os.link(path, link)
+            files.replace(link, previous)
+        except OSError:
+            link.unlink(missing_ok=True)
+            write_atomically(path.read_bytes(), previous, last)
+    write_atomically(blob, path, last)
+    files.sync_directory(run_dir)
     replay.commit()
 
 
@@ -179,23 +230,59 @@ def path_of(path: str | Path) -> Path:
 
 
 def load(path: str | Path, option: str = "checkpoint") -> dict:
-    """The checkpoint at ``path`` (its file or its run directory); ``option`` names it in errors."""
+    """The checkpoint at ``path`` (its file or its run directory), read once its checksums
+    check; ``option`` names it in errors, which say what else is intact."""
     given, path = path, path_of(path)
     if not path.is_file():
         raise BadInput(f"{option}={str(given)!r} does not exist: give a run directory of flockrl-train, or its {NAME}")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unreadable file gets the same clear message
-        raise BadInput(
-            f"{option}={str(given)!r}: {path} is not a readable flockrl checkpoint ({type(err).__name__}: the file "
-            f"is truncated, corrupt or not a checkpoint): give the {NAME} a flockrl-train run wrote"
-        ) from None
+        data = read(path)
+    except Damaged as err:
+        raise BadInput(f"{option}={str(given)!r}: {err}; {intact(path, option)}") from None
+    except OSError as err:
+        raise BadInput(f"{option}={str(given)!r}: {path} cannot be read ({files.why(err)})") from None
     if not isinstance(data, dict) or data.get("flockrl_checkpoint") not in READABLE or "policy" not in data:
         raise BadInput(
             f"{option}={str(given)!r}: {path} is not a flockrl checkpoint of format {FORMAT} (an older flockrl "
             f"wrote it, or it is not a checkpoint): give a {NAME} this flockrl-train wrote"
         )
     return data
+
+
+def damage(path: Path, data: dict) -> Damaged | None:
+    """What is damaged among the replay files checkpoint ``data`` (read from ``path``) needs,
+    or None: every one of them checks."""
+    for name, _, _, sha256 in replay_files(data["replay"]) if "replay" in data else ():
+        try:
+            verified(path.parent / name, sha256)
+        except Damaged as err:
+            return err
+        except OSError as err:
+            return Damaged(path.parent / name, f"it cannot be read: {files.why(err)}")
+    return None
+
+
+def intact(path: Path, option: str) -> str:
+    """What to do when the checkpoint ``path`` (or a replay file it needs) is damaged: continue
+    from the previous checkpoint where it and its replay files check, else start again."""
+    previous = path.with_name(PREVIOUS)
+    try:
+        data = read(previous) if previous.is_file() and path.name == NAME else None
+    except (Damaged, OSError):
+        data = None
+    if data is not None and damage(previous, data) is None:
+        episode = data.get("episode")
+        if option == "checkpoint":
+            return (
+                f"the previous checkpoint, {previous} at episode {episode}, is intact: evaluate it with "
+                f"checkpoint={previous}"
+            )
+        return (
+            f"the previous checkpoint, {previous} at episode {episode}, is intact with its replay files: move it over "
+            f"{path.name} (mv {previous} {path}) and run the same command again to redo the rounds after episode "
+            f"{episode}, or give a new hydra.run.dir to start again"
+        )
+    return "no other checkpoint of this run is intact: give a new hydra.run.dir to start again"
 
 
 def policy_from(data: dict, path) -> AggregationGNN:
@@ -234,7 +321,7 @@ def resolve(path: str, policy_cfg, asked: set[str]) -> Path:
     path = Path(path)
     if not path.is_dir():
         return path
-    found = sorted(path.rglob(NAME))
+    found = files.find(path, NAME)  # symbolic links followed: a folder of linked runs is a folder of runs
     archs = {f: load(f)["policy"]["arch"] for f in found}
 
     def matches(arch: dict) -> bool:

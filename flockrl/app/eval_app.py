@@ -8,7 +8,6 @@ finished evaluates again (its archive in a new segment); one that holds another 
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from flockrl.errors import BadInput
 from flockrl.learn.experts import EXPERTS
 
 #: What an evaluation's results do not depend on: a finished one with other values of these is done.
-IGNORES = ("trainer", "collector", "archive", "record", "logger", "env", "device", "threads")
+IGNORES = ("trainer", "collector", "archive", "record", "logger", "env", "device", "threads", "eval.snapshot_steps")
 
 
 def configure(cfg: DictConfig, config_name: str, overrides: list[str], asked_policy: frozenset[str]):
@@ -50,7 +49,7 @@ def main(run: Run) -> dict:
         held = rundir.outputs(run.out)  # before this run's manifest: an interrupted evaluation's files
         if start(run.out, run.config_dict()):
             print(f"flockrl: {run.out} holds this evaluation ({rundir.RESULTS}): nothing to do")
-            return json.loads((run.out / rundir.RESULTS).read_text())
+            return rundir.read_results(run.out)
         name, policy = controller(run)
         if run.checkpoint is not None:
             print(f"flockrl: evaluating {run.checkpoint[0]} on {protocol.describe(results.protocol_of(run))}")

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import torch
 
-from flockrl.app import checkpoint, plots, protocol, threads
+from flockrl import files
+from flockrl.app import checkpoint, plots, protocol, rundir, threads
 from flockrl.errors import BadInput
 from flockrl.learn.evaluate import ControllerResult, evaluate, measure
 from flockrl.learn.experts import EXPERTS, Expert
@@ -37,7 +38,7 @@ def score(run, name: str, policy, archive=None) -> dict:
         if baseline != name:
             controllers[baseline] = EXPERTS[baseline]()
     steps = run.test_scenario.config.max_steps
-    snapshot_steps = tuple(sorted({min(n, steps) for n in e.snapshot_steps}))  # beyond the end: the last step
+    snapshot_steps = (0, steps) if e.snapshot_steps is None else tuple(sorted(set(e.snapshot_steps)))
 
     def recorder(controller: str) -> Recorder:
         return Recorder(
@@ -71,9 +72,9 @@ def score(run, name: str, policy, archive=None) -> dict:
         validation=_validation(run, name, policy) if e.validation_episodes else None,
         **protocol_of(run),
     )
-    write(run.out, made)
-    if e.plots:
+    if e.plots:  # before results.json: a run whose plots failed is not complete
         draw(run.out, outcome, made, name)
+    write(run.out, made)
     print_table(made)
     return made
 
@@ -155,21 +156,26 @@ def strict(value):
 
 
 def write(out: Path, summary: dict) -> None:
-    """``results.json``, strict JSON, written whole or not at all."""
-    tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(strict(summary), indent=1, allow_nan=False))
-    tmp.replace(out / "results.json")
+    """``results.json``, strict JSON, written whole or not at all, its SHA-256 in ``run.json``."""
+    text = json.dumps(strict(summary), indent=1, allow_nan=False)
+    rundir.write_results(out, text, "nothing else is lost: run the same command again to redo the final test")
 
 
 def draw(out: Path, results: dict[str, ControllerResult], summary: dict, learned: str) -> None:
     """``plots/costs.png``, ``curves.png`` (the paper's Fig. 2a/2b) and ``snapshots.png`` (2c/2d)."""
     scenario, steps = summary["scenario"], summary["eval"]["steps"]
     pdir = out / "plots"
-    pdir.mkdir(exist_ok=True)
     title = f"{scenario['name']}, N={scenario['n_agents']}, R={scenario['radius']}, {steps} steps"
-    plots.plot_costs(results, pdir / "costs.png", title)
-    plots.plot_curves(results, scenario.get("dt", 0.01), pdir / "curves.png")
-    plots.plot_snapshots(results, [learned, "local_expert"], pdir / "snapshots.png")
+    try:
+        pdir.mkdir(exist_ok=True)
+        plots.plot_costs(results, pdir / "costs.png", title)
+        plots.plot_curves(results, scenario.get("dt", 0.01), pdir / "curves.png")
+        plots.plot_snapshots(results, [learned, "local_expert"], pdir / "snapshots.png")
+    except OSError as error:
+        raise BadInput(
+            f"cannot write {pdir} ({files.why(error)}): free some space; nothing else is lost: run the same command "
+            "again to redo the final test"
+        ) from None
 
 
 def print_table(summary: dict) -> None:

@@ -61,6 +61,8 @@ class Continuation:
 
     def __init__(self, data: dict | None = None, source: Path | None = None, here: bool = False, done: bool = False):
         self.data, self.source, self.here, self.done = data, source, here, done
+        #: The length of metrics.jsonl the directory's own checkpoint recorded (checked), if it recorded one.
+        self.metrics_bytes: int | None = None
 
     @property
     def episode(self) -> int:
@@ -92,9 +94,13 @@ def start_training(directory: Path, config: dict) -> Continuation:
     if path == own and _trained(data, config) and (directory / rundir.RESULTS).is_file():
         return Continuation(data, directory, here=True, done=True)
     data = _resumable(given, data, option)
+    if path == own and "metrics" in data:  # what the rows up to the checkpoint were
+        rundir.check_metrics(directory, data["metrics"], data["episode"])
     _say(path, data, config, changes)
     rundir.write_manifest(directory, "train", config)
-    return Continuation(data, path.parent, here=path == own or manifest is not None)
+    start = Continuation(data, path.parent, here=path == own or manifest is not None)
+    start.metrics_bytes = data["metrics"]["bytes"] if path == own and "metrics" in data else None
+    return start
 
 
 def _check_continuation(path: Path, data: dict, config: dict) -> dict:
@@ -147,13 +153,20 @@ def _resumable(given, data: dict, option: str) -> dict:
             f"{option}={str(given)!r} holds a run of collector.backend={backend}, whose workers' state the flockrl "
             f"that wrote it did not save: it cannot continue exactly; start it again"
         )
+    damaged = checkpoint.damage(path, data)
+    if damaged is not None:
+        raise BadInput(
+            f"{option}={str(given)!r}: the replay file {damaged.path}, which its checkpoint {path} (episode "
+            f"{data['episode']}) needs, is damaged ({damaged.what}); {checkpoint.intact(path, option)}"
+        )
     if data["flockrl_checkpoint"] == 3 and "source" not in data["collector"]:
         data["collector"] = _collector_state_of_format_3(data["collector"])
     return data
 
 
-#: Checkpoint formats a run continues from (format 3: its collector's state is converted).
-RESUMABLE = (3, checkpoint.FORMAT)
+#: Checkpoint formats a run continues from (format 3: its collector's state is converted; format 4:
+#: its replay files carry no SHA-256, their CRC-32s are checked).
+RESUMABLE = (3, 4, checkpoint.FORMAT)
 
 
 def _collector_state_of_format_3(state: dict) -> dict:
@@ -222,5 +235,6 @@ class TrainingState:
             "collector": self.collector.state_dict(),
             "torch_rng": torch.get_rng_state(),
             "elapsed_s": self.elapsed,
+            "metrics": rundir.metrics_state(self.out),
         }
         checkpoint.save(self.out, data, self.replay, last_checkpoint(self.out))

@@ -21,8 +21,10 @@ import socket
 from collections.abc import Iterator
 from pathlib import Path
 
+from flockrl import files
 from flockrl.app import checkpoint
 from flockrl.errors import BadInput
+from flockrl.options import LOGGERS
 
 MANIFEST = "run.json"
 METRICS = "metrics.jsonl"
@@ -30,6 +32,8 @@ RESULTS = "results.json"
 LOCK = ".flockrl.lock"
 #: What a run writes (besides its archive): any of them marks a directory as holding a run.
 OUTPUTS = (MANIFEST, METRICS, RESULTS, "plots", checkpoint.NAME, checkpoint.REPLAY)
+#: What else a run may leave in its directory: the previous checkpoint, the lock, the trackers' folders.
+LEFT = (checkpoint.PREVIOUS, LOCK, *LOGGERS)
 
 
 def outputs(directory: Path) -> list[str]:
@@ -38,23 +42,84 @@ def outputs(directory: Path) -> list[str]:
     return found + sorted(p.name for p in directory.glob("*.mcap"))
 
 
+def _hydras() -> set[str]:
+    """What Hydra wrote into this job's directory before the job began: its config folder, the job's log."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        hydra = HydraConfig.get()
+    except (ImportError, ValueError):  # not under Hydra
+        return {".hydra"}
+    return {hydra.output_subdir or ".hydra", f"{hydra.job.name}.log"}
+
+
+def foreign(directory: Path) -> list[str]:
+    """What ``directory`` holds that no flockrl run nor Hydra wrote there."""
+    ours = set(OUTPUTS) | set(LEFT) | _hydras()
+    ours |= {f"{name}.tmp" for name in ours}  # a killed write's leftovers
+    held = sorted(p.name for p in directory.iterdir()) if directory.is_dir() else []
+    return [name for name in held if name not in ours and not name.endswith((".mcap", ".mcap.tmp"))]
+
+
+def _damaged(path: Path, what: str) -> BadInput:
+    return BadInput(
+        f"{path} is damaged ({what}): the run's checkpoint holds its config; give a new hydra.run.dir, with "
+        f"trainer.resume={path.parent} to continue the run there from its checkpoint, or without to start again"
+    )
+
+
 def read_manifest(directory: Path) -> dict | None:
+    """``run.json``, once its SHA-256 checks (one an older flockrl wrote has none: read unverified)."""
     path = directory / MANIFEST
     if not path.is_file():
         return None
     try:
-        manifest = json.loads(path.read_text())
-        if not isinstance(manifest, dict) or "app" not in manifest or "config" not in manifest:
-            raise ValueError("not a run manifest")
-    except ValueError as err:
-        raise BadInput(f"{path} is not a flockrl run manifest ({err}): give another hydra.run.dir") from None
+        manifest, _ = files.unseal(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise _damaged(path, str(err)) from None
+    if "app" not in manifest or "config" not in manifest:
+        raise BadInput(f"{path} is not a flockrl run manifest: give another hydra.run.dir")
     return manifest
 
 
-def write_manifest(directory: Path, app: str, config: dict) -> None:
-    tmp = directory / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps({"app": app, "config": config}, indent=1))
-    tmp.replace(directory / MANIFEST)
+def write_manifest(directory: Path, app: str, config: dict, results: str | None = None) -> None:
+    """``run.json``: the app, the config in effect and the SHA-256 of ``results.json`` once written."""
+    content = {"app": app, "config": config} | ({"results": results} if results is not None else {})
+    try:
+        files.write_atomically(directory / MANIFEST, files.seal(content).encode())
+    except OSError as error:
+        raise BadInput(f"cannot write {directory / MANIFEST} ({files.why(error)}): free some space") from None
+
+
+def write_results(directory: Path, text: str, intact: str) -> None:
+    """``results.json`` whole or not at all, and its SHA-256 in ``run.json`` (dropped while it is
+    written, so that no instant holds a stale one); ``intact`` says what a failure leaves."""
+    manifest = read_manifest(directory)
+    if manifest is not None and "results" in manifest:
+        write_manifest(directory, manifest["app"], manifest["config"])
+    try:
+        files.write_atomically(directory / RESULTS, text.encode())
+    except OSError as error:
+        raise BadInput(f"cannot write {directory / RESULTS} ({files.why(error)}): free some space; {intact}") from None
+    if manifest is not None:
+        write_manifest(directory, manifest["app"], manifest["config"], files.digest(text.encode()))
+
+
+def read_results(directory: Path) -> dict:
+    """``results.json``, once its SHA-256 is the one ``run.json`` records (where it records one)."""
+    path = directory / RESULTS
+    data = path.read_bytes()
+    manifest = read_manifest(directory)
+    recorded = None if manifest is None else manifest.get("results")
+    if recorded is not None and files.digest(data) != recorded:
+        raise BadInput(
+            f"{path} is damaged (its SHA-256 is not the one {MANIFEST} records): the run's checkpoint is "
+            f"intact; remove {path} and run the same command again to redo the final test"
+        )
+    try:
+        return json.loads(data)
+    except ValueError as err:
+        raise BadInput(f"{path} is damaged ({err}): remove it and run the same command again") from None
 
 
 @contextlib.contextmanager
@@ -86,12 +151,15 @@ APP_NAMES = {"train": "flockrl-train", "eval": "flockrl-eval"}
 
 def look(directory: Path, app: str) -> tuple[dict | None, list[str]]:
     """What ``directory`` holds for ``app`` ("train" or "eval"): its manifest (None: no run yet)
-    and the run outputs there; another app's run, or outputs without a manifest, are refused."""
+    and the run outputs there; another app's run, or files without a manifest (run outputs or
+    anything else but what Hydra wrote for this job), are refused."""
     manifest, found = read_manifest(directory), outputs(directory)
-    if manifest is None and found:
+    held = found + [name for name in foreign(directory) if name not in found]
+    if manifest is None and held:
+        listed = ", ".join(held[:6]) + (f" and {len(held) - 6} more" if len(held) > 6 else "")
         raise BadInput(
-            f"hydra.run.dir={str(directory)!r} holds {', '.join(found)} but no {MANIFEST} (another program's or "
-            f"an older flockrl's run): {APP_NAMES[app]} does not overwrite them; give another hydra.run.dir"
+            f"hydra.run.dir={str(directory)!r} holds {listed} but no {MANIFEST} (another program's or an older "
+            f"flockrl's files): {APP_NAMES[app]} does not write into them; give another hydra.run.dir"
         )
     if manifest is not None and manifest["app"] != app:
         verb = "train" if app == "train" else "evaluate"
@@ -101,25 +169,50 @@ def look(directory: Path, app: str) -> tuple[dict | None, list[str]]:
     return manifest, found
 
 
-def continue_metrics(directory: Path, episode: int) -> None:
+def metrics_state(directory: Path) -> dict:
+    """What a checkpoint records of ``metrics.jsonl``: its length and SHA-256."""
+    path = directory / METRICS
+    data = path.read_bytes() if path.is_file() else b""
+    return {"bytes": len(data), "sha256": files.digest(data)}
+
+
+def check_metrics(directory: Path, state: dict, episode: int) -> None:
+    """``metrics.jsonl`` holds, up to its checkpoint's length, what the checkpoint recorded."""
+    path = directory / METRICS
+    data = path.read_bytes()[: state["bytes"]] if path.is_file() else b""
+    if len(data) != state["bytes"] or files.digest(data) != state["sha256"]:
+        what = "cut short" if len(data) < state["bytes"] else "its SHA-256 is not the one the checkpoint recorded"
+        raise BadInput(
+            f"{path} is damaged ({what}): its checkpoint (episode {episode}) and replay files are intact; give a "
+            f"new hydra.run.dir with trainer.resume={directory} to continue the run there (its metrics.jsonl then "
+            "starts after that episode)"
+        )
+
+
+def continue_metrics(directory: Path, episode: int, length: int | None = None) -> None:
     """``metrics.jsonl`` as it stood at ``episode``: the rows of the rounds after it (which the
-    continued run redoes, to the bit) are dropped, and so is a row cut off by a kill."""
+    continued run redoes, to the bit) are dropped, and so is a row cut off by a kill. ``length``:
+    the bytes the checkpoint recorded (checked already); without it, the rows are read."""
     path = directory / METRICS
     if not path.is_file():
         return
-    lines = path.read_text().splitlines(keepends=True)
-    kept = []
-    for line in lines:
+    data = path.read_bytes()
+    if length is not None:
+        kept = data[:length]
+    else:
+        kept = b""
+        for line in data.splitlines(keepends=True):
+            try:
+                row = json.loads(line)
+            except ValueError:
+                continue
+            if line.endswith(b"\n") and row.get("episode", 0) <= episode:
+                kept += line
+    if kept != data:
         try:
-            row = json.loads(line)
-        except ValueError:
-            continue
-        if line.endswith("\n") and row.get("episode", 0) <= episode:
-            kept.append(line)
-    if len(kept) != len(lines):
-        tmp = path.with_name(METRICS + ".tmp")
-        tmp.write_text("".join(kept))
-        tmp.replace(path)
+            files.write_atomically(path, kept)
+        except OSError as error:
+            raise BadInput(f"cannot write {path} ({files.why(error)}): free some space") from None
 
 
 def archive_segment(base: Path, continuing: bool) -> tuple[Path, dict[str, int]]:

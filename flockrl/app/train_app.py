@@ -20,15 +20,16 @@ import json
 import math
 import sys
 
-import torch
 from tqdm.auto import tqdm
 
+from flockrl import files
 from flockrl.app import checkpoint, loggers, memory, results, resume, rundir
 from flockrl.app.factory import Run
 from flockrl.app.signals import Stop, StopSignals
 from flockrl.errors import BadInput
 from flockrl.keys import BETA, EXPERT_ACTED, HISTORY, REWARD
 from flockrl.learn.evaluate import measure
+from flockrl.learn.imitation import non_finite
 
 
 def main(run: Run) -> dict:
@@ -37,7 +38,7 @@ def main(run: Run) -> dict:
         start = resume.start_training(out, run.config_dict())
         if start.done:
             print(f"flockrl: {out} holds this run complete ({start.episode} episodes, {rundir.RESULTS}): nothing to do")
-            return json.loads((out / rundir.RESULTS).read_text())
+            return rundir.read_results(out)
         try:
             return train(run, start, stop)
         except Stop as stopped:
@@ -62,7 +63,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
         flock_steps=t.eval_episodes * run.scenario.config.max_steps * (t.episodes // t.eval_every + 1),
     )
     if start.here:
-        rundir.continue_metrics(out, start.episode)
+        rundir.continue_metrics(out, start.episode, start.metrics_bytes)
     with (
         run.archive(policy.aggregation, first_episode=start.episode, continuing=start.here) as archive,
         run.tracking() as tracker,
@@ -74,7 +75,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
             state.restore(start)
         bar = tqdm(total=collector.total_episodes, initial=collector.episodes, desc="training", unit="ep")
         eval_cost, saved_at = math.nan, collector.episodes
-        with open(out / rundir.METRICS, "a") as metrics:
+        with open(out / rundir.METRICS, "ab") as metrics:
             stop.deferred = True
             round_start = state.elapsed
             for batch in collector:
@@ -103,8 +104,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
                     eval_cost = row["eval_cost"] = float(quick.costs.mean())
                     row["eval_s"] = quick.seconds
                 row["elapsed_s"] = state.elapsed
-                metrics.write(json.dumps(row, allow_nan=False) + "\n")
-                metrics.flush()
+                write_row(out, metrics, row)
                 loggers.log_round(tracker, row)
                 bar.update(episode - bar.n)
                 bar.set_postfix(beta=f"{row['beta']:.3f}", loss=f"{loss:.3g}", eval_cost=f"{eval_cost:.4g}")
@@ -130,15 +130,27 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
     return summary
 
 
+def write_row(out, metrics, row: dict) -> None:
+    """One round's line of ``metrics.jsonl``, on the OS's side before the round's checkpoint."""
+    try:
+        files.write(metrics, (json.dumps(row, allow_nan=False) + "\n").encode())
+        metrics.flush()
+    except OSError as error:
+        raise BadInput(
+            f"cannot write {out / rundir.METRICS} ({files.why(error)}): free some space; {resume.last_checkpoint(out)}"
+            "; run the same command again to continue"
+        ) from None
+
+
 def check_finite(run: Run, steps, first: int, last: int) -> None:
     """Nothing non-finite enters the replay buffer: it would turn every weight to NaN."""
-    for key in steps.keys(True, True):
-        if not torch.isfinite(steps.get(key)).all():
-            source = f"archive={run.cfg.archive!r}" if run.cfg.collector.name == "offline" else "the simulated flocks"
-            raise BadInput(
-                f"the training data of episodes {first + 1}..{last} holds non-finite {key[-1]!r} values ({source}): "
-                "nothing non-finite may enter the replay buffer"
-            )
+    key = non_finite(steps)  # the learner's own rule (ImitationLearner.add), said with the episodes and source
+    if key is not None:
+        source = f"archive={run.cfg.archive!r}" if run.cfg.collector.name == "offline" else "the simulated flocks"
+        raise BadInput(
+            f"the training data of episodes {first + 1}..{last} holds non-finite {key[-1]!r} values ({source}): "
+            "nothing non-finite may enter the replay buffer"
+        )
 
 
 def check_loss(run: Run, loss: float, episode: int) -> None:

@@ -32,9 +32,10 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.schema import register_schema as register_protobuf_schema
 
+from flockrl import files, rules
 from flockrl.archive import schemas
 from flockrl.archive.foxglove import FOXGLOVE_MESSAGES
-from flockrl.errors import BadInput
+from flockrl.errors import check, integer
 
 TOPIC_SETS = {"all": schemas.TRAINING_TOPICS + schemas.VIEW_TOPICS, "training": schemas.TRAINING_TOPICS}
 #: Chunks close at this size (and at every episode's end): bounds what the writer holds in memory.
@@ -103,17 +104,29 @@ class ArchiveWriter:
         first_episode: int = 0,
         held: Mapping[str, int] | None = None,
     ):
-        if topics not in TOPIC_SETS:
-            raise BadInput(f"record.topics={topics!r} is not allowed: expected one of {sorted(TOPIC_SETS)}")
-        if not isinstance(every, int) or every < 1:
-            raise BadInput(f"record.every={every!r} is not allowed: expected an integer >= 1 (1 records every episode)")
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if view_hz < 0:
-            raise BadInput(f"record.view_hz={view_hz!r} is not allowed: expected a rate >= 0 (0: every step)")
+        held_rule = rules.Rule(
+            lambda h: isinstance(h, Mapping) and all(isinstance(k, str) and integer(n, -1) for k, n in h.items()),
+            "a mapping of source -> the last episode an earlier segment holds",
+        )
+        check(  # the rules of record.path, topics, every and view_hz
+            "",
+            [
+                (rules.PATH, "path", path),
+                (rules.MCAP_PATH, "path", path),
+                (rules.instance(Mapping, "a mapping of names to values").or_none("none"), "metadata", metadata),
+                (rules.instance(str, "the config as YAML text").or_none("none"), "config_yaml", config_yaml),
+                (rules.RECORD_TOPIC, "topics", topics),
+                (rules.counted("1 records every episode"), "every", every),
+                (rules.VIEW_HZ, "view_hz", view_hz),
+                (rules.counted("bytes"), "chunk_size", chunk_size),
+                (rules.NATURAL, "first_episode", first_episode),
+                (held_rule.or_none("nothing held"), "held", held),
+            ],
+        )
+        self.path = files.writable(path, "path")
         self.every, self.view_hz = every, view_hz
         self.views = topics == "all"
-        self._file = open(self.path, "wb")
+        self._file = files.Output(self.path)  # through the write path's seam
         # No attachment index without an attachment: pymcap-cli doctor flags an empty group's offset.
         indexes = IndexType.ALL if config_yaml is not None else IndexType.ALL & ~IndexType.ATTACHMENT
         self._mcap = Writer(
@@ -135,7 +148,9 @@ class ArchiveWriter:
             "created": created,
             "record_every": str(every),  # episode numbers step by this: the reader tells lost ones from gaps
             **{k: str(v) for k, v in (metadata or {}).items()},
+            schemas.METADATA_CHANNELS: json.dumps({str(cid): topic for topic, cid in self._channels.items()}),
         }
+        header[schemas.METADATA_CRC] = schemas.metadata_crc(header)
         self._mcap.add_metadata("flockrl", header)
         if config_yaml is not None:
             self._mcap.add_attachment(
