@@ -8,6 +8,7 @@ keeps its traceback.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 
@@ -37,7 +38,38 @@ def number(value, low: float, high: float = math.inf, *, above: bool = False) ->
     return (value > low if above else value >= low) and value <= high
 
 
+class Rule:
+    """A test of one value and the words that say what it allows. Each rule is written once
+    (:mod:`flockrl.rules`, or beside the class it belongs to) and checked wherever the value is
+    taken: by the config's dataclasses and by the library's constructors alike, so the command
+    line and the Python API refuse the same values with the same words."""
+
+    def __init__(self, test: Callable[[Any], bool], allowed: str):
+        self.test, self.allowed = test, allowed
+
+    def ok(self, value) -> bool:
+        try:
+            return bool(self.test(value))
+        except (TypeError, ValueError, AttributeError, OverflowError):  # a value of another kind altogether
+            return False
+
+    def __call__(self, name: str, value):
+        """``value``, once it passes (else the error every bad parameter gets, naming ``name``)."""
+        require(self.ok(value), name, value, self.allowed)
+        return value
+
+    def or_none(self, meaning: str = "") -> Rule:
+        """The rule, or None (``meaning``: what None stands for)."""
+        return Rule(lambda v: v is None or self.ok(v), f"{self.allowed}, or None{f' ({meaning})' if meaning else ''}")
+
+
 def check(prefix: str, checks) -> None:
-    """``require`` each ``(ok, name, value, allowed)``, the name under ``prefix`` (``trainer.lr``)."""
-    for ok, name, value, allowed in checks:
+    """Check each ``(rule, name, value)`` (or ``(ok, name, value, allowed)``), the name under
+    ``prefix`` (``trainer.lr``)."""
+    for item in checks:
+        if isinstance(item[0], Rule):
+            rule, name, value = item
+            ok, allowed = rule.ok(value), rule.allowed
+        else:
+            ok, name, value, allowed = item
         require(ok, f"{prefix}.{name}" if prefix else name, value, allowed)

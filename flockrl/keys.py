@@ -14,8 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from flockrl.errors import require
-from flockrl.options import SHIFTS
+from flockrl import rules
+from flockrl.errors import check
 
 GROUP = "agents"
 POSITION = (GROUP, "position")
@@ -53,8 +53,7 @@ class Aggregation:
     shift: str = "mean"
 
     def __post_init__(self):
-        require(isinstance(self.K, int) and self.K >= 1, "K", self.K, "an integer >= 1 (K = 1: local features only)")
-        require(self.shift in SHIFTS, "shift", self.shift, f"one of {SHIFTS}")
+        check("", [(rules.K, "K", self.K), (rules.SHIFT, "shift", self.shift)])
 
     def as_dict(self) -> dict:
         return {"K": self.K, "shift": self.shift}

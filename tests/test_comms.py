@@ -189,5 +189,7 @@ def test_bad_channel_parameters():
     ]:
         with pytest.raises(BadInput, match=match):
             CommsConfig(**kwargs)
-    with pytest.raises(BadInput, match="failed_agents=30 is more than the flock's n_agents=24"):
+    with pytest.raises(
+        BadInput, match="comms.failed_agents=30 is not allowed: expected at most the flock's scenario.n_agents=24"
+    ):
         rollout(CommsConfig(failed_agents=30), steps=1)

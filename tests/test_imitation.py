@@ -228,5 +228,5 @@ def test_a_clipped_prediction_beyond_a_saturated_label_costs_nothing():
     value.backward()
     torch.testing.assert_close(value, torch.tensor((0.25 + 1.0) / 3))  # 3 -> 1 meets the label
     torch.testing.assert_close(prediction.grad, torch.tensor([0.0, 1.0 / 3, 0.0]))
-    with pytest.raises(BadInput, match="loss='l1'"):
+    with pytest.raises(BadInput, match="kind='l1'"):
         ImitationLoss("l1")

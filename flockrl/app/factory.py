@@ -18,7 +18,9 @@ from pathlib import Path
 
 from flockrl.app import loggers, machine, rundir, threads
 from flockrl.app.config import AppConfig
+from flockrl.archive.reader import archive_files
 from flockrl.errors import BadInput
+from flockrl.files import writable
 from flockrl.keys import ACTION, HISTORY, Aggregation
 from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.experts import EXPERTS
@@ -58,6 +60,8 @@ class Run:
         self.test_scenario = scenario_of(self.derived.test_scenario)
         self.comms = cfg.comms if cfg.comms.faulty else None  # None is exactly the ideal channel, and cheaper
         self.expert_cls = EXPERTS[cfg.expert.name]
+        if cfg.record.enabled and cfg.record.path:  # where the archive goes, before any work
+            writable(cfg.record.path, "record.path")
 
     # -------------------------------------------------------------------------- envs
     def env(
@@ -122,6 +126,7 @@ class Run:
         """Where the training data comes from: DAgger rounds (recorded into ``archive``) or an archive."""
         c = self.cfg.collector
         if c.name == "offline":
+            archive_files(self.cfg.archive, "archive")  # named as the command line names it
             return OfflineCollector(
                 self.cfg.archive,
                 aggregation=policy.aggregation,

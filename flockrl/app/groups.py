@@ -9,25 +9,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from omegaconf import MISSING
+from omegaconf import MISSING, ListConfig
 
-from flockrl.errors import check, integer, number, require
-from flockrl.options import (
-    ACTIVATIONS,
-    COLLECTOR_BACKENDS,
-    EXPERTS,
-    INPUT_NORMS,
-    LOSSES,
-    LR_SCHEDULES,
-    NEIGHBOUR_BACKENDS,
-    RECORD_TOPICS,
-    SHIFTS,
-)
+from flockrl import rules
+from flockrl.errors import check, require
+from flockrl.options import EXPERTS
 
-#: The largest seed: seeds are offset per collector worker and hashed for the radio, in 64 bits.
-MAX_SEED = 2**62
-#: Beyond this (action units) the Huber loss is the MSE / 2.
-MAX_HUBER_DELTA = 1e6
+
+def _plain(value):
+    """A list option as a plain list (as the messages show it); anything else as it is."""
+    return list(value) if isinstance(value, (list, tuple, ListConfig)) else value
 
 
 @dataclass
@@ -42,15 +33,14 @@ class GNNConfig:
     input_norm: str = MISSING  # what is done to z_i before the MLP: none, running (standardized), symlog
 
     def __post_init__(self):
-        widths = list(self.hidden)
         check(
             "policy",
             [
-                (integer(self.K, 1, 64), "K", self.K, "an integer in [1, 64] (slots of the aggregation sequence)"),
-                (all(integer(h, 1, 65536) for h in widths), "hidden", widths, "a list of layer widths in [1, 65536]"),
-                (self.shift in SHIFTS, "shift", self.shift, f"one of {SHIFTS}"),
-                (self.activation in ACTIVATIONS, "activation", self.activation, f"one of {ACTIVATIONS}"),
-                (self.input_norm in INPUT_NORMS, "input_norm", self.input_norm, f"one of {INPUT_NORMS}"),
+                (rules.K, "K", self.K),
+                (rules.HIDDEN, "hidden", _plain(self.hidden)),
+                (rules.SHIFT, "shift", self.shift),
+                (rules.ACTIVATION, "activation", self.activation),
+                (rules.INPUT_NORM, "input_norm", self.input_norm),
             ],
         )
 
@@ -78,20 +68,13 @@ class DAggerConfig:
         check(
             "collector",
             [
-                (integer(self.num_envs, 1), "num_envs", self.num_envs, "an integer >= 1 (flocks per round)"),
-                (number(self.beta_start, 0.0, 1.0), "beta_start", self.beta_start, "a probability in [0, 1]"),
-                (number(self.beta_decay, 0.0, 1.0, above=True), "beta_decay", self.beta_decay, "0 < decay <= 1"),
-                (number(self.beta_min, 0.0, 1.0), "beta_min", self.beta_min, "a probability in [0, 1]"),
-                (self.backend in COLLECTOR_BACKENDS, "backend", self.backend, f"one of {COLLECTOR_BACKENDS}"),
-                (integer(self.num_workers, 1), "num_workers", self.num_workers, "an integer >= 1"),
+                (rules.counted("flocks per round"), "num_envs", self.num_envs),
+                (rules.PROBABILITY, "beta_start", self.beta_start),
+                (rules.BETA_DECAY, "beta_decay", self.beta_decay),
+                (rules.floor_at_most(self.beta_start, "collector.beta_start"), "beta_min", self.beta_min),
+                (rules.BACKEND, "backend", self.backend),
+                (rules.COUNT, "num_workers", self.num_workers),
             ],
-        )
-        # beta = max(beta_start * decay^n, beta_min): a floor above the start makes the start meaningless
-        require(
-            self.beta_min <= self.beta_start,
-            "collector.beta_min",
-            self.beta_min,
-            f"a floor <= collector.beta_start={self.beta_start}",
         )
 
 
@@ -112,7 +95,7 @@ class OfflineConfig:
         check(
             "collector",
             [
-                (integer(self.epochs, 1), "epochs", self.epochs, "an integer >= 1 (passes over the archive)"),
+                (rules.counted("passes over the archive"), "epochs", self.epochs),
                 (
                     sources is None or (len(sources) > 0 and all(isinstance(x, str) and x for x in sources)),
                     "sources",
@@ -131,9 +114,7 @@ class EnvConfig:
     compile: bool = MISSING  # torch.compile the dense env step (a one-off ~20 s per shape)
 
     def __post_init__(self):
-        require(
-            self.neighbours in NEIGHBOUR_BACKENDS, "env.neighbours", self.neighbours, f"one of {NEIGHBOUR_BACKENDS}"
-        )
+        check("env", [(rules.NEIGHBOURS, "neighbours", self.neighbours), (rules.FLAG, "compile", self.compile)])
 
 
 @dataclass
@@ -159,34 +140,19 @@ class TrainerConfig:
         check(
             "trainer",
             [
-                (integer(self.episodes, 1), "episodes", self.episodes, "an integer >= 1"),
-                (number(self.lr, 0.0, 1.0, above=True), "lr", self.lr, "Adam's step size, a number in (0, 1]"),
-                (
-                    integer(self.updates_per_episode, 1),
-                    "updates_per_episode",
-                    self.updates_per_episode,
-                    "an integer >= 1",
-                ),
-                (integer(self.buffer_capacity, 1), "buffer_capacity", self.buffer_capacity, "an integer >= 1 (steps)"),
-                (integer(self.eval_every, 1), "eval_every", self.eval_every, "an integer >= 1 (episodes)"),
-                (integer(self.eval_episodes, 1), "eval_episodes", self.eval_episodes, "an integer >= 1"),
-                (integer(self.checkpoint_every, 1), "checkpoint_every", self.checkpoint_every, "an integer >= 1"),
+                (rules.COUNT, "episodes", self.episodes),
+                (rules.LR, "lr", self.lr),
+                (rules.COUNT, "updates_per_episode", self.updates_per_episode),
+                (rules.counted("steps"), "buffer_capacity", self.buffer_capacity),
+                (rules.counted("episodes"), "eval_every", self.eval_every),
+                (rules.COUNT, "eval_episodes", self.eval_episodes),
+                (rules.COUNT, "checkpoint_every", self.checkpoint_every),
                 (self.resume is None or bool(self.resume), "resume", self.resume, "a run directory, or null"),
-                (self.loss in LOSSES, "loss", self.loss, f"one of {', '.join(LOSSES)}"),
-                (
-                    number(self.huber_delta, 0.0, MAX_HUBER_DELTA, above=True),
-                    "huber_delta",
-                    self.huber_delta,
-                    f"a number in (0, {MAX_HUBER_DELTA:g}] (action units; beyond, huber is MSE / 2)",
-                ),
-                (isinstance(self.clip_prediction, bool), "clip_prediction", self.clip_prediction, "true or false"),
-                (self.lr_schedule in LR_SCHEDULES, "lr_schedule", self.lr_schedule, f"one of {LR_SCHEDULES}"),
-                (
-                    number(self.lr_final, 0.0, self.lr),  # trainer.lr is checked before
-                    "lr_final",
-                    self.lr_final,
-                    f"a number in [0, trainer.lr={self.lr}]",
-                ),
+                (rules.LOSS, "loss", self.loss),
+                (rules.HUBER_DELTA, "huber_delta", self.huber_delta),
+                (rules.FLAG, "clip_prediction", self.clip_prediction),
+                (rules.LR_SCHEDULE, "lr_schedule", self.lr_schedule),
+                (rules.final_lr(self.lr, "trainer.lr"), "lr_final", self.lr_final),  # trainer.lr is checked before
                 (
                     self.lr_schedule != "constant" or self.lr_final == 0.0,
                     "lr_final",
@@ -195,12 +161,7 @@ class TrainerConfig:
                 ),
             ],
         )
-        require(
-            integer(self.batch_size, 1, self.buffer_capacity),
-            "trainer.batch_size",
-            self.batch_size,
-            f"an integer in [1, trainer.buffer_capacity={self.buffer_capacity}] (steps per update)",
-        )
+        rules.at_most(self.buffer_capacity, "trainer.buffer_capacity")("trainer.batch_size", self.batch_size)
 
 
 @dataclass
@@ -211,44 +172,30 @@ class EvalConfig:
     steps: int | None = MISSING  # steps per test episode; null: the scenario's episode length
     seed: int = MISSING  # the test flocks' seed
     baselines: list[str] = MISSING  # experts evaluated beside the policy
-    snapshot_steps: list[int] = MISSING  # steps drawn in plots/snapshots.png
+    snapshot_steps: list[int] | None = MISSING  # steps drawn in plots/snapshots.png; null: the first and the last
     plots: bool = MISSING  # write plots/
     scenario: dict[str, Any] = MISSING  # scenario parameters changed for the test only: +eval.scenario.v_init=1
     validation_episodes: int = MISSING  # validation flocks the learned controller is also evaluated on (0: none)
     validation_seed: int = MISSING  # their seed: other flocks than the test's, for choosing settings
 
     def __post_init__(self):
-        baselines, snapshots = list(self.baselines), list(self.snapshot_steps)
+        baselines, snapshots = _plain(self.baselines), _plain(self.snapshot_steps)
         check(
             "eval",
             [
-                (integer(self.episodes, 1), "episodes", self.episodes, "an integer >= 1"),
-                (
-                    self.steps is None or integer(self.steps, 1),
-                    "steps",
-                    self.steps,
-                    "an integer >= 1, or null for the scenario's episode length",
-                ),
-                (integer(self.seed, 0, MAX_SEED), "seed", self.seed, f"an integer in [0, {MAX_SEED}]"),
+                (rules.COUNT, "episodes", self.episodes),
+                (rules.COUNT.or_none("the scenario's episode length"), "steps", self.steps),
+                (rules.SEED, "seed", self.seed),
                 (
                     len(set(baselines)) == len(baselines) and all(b in EXPERTS for b in baselines),
                     "baselines",
                     baselines,
                     f"a list without repeats of experts from {EXPERTS}",
                 ),
-                (all(integer(n, 0) for n in snapshots), "snapshot_steps", snapshots, "a list of steps >= 0"),
-                (
-                    integer(self.validation_episodes, 0),
-                    "validation_episodes",
-                    self.validation_episodes,
-                    "an integer >= 0",
-                ),
-                (
-                    integer(self.validation_seed, 0, MAX_SEED),
-                    "validation_seed",
-                    self.validation_seed,
-                    f"an integer in [0, {MAX_SEED}]",
-                ),
+                (rules.STEP_LIST.or_none("the first and the last step"), "snapshot_steps", snapshots),
+                (rules.FLAG, "plots", self.plots),
+                (rules.NATURAL, "validation_episodes", self.validation_episodes),
+                (rules.SEED, "validation_seed", self.validation_seed),
             ],
         )
         if self.validation_episodes:  # flocks shared with the test would validate on the test
@@ -275,10 +222,11 @@ class RecordConfig:
         check(
             "record",
             [
-                (integer(self.every, 1), "every", self.every, "an integer >= 1 (1 records every episode)"),
-                (self.topics in RECORD_TOPICS, "topics", self.topics, f"one of {RECORD_TOPICS}"),
-                (number(self.view_hz, 0.0), "view_hz", self.view_hz, "a rate >= 0 (0: every step)"),
-                (self.path is None or str(self.path).endswith(".mcap"), "path", self.path, "a file.mcap, or null"),
+                (rules.counted("1 records every episode"), "every", self.every),
+                (rules.RECORD_TOPIC, "topics", self.topics),
+                (rules.VIEW_HZ, "view_hz", self.view_hz),
+                (rules.MCAP_PATH.or_none("<run dir>/archive.mcap"), "path", self.path),
+                (rules.FLAG, "enabled", self.enabled),
             ],
         )
 

@@ -10,7 +10,8 @@ import torch
 
 from flockrl.app import threads
 from flockrl.app.config import AppConfig
-from flockrl.errors import BadInput, require
+from flockrl.errors import BadInput
+from flockrl.sim.devices import device
 
 
 def setup(cfg: AppConfig, jobs: int | None) -> None:
@@ -27,17 +28,5 @@ def setup(cfg: AppConfig, jobs: int | None) -> None:
 
 
 def check_device(name: str) -> None:
-    """``device`` names a device this machine has."""
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError):
-        device = None
-    require(
-        device is not None and device.type in ("cpu", "cuda", "mps"), "device", name, "cpu, cuda or cuda:N (or mps)"
-    )
-    if device.type == "cuda":
-        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        allowed = f"cuda or cuda:0..cuda:{n - 1} (this machine has {n} CUDA devices)" if n else "cpu: no CUDA here"
-        require(n > 0 and (device.index is None or device.index < n), "device", name, allowed)
-    if device.type == "mps":
-        require(torch.backends.mps.is_available(), "device", name, "cpu: no MPS here")
+    """``device`` names a device this machine has (the library's own check: flockrl.sim.devices)."""
+    device(name, "device")

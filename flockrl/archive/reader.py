@@ -15,6 +15,7 @@ observation is the history's slot 0.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import warnings
 from collections import Counter
@@ -26,11 +27,13 @@ import torch
 from google.protobuf.message import DecodeError
 from tensordict import TensorDict
 
+from flockrl import rules
 from flockrl.archive import schemas
 from flockrl.archive.episodes import Step, episode_tensordict, fields_for, missing_steps
 from flockrl.archive.records import SUMMARY_MISSING, CorruptArchive
 from flockrl.archive.scan import ScanReport, scan
-from flockrl.errors import BadInput
+from flockrl.errors import BadInput, check, integer
+from flockrl.files import find
 
 __all__ = ["ArchiveDamageWarning", "CorruptArchive", "iter_episodes", "load_into_buffer", "read_archive"]
 
@@ -77,13 +80,21 @@ class Filters:
     time_range: tuple[int, int] | None = None  # [start, end) on the first step's log time
 
     def __post_init__(self):
+        names = rules.Rule(lambda v: isinstance(v, str) or rules.KEYS.ok(v), "a name or a list of names")
+        numbers = rules.Rule(lambda v: all(integer(n, 0) for n in v) and not isinstance(v, str), "episode numbers")
+        span = rules.Rule(lambda v: len(v) == 2 and all(integer(t, 0) for t in v) and v[0] <= v[1], "(start, end) ns")
+        check(
+            "",
+            [
+                (numbers.or_none("all"), "episodes", self.episodes),
+                (names.or_none("all"), "scenario", self.scenario),
+                (names.or_none("all"), "source", self.source),
+                (span.or_none("all"), "time_range", self.time_range),
+            ],
+        )
         self.episodes = None if self.episodes is None else set(self.episodes)
         self.scenario = _names(self.scenario)
         self.source = _names(self.source)
-        if self.time_range is not None and not (len(self.time_range) == 2 and self.time_range[0] <= self.time_range[1]):
-            raise BadInput(
-                f"time_range={self.time_range!r} is not allowed: expected (start_ns, end_ns) with start <= end"
-            )
 
     def keep_number(self, number: int) -> bool:
         return self.episodes is None or number in self.episodes
@@ -100,20 +111,49 @@ class Filters:
         )
 
 
+def _filters(filters: dict) -> Filters:
+    """The filters a reading function was given by name, each checked."""
+    known = [f.name for f in dataclasses.fields(Filters)]
+    unknown = sorted(set(filters) - set(known))
+    if unknown:
+        raise BadInput(
+            f"{unknown[0]}={filters[unknown[0]]!r} is not allowed: there is no such filter; filters are {known}"
+        )
+    return Filters(**filters)
+
+
+def _reading(path, strict, keys) -> None:
+    check(
+        "",
+        [
+            (rules.PATH, "path", path),
+            (rules.FLAG, "strict", strict),
+            (
+                rules.Rule(
+                    lambda v: not isinstance(v, (str, tuple)) and all(map(rules.KEY.ok, v)), "a list of keys"
+                ).or_none("every key"),
+                "keys",
+                keys,
+            ),
+        ],
+    )
+
+
 def _names(value) -> set[str] | None:
     return None if value is None else {value} if isinstance(value, str) else set(value)
 
 
-def archive_files(path: str | Path) -> list[Path]:
-    """``path`` itself, or every ``*.mcap`` under the folder ``path``."""
+def archive_files(path: str | Path, option: str = "path") -> list[Path]:
+    """``path`` itself, or every ``*.mcap`` under the folder ``path`` (``option`` names it in errors)."""
+    rules.PATH(option, path)
     path = Path(path)
     if path.is_dir():
-        files = sorted(path.rglob("*.mcap"))
+        files = find(path, "*.mcap")  # symbolic links followed: a folder of linked runs is a folder of runs
         if not files:
-            raise BadInput(f"archive={str(path)!r} is a folder with no .mcap file in it")
+            raise BadInput(f"{option}={str(path)!r} is a folder with no .mcap file in it")
         return files
     if not path.is_file():
-        raise BadInput(f"archive={str(path)!r} does not exist: give an .mcap file or a folder of them")
+        raise BadInput(f"{option}={str(path)!r} does not exist: give an .mcap file or a folder of them")
     return [path]
 
 
@@ -207,7 +247,8 @@ def read_files(
 
     See :func:`iter_episodes`; this also gives each episode's record (source, K, radius, ...).
     """
-    keep = Filters(**filters)
+    _reading(path, strict, keys)
+    keep = _filters(filters)
     fields = fields_for(keys)
     for file in archive_files(path):
         try:
@@ -256,12 +297,14 @@ def _kind(record: dict, episode: TensorDict) -> tuple:
 
 def read_archive(path: str | Path, *, strict: bool = False, keys=None, **filters) -> TensorDict:
     """The selected episodes stacked, ``[E, T]``; they must be of one kind (N, K, T, keys): filter them so."""
+    _reading(path, strict, keys)
+    _filters(filters)
     read = [(record, episode) for _, record, episode in read_files(path, strict=strict, keys=keys, **filters)]
     if not read:
-        raise BadInput(f"archive={str(path)!r} holds no intact episode that matches {Filters(**filters)}")
+        raise BadInput(f"path={str(path)!r} holds no intact episode that matches {Filters(**filters)}")
     kinds = Counter(_kind(record, episode) for record, episode in read)
     if len(kinds) > 1:
-        raise BadInput(f"archive={str(path)!r}: {_kinds_message(kinds)}")
+        raise BadInput(f"path={str(path)!r}: {_kinds_message(kinds)}")
     return torch.stack([episode for _, episode in read])
 
 
@@ -289,6 +332,10 @@ def load_into_buffer(path: str | Path, buffer, *, keys=None, strict: bool = Fals
     ``keys`` selects what is stored (e.g. the history and the label), as ``ImitationLearner.add``
     does; the rest is not decoded.
     """
+    replay = rules.Rule(lambda b: callable(getattr(b, "extend", None)) and hasattr(b, "sample"), "a replay buffer")
+    replay("buffer", buffer)
+    _reading(path, strict, keys)
+    _filters(filters)
     total = 0
     for episode in iter_episodes(path, strict=strict, keys=keys, **filters):
         buffer.extend(episode)

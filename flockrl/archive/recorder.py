@@ -19,8 +19,9 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from flockrl import rules
 from flockrl.archive import foxglove, schemas
-from flockrl.errors import BadInput
+from flockrl.errors import BadInput, check
 from flockrl.keys import (
     ACTION,
     BETA,
@@ -90,8 +91,21 @@ class Recorder:
         episode_steps: int,
         expert_acts: bool | None = None,
     ):
-        if not isinstance(aggregation, Aggregation):
-            raise BadInput(f"aggregation={aggregation!r} is not allowed: expected a flockrl.keys.Aggregation(K, shift)")
+        from flockrl.archive.writer import ArchiveWriter
+
+        check(
+            "",
+            [
+                (rules.instance(ArchiveWriter, "an ArchiveWriter"), "writer", writer),
+                (rules.instance(Scenario, "the collection's flockrl.Scenario (env.scenario)"), "scenario", scenario),
+                (rules.NAME, "source", source),
+                (rules.NAME, "policy", policy),
+                (rules.KEY, "label_key", label_key),
+                (rules.instance(Aggregation, "a flockrl.keys.Aggregation(K, shift)"), "aggregation", aggregation),
+                (rules.counted("the episode length"), "episode_steps", episode_steps),
+                (rules.FLAG.or_none("the batch says"), "expert_acts", expert_acts),
+            ],
+        )
         self.writer = writer
         self.scenario = scenario
         self.label_key = label_key
@@ -120,6 +134,17 @@ class Recorder:
         self._open: dict[int, Episode] = {}  # env index -> its episode in progress
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        if not isinstance(batch, TensorDictBase) or batch.batch_dims not in (1, 2):
+            raise BadInput(
+                f"batch={type(batch).__name__} is not allowed: expected a collector's TensorDict [B, T] (or [B])"
+            )
+        needed = [POSITION, VELOCITY, ACTION, HISTORY, STEP_COUNT, ("next", REWARD), ("next", DT)]
+        missing = [repr(key) for key in needed if key not in batch.keys(True)]
+        missing += [f"label_key={self.label_key!r}"] if self.label_key not in batch.keys(True) else []
+        if missing:
+            raise BadInput(
+                f"batch is not allowed: it has no {', '.join(missing)} (what the recorder records of a FlockingEnv)"
+            )
         view = batch.unsqueeze(-1) if batch.batch_dims == 1 else batch
         if self.writer.failure is not None:
             return batch  # recording stopped on a full disk; the collection goes on

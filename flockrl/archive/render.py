@@ -22,8 +22,10 @@ from matplotlib.figure import Figure
 from PIL import Image
 from tensordict import TensorDictBase
 
+from flockrl import rules
 from flockrl.archive.foxglove import communication_links
-from flockrl.errors import BadInput, require
+from flockrl.errors import BadInput, check, number
+from flockrl.files import why, writable
 from flockrl.keys import DT, POSITION, STEP_COUNT, VELOCITY
 from flockrl.sim.flocking import velocity_variance
 
@@ -67,10 +69,23 @@ def render_episode(
 
     Returns the number of frames written.
     """
-    out = Path(out)
-    require(out.suffix in FORMATS, "out", str(out), f"a file ending in one of {FORMATS}")
-    require(isinstance(every, int) and every >= 1, "every", every, "an integer >= 1 (1: every step)")
-    require(fps > 0, "fps", fps, "a frame rate > 0")
+    positive = rules.Rule(lambda v: number(v, 0.0, above=True), "a finite number > 0")
+    check(
+        "",
+        [
+            (rules.instance(TensorDictBase, "an episode TensorDict [T] (as the reader gives it)"), "episode", episode),
+            (rules.PATH, "out", out),
+            (rules.Rule(lambda v: Path(v).suffix in FORMATS, f"a file ending in one of {FORMATS}"), "out", str(out)),
+            (positive.or_none("no links"), "radius", radius),
+            (rules.counted("1: every step"), "every", every),
+            (positive, "fps", fps),
+            (rules.instance(str, "a string"), "title", title),
+            (rules.FLAG.or_none("up to MAX_LINKS_AGENTS agents"), "links", links),
+            (positive, "size", size),
+            (rules.COUNT, "dpi", dpi),
+        ],
+    )
+    out = writable(out, "out")  # before any frame is drawn
     missing = [key for key in RENDER_KEYS if key not in episode.keys(True)]
     if missing:
         raise BadInput(f"the episode has no {missing}: render_episode needs {RENDER_KEYS}")
@@ -144,6 +159,8 @@ def render_episode(
         canvas.draw()
         rgb = np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[..., :3])
         images.append(Image.fromarray(rgb).quantize(colors=64))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    images[0].save(out, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    try:
+        images[0].save(out, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    except OSError as error:
+        raise BadInput(f"out={str(out)!r} cannot be written ({why(error)}): give another out") from None
     return len(images)

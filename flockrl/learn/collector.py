@@ -22,13 +22,13 @@ from torchrl.collectors import BaseCollector
 from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 
-from flockrl.errors import BadInput, require
+from flockrl import rules
+from flockrl.errors import BadInput, check
 from flockrl.keys import TRAJ_IDS
 from flockrl.learn.env_rollout import EnvRollout
 from flockrl.learn.mixture import BetaSchedule, MixturePolicy
 from flockrl.learn.rollout import FlockRollout
 from flockrl.learn.workers import WorkerPool
-from flockrl.options import COLLECTOR_BACKENDS
 
 
 class LocalDAgger:
@@ -57,6 +57,9 @@ class LocalDAgger:
             raise BadInput(f"DAggerCollector needs an env with one batch dimension, got batch_size={env.batch_size}")
         self.env, self.steps = env, steps
         action_key = env.action_key if action_key is None else action_key
+        if action_key not in env.full_action_spec.keys(True, True):
+            actions = list(env.full_action_spec.keys(True, True))
+            raise BadInput(f"action_key={action_key!r} is not allowed: expected one of the env's actions {actions}")
         spec = env.full_action_spec[action_key]
         if bound_learner_action is None:
             bound_learner_action = isinstance(spec, Bounded)
@@ -159,11 +162,31 @@ class DAggerCollector(BaseCollector):
         num_workers: int = 1,
     ):
         super().__init__()
-        require(backend in COLLECTOR_BACKENDS, "collector backend", backend, f"one of {COLLECTOR_BACKENDS}")
-        require(isinstance(episode_length, int) and episode_length >= 1, "episode_length", episode_length, ">= 1 steps")
+        rules.BACKEND("backend", backend)
         self.remote = backend != "direct"
-        if self.remote and not (isinstance(num_workers, int) and num_workers >= 1):
-            raise BadInput(f"num_workers={num_workers!r} is not allowed: expected >= 1 collector workers")
+        where = (
+            rules.Rule(lambda e: callable(e) and not isinstance(e, EnvBase), "a picklable env_fn(worker) -> EnvBase")
+            if self.remote
+            else rules.instance(EnvBase, "a TorchRL env (EnvBase), or with backend='process' or 'ray' an env_fn")
+        )
+        check(
+            "",
+            [
+                (where, "env", env),
+                (rules.POLICY, "expert", expert),
+                (rules.POLICY, "learner", learner),
+                (rules.counted("steps per batch"), "episode_length", episode_length),
+                (rules.instance(BetaSchedule, "a flockrl.BetaSchedule").or_none("the paper's"), "schedule", schedule),
+                (rules.COUNT.or_none("never ends"), "total_episodes", total_episodes),
+                (rules.KEY.or_none("the env's"), "action_key", action_key),
+                (rules.KEY.or_none("no label"), "label_key", label_key),
+                (rules.FLAG.or_none("where the action spec is Bounded"), "bound_learner_action", bound_learner_action),
+                (rules.RANDOM_SEED, "seed", seed),
+                (rules.CALLABLE.or_none("the batches as they are"), "postproc", postproc),
+                (rules.FLAG.or_none("where it applies"), "fast_path", fast_path),
+                (rules.COUNT, "num_workers", num_workers),
+            ],
+        )
         self.num_workers = num_workers if self.remote else 1
         self.episode_length = episode_length
         self.schedule = schedule or BetaSchedule()
@@ -243,6 +266,7 @@ class DAggerCollector(BaseCollector):
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
         """Seed the env(s) (TorchRL's convention: returns the last seed used) and the coin flips;
         worker w takes ``seed + w``. The flocks already drawn for the next batch stay."""
+        rules.RANDOM_SEED("seed", seed)
         return self.source.set_seed(seed, static_seed=static_seed)
 
     def shutdown(self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True) -> None:
@@ -258,9 +282,12 @@ class DAggerCollector(BaseCollector):
         }
 
     def load_state_dict(self, state: dict) -> None:
+        rules.instance(dict, "a DAggerCollector's state_dict()")("state", state)
         if "source" not in state:
             raise BadInput(
                 "this collector state comes from an older flockrl (no collection state): it cannot be resumed"
             )
+        if not {"episodes", "trajectories"} <= set(state):
+            raise BadInput(f"state={state!r} is not allowed: expected a DAggerCollector's state_dict()")
         self._episodes, self._trajectories = state["episodes"], state["trajectories"]
         self.source.load_state_dict(state["source"])

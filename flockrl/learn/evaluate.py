@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 from torch import Tensor
 
+from flockrl import rules
+from flockrl.errors import BadInput, check
 from flockrl.keys import Aggregation
 from flockrl.learn.env_rollout import EnvRollout
 from flockrl.learn.rollout import FlockRollout
@@ -64,10 +66,28 @@ def chunk_steps(n_flocks: int, n_agents: int, K: int, steps: int) -> int:
     return max(d for d in range(1, limit + 1) if steps % d == 0)
 
 
-def measure(
-    env: FlockingEnv, policy, steps: int, seed: int, snapshot_steps=(0, 300), postproc=None
-) -> ControllerResult:
-    """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed``."""
+def _checked_steps(steps, snapshot_steps) -> tuple[int, ...]:
+    """The evaluation's length and snapshot steps, checked (None: the first and the last step)."""
+    rules.COUNT("steps", steps)
+    if snapshot_steps is None:
+        return (0, steps)
+    rules.steps_within(steps, f"the evaluation's episodes are steps={steps} long")("snapshot_steps", snapshot_steps)
+    return tuple(snapshot_steps)
+
+
+def measure(env: FlockingEnv, policy, steps: int, seed: int, snapshot_steps=None, postproc=None) -> ControllerResult:
+    """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed``, with
+    the positions and velocities of episode 0 at ``snapshot_steps`` (None: the first and last)."""
+    check(
+        "",
+        [
+            (rules.instance(FlockingEnv, "a FlockingEnv"), "env", env),
+            (rules.POLICY, "policy", policy),
+            (rules.RANDOM_SEED, "seed", seed),
+            (rules.CALLABLE.or_none("nothing sees the batches"), "postproc", postproc),
+        ],
+    )
+    snapshot_steps = _checked_steps(steps, snapshot_steps)
     env.set_seed(seed)
     start = time.perf_counter()
     B = env.batch_size[0]
@@ -92,22 +112,47 @@ def evaluate(
     make_env: Callable[[Aggregation], FlockingEnv],
     steps: int,
     seed: int,
-    snapshot_steps=(0, 300),
+    snapshot_steps=None,
     postproc_for=None,
     hook: Callable[[], object] | None = None,
 ) -> dict[str, ControllerResult]:
     """Evaluate ``{name: policy}`` on the same flocks; ``make_env(policy.aggregation)`` builds the
     test env for what a policy observes (one env per distinct aggregation).
 
+    ``snapshot_steps``: where episode 0's flock is kept (None: the first and the last step);
     ``postproc_for(name)`` may give a collector post-processing step per controller; ``hook()`` is
     called before each controller (flockrl's apps set torch's thread count there).
     """
+    observes = rules.Rule(
+        lambda c: (
+            isinstance(c, dict)
+            and c
+            and all(isinstance(k, str) and rules.POLICY.ok(p) for k, p in c.items())
+            and all(isinstance(getattr(p, "aggregation", None), Aggregation) for p in c.values())
+        ),
+        "a non-empty dict of name -> policy, each with its .aggregation (what it observes)",
+    )
+    check(
+        "",
+        [
+            (observes, "controllers", controllers),
+            (rules.CALLABLE, "make_env", make_env),
+            (rules.RANDOM_SEED, "seed", seed),
+            (rules.CALLABLE.or_none("nothing sees the batches"), "postproc_for", postproc_for),
+            (rules.CALLABLE.or_none("nothing is called"), "hook", hook),
+        ],
+    )
+    snapshot_steps = _checked_steps(steps, snapshot_steps)
     results = {}
     envs: dict[Aggregation, FlockingEnv] = {}
     for name, policy in controllers.items():
         aggregation = policy.aggregation
         if aggregation not in envs:
             envs[aggregation] = make_env(aggregation)
+            if not isinstance(envs[aggregation], FlockingEnv):
+                raise BadInput(
+                    f"make_env={make_env!r} is not allowed: it returned {envs[aggregation]!r}, not a FlockingEnv"
+                )
         if hook is not None:
             hook()
         post = postproc_for(name) if postproc_for is not None else None

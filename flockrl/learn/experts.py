@@ -14,6 +14,7 @@ from typing import ClassVar
 
 from tensordict.nn import TensorDictModuleBase
 
+from flockrl import rules
 from flockrl.keys import ACTION, EXPERT_ACTION, LOCAL_EXPERT_ACTION, Aggregation
 
 
@@ -26,6 +27,7 @@ class Expert(TensorDictModuleBase):
 
     def __init__(self, action_key=ACTION):
         super().__init__()
+        rules.KEY("action_key", action_key)
         self.in_keys = [self.label_key]
         self.out_keys = [action_key]
 

@@ -15,8 +15,8 @@ import math
 import torch
 from torch import Tensor, nn
 
-from flockrl.errors import require
-from flockrl.options import LOSSES
+from flockrl import rules
+from flockrl.errors import check, number
 
 #: Activations the fused path differentiates by hand: (in-place forward, backward into a buffer).
 FUSED_ACTIVATIONS = {
@@ -39,8 +39,13 @@ class ImitationLoss:
     """
 
     def __init__(self, kind: str = "mse", delta: float = 1.0, bounds: tuple[float, float] | None = None):
-        require(kind in LOSSES, "loss", kind, f"one of {LOSSES}")
-        require(isinstance(delta, (int, float)) and math.isfinite(delta) and delta > 0, "delta", delta, "a number > 0")
+        # the rules of trainer.loss and trainer.huber_delta; bounds: the clipped action's (trainer.clip_prediction)
+        check("", [(rules.LOSS, "kind", kind), (rules.HUBER_DELTA, "delta", delta)])
+        ordered = rules.Rule(
+            lambda b: len(b) == 2 and all(number(x, -math.inf) for x in b) and b[0] < b[1],
+            "(low, high), finite, low < high",
+        )
+        ordered.or_none("unclipped")("bounds", bounds)
         self.kind, self.delta, self.bounds = kind, float(delta), bounds
 
     def __call__(self, prediction: Tensor, label: Tensor) -> Tensor:

@@ -23,11 +23,24 @@ from tensordict import TensorDictBase
 from torch import Tensor, nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from flockrl.errors import BadInput, require
+from flockrl import rules
+from flockrl.errors import BadInput, check, number
 from flockrl.learn.fused import FusedMLPUpdate, ImitationLoss
+from flockrl.sim import devices
 
 #: Updates between two calls of the learner's hook (the apps look at the machine's load there).
 HOOK_EVERY = 25
+TRAINABLE = "a torch module with parameters to fit (an expert has none)"
+LOSS_ARGUMENT = "a flockrl.learn.fused.ImitationLoss, e.g. ImitationLoss('huber', delta=1.0)"
+
+
+def non_finite(steps: TensorDictBase):
+    """The first key of ``steps`` that holds a non-finite value (None: every value is finite)."""
+    for key in steps.keys(True, True):
+        value = steps.get(key)
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            return key
+    return None
 
 
 class ImitationLearner:
@@ -67,10 +80,27 @@ class ImitationLearner:
         lr_schedule: Callable[[int], float] | None = None,
         hook: Callable[[], object] | None = None,
     ):
-        if capacity < batch_size:
-            raise BadInput(f"buffer capacity={capacity} is smaller than the batch of {batch_size} steps")
-        if batch_size < 1:
-            raise BadInput(f"batch_size={batch_size!r} is not allowed: expected >= 1 steps")
+        fits = rules.instance(nn.Module, "a torch module")
+        check(
+            "",
+            [
+                (rules.Rule(lambda m: fits.ok(m) and any(True for _ in m.parameters()), TRAINABLE), "policy", policy),
+                (rules.KEY, "label_key", label_key),
+                (rules.KEY, "action_key", action_key),
+                (rules.KEYS.or_none("the policy's in_keys"), "obs_keys", obs_keys),
+                (rules.KEY.or_none("obs_keys"), "obs_key", obs_key),
+                (rules.LR, "lr", lr),  # the rules of trainer.lr, batch_size and buffer_capacity
+                (rules.counted("steps per update"), "batch_size", batch_size),
+                (rules.counted("steps"), "capacity", capacity),
+                (rules.RANDOM_SEED, "seed", seed),
+                (rules.FLAG, "fused", fused),
+                (rules.instance(ImitationLoss, LOSS_ARGUMENT).or_none("the MSE"), "loss", loss),
+                (rules.CALLABLE.or_none("a constant lr"), "lr_schedule", lr_schedule),
+                (rules.CALLABLE.or_none("nothing is called"), "hook", hook),
+            ],
+        )
+        rules.at_most(capacity, "capacity")("batch_size", batch_size)
+        device = devices.device(device)
         if obs_key is not None and obs_keys is not None:
             raise BadInput(f"give obs_keys={obs_keys!r} or obs_key={obs_key!r}, not both")
         if obs_key is not None:
@@ -102,17 +132,34 @@ class ImitationLearner:
 
         A policy with an ``observe(batch)`` method (the GNN's running input statistics) sees the
         new data first; ``observe=False`` refills a buffer with data it has seen (a resume)."""
+        rules.FLAG("observe", observe)
+        keys = [*self.obs_keys, self.label_key]
+        if not isinstance(batch, TensorDictBase) or batch.numel() == 0:
+            raise BadInput(f"batch={type(batch).__name__} is not allowed: expected a non-empty TensorDict of steps")
+        held = batch.keys(True)
+        missing = [f"obs_keys={key!r}" for key in self.obs_keys if key not in held]
+        missing += [f"label_key={self.label_key!r}"] if self.label_key not in held else []
+        if missing:
+            raise BadInput(f"batch is not allowed: it has no {', '.join(missing)} (the learner stores those keys)")
+        steps = batch.select(*keys)
+        bad = non_finite(steps)
+        if bad is not None:
+            raise BadInput(
+                f"batch is not allowed: its {bad!r} holds non-finite values (nothing non-finite may enter "
+                "the replay buffer: it would turn every weight to NaN)"
+            )
         if observe and callable(getattr(self.policy, "observe", None)):
             self.policy.observe(batch)
-        self.buffer.extend(batch.select(*self.obs_keys, self.label_key).reshape(-1))
+        self.buffer.extend(steps.reshape(-1))
 
     def update(self, n_updates: int) -> float:
         """``n_updates`` Adam steps on batches of ``batch_size`` steps; returns the mean loss.
 
         The batches' steps are drawn in one go (with replacement, as independent draws would be).
         """
-        if n_updates <= 0 or len(self.buffer) == 0:
-            return float("nan")
+        rules.COUNT("n_updates", n_updates)
+        if len(self.buffer) == 0:
+            raise BadInput(f"update(n_updates={n_updates}) is not allowed before add(): the replay buffer is empty")
         index = torch.randint(
             0, len(self.buffer), (n_updates * self.batch_size,), generator=self.generator, device=self.device
         )
@@ -144,7 +191,19 @@ class ImitationLearner:
 
     def lr_at(self, k: int) -> float:
         """The step size of update ``k``."""
-        return self.lr if self.lr_schedule is None else self.lr * float(self.lr_schedule(k))
+        if self.lr_schedule is None:
+            return self.lr
+        factor = self.lr_schedule(k)
+        try:
+            factor = float(factor)
+        except (TypeError, ValueError):
+            pass
+        if not number(factor, 0.0, 1.0 / self.lr):
+            raise BadInput(
+                f"lr_schedule={self.lr_schedule!r} is not allowed: at update {k} it gives {factor!r}; expected a "
+                f"factor in [0, 1 / lr] (the step size lr * factor is Adam's, in (0, 1])"
+            )
+        return self.lr * factor
 
     def _set_lr(self, lr: float) -> None:
         for group in self.optimizer.param_groups:
@@ -190,6 +249,8 @@ class ImitationLearner:
     def load_state_dict(self, state: dict) -> None:
         """Adam's moments and step count and the batches' stream; the step size stays this
         learner's (its ``lr`` and schedule at the restored step count), not the saved one's."""
+        shape = rules.Rule(lambda v: isinstance(v, dict) and {"optimizer", "sampling_rng"} <= set(v), "a state_dict()")
+        shape("state", state)
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["sampling_rng"])
         self._set_lr(self.lr_at(self.updates_done))
@@ -197,9 +258,14 @@ class ImitationLearner:
 
 def cosine_schedule(total_updates: int, final_fraction: float = 0.0) -> Callable[[int], float]:
     """An ``lr_schedule``: from 1 at update 0 down a half cosine to ``final_fraction`` at update
-    ``total_updates - 1``, and ``final_fraction`` after."""
-    require(isinstance(total_updates, int) and total_updates >= 1, "total_updates", total_updates, "an integer >= 1")
-    require(0.0 <= final_fraction <= 1.0, "final_fraction", final_fraction, "a number in [0, 1]")
+    ``total_updates - 1``, and ``final_fraction`` after (trainer.lr_final / trainer.lr)."""
+    check(
+        "",
+        [
+            (rules.COUNT, "total_updates", total_updates),
+            (rules.final_lr(1.0, "1 (of lr)"), "final_fraction", final_fraction),
+        ],
+    )
     last = max(total_updates - 1, 1)
 
     def factor(k: int) -> float:

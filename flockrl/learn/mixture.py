@@ -12,8 +12,15 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from flockrl.errors import require
+from flockrl import rules
+from flockrl.errors import check, integer
 from flockrl.keys import BETA, EXPERT_ACTED, TRAJ_IDS
+
+#: Where the learner's action is clamped: (low, high), tensors or numbers with low <= high.
+BOUNDS = rules.Rule(
+    lambda v: isinstance(v, tuple) and len(v) == 2 and bool((torch.as_tensor(v[0]) <= torch.as_tensor(v[1])).all()),
+    "(low, high), tensors or numbers with low <= high",
+)
 
 
 @dataclass(frozen=True)
@@ -24,14 +31,24 @@ class BetaSchedule:
     decay: float = 0.993
     minimum: float = 0.5
 
-    def __post_init__(self):
-        for name, value in (("start", self.start), ("minimum", self.minimum)):
-            require(0.0 <= value <= 1.0, f"beta {name}", value, "a probability in [0, 1]")
-        require(0.0 < self.decay <= 1.0, "beta decay", self.decay, "0 < decay <= 1")
+    def __post_init__(self):  # the rules of collector.beta_start, beta_decay and beta_min
+        check("", [(rules.PROBABILITY, "start", self.start), (rules.BETA_DECAY, "decay", self.decay)])
+        rules.floor_at_most(self.start, "start")("minimum", self.minimum)
 
     def value(self, episode: int) -> float:
         """beta during episode ``episode`` (0-based)."""
+        rules.NATURAL("episode", episode)
         return max(self.start * self.decay ** (episode + 1), self.minimum)
+
+
+def _beta(value) -> bool:
+    """A probability, or a tensor of them."""
+    if isinstance(value, torch.Tensor):
+        return value.is_floating_point() and bool(((value >= 0) & (value <= 1)).all())
+    return rules.PROBABILITY.ok(value)
+
+
+BETA_RULE = rules.Rule(_beta, "a probability in [0, 1], or a tensor of them (one per env)")
 
 
 class MixturePolicy(TensorDictModuleBase):
@@ -65,6 +82,24 @@ class MixturePolicy(TensorDictModuleBase):
         offset: int = 0,
     ):
         super().__init__()
+        check(
+            "",
+            [
+                (rules.POLICY, "expert", expert),
+                (rules.POLICY, "learner", learner),
+                (BETA_RULE, "beta", beta),
+                (rules.KEY, "action_key", action_key),
+                (rules.KEY.or_none("no label is written"), "label_key", label_key),
+                (rules.COUNT, "batch_dims", batch_dims),
+                (rules.RANDOM_SEED, "seed", seed),
+                (rules.instance(BetaSchedule, "a BetaSchedule").or_none("beta as set"), "schedule", schedule),
+                (BOUNDS.or_none("unclamped"), "action_bounds", action_bounds),
+                (rules.COUNT, "stride", stride),
+            ],
+        )
+        rules.Rule(lambda v: integer(v, 0, stride - 1), f"an integer in [0, stride - 1 = {stride - 1}]")(
+            "offset", offset
+        )
         self.expert, self.learner = expert, learner
         self.action_key, self.label_key, self.batch_dims = action_key, label_key, batch_dims
         self.schedule, self.action_bounds, self.stride, self.offset = schedule, action_bounds, stride, offset
@@ -79,6 +114,7 @@ class MixturePolicy(TensorDictModuleBase):
         self.out_keys = [action_key, EXPERT_ACTED, BETA] + ([label_key] if label_key is not None else [])
 
     def set_beta(self, beta: float | torch.Tensor) -> None:
+        BETA_RULE("beta", beta)
         self.beta = torch.as_tensor(beta, dtype=torch.float32, device="cpu").clone()
 
     def begin_episodes(self, trajectories: torch.Tensor, batch: torch.Size) -> None:

@@ -10,9 +10,10 @@ from collections.abc import Iterator
 
 from tensordict import TensorDictBase
 
+from flockrl import rules
 from flockrl.archive import iter_episodes
 from flockrl.archive.reader import archive_files
-from flockrl.errors import BadInput, require
+from flockrl.errors import BadInput, check
 from flockrl.keys import HISTORY, Aggregation
 
 
@@ -21,7 +22,19 @@ class OfflineCollector:
     iteration; each must carry the history of ``aggregation.K`` slots and ``label_key``."""
 
     def __init__(self, path: str, *, aggregation: Aggregation, label_key, epochs: int = 1, sources=None):
-        require(epochs >= 1, "collector.epochs", epochs, "an integer >= 1 (passes over the archive)")
+        sources_rule = rules.Rule(
+            lambda v: isinstance(v, str) or rules.KEYS.ok(v), "a collection name or a list of them"
+        )
+        check(
+            "",
+            [
+                (rules.PATH, "path", path),
+                (rules.instance(Aggregation, "a flockrl.keys.Aggregation"), "aggregation", aggregation),
+                (rules.KEY, "label_key", label_key),
+                (rules.counted("passes over the archive"), "epochs", epochs),  # the rule of collector.epochs
+                (sources_rule.or_none("all"), "sources", sources),
+            ],
+        )
         archive_files(path)  # fails now, not at the first round, if there is nothing there
         self.path, self.aggregation, self.label_key = path, aggregation, label_key
         self.epochs, self.sources = epochs, sources

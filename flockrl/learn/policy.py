@@ -15,9 +15,10 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.modules import MLP
 
-from flockrl.errors import BadInput, require
+from flockrl import rules
+from flockrl.errors import BadInput, check
 from flockrl.keys import ACTION, HISTORY, N_FEATURES, Aggregation
-from flockrl.options import ACTIVATIONS, INPUT_NORMS
+from flockrl.options import ACTIVATIONS
 
 #: The activation modules, in the order of flockrl.options.ACTIVATIONS.
 ACTIVATION_CLASSES = dict(zip(ACTIVATIONS, (nn.Tanh, nn.ReLU, nn.ELU, nn.GELU, nn.SiLU), strict=True))
@@ -89,12 +90,21 @@ class AggregationGNN(TensorDictModuleBase):
         out_key=ACTION,
     ):
         super().__init__()
+        check(
+            "",
+            [
+                (rules.K, "K", K),
+                (rules.HIDDEN, "hidden", hidden),
+                (rules.ACTIVATION, "activation", activation),
+                (rules.SHIFT, "shift", shift),
+                (rules.INPUT_NORM, "input_norm", input_norm),
+                (rules.COUNT, "n_actions", n_actions),
+                (rules.KEY, "in_key", in_key),
+                (rules.KEY, "out_key", out_key),
+            ],
+        )
         self.aggregation = Aggregation(K=K, shift=shift)
-        require(activation in ACTIVATIONS, "activation", activation, f"one of {ACTIVATIONS}")
-        hidden = list(hidden)
-        require(all(isinstance(h, int) and h >= 1 for h in hidden), "hidden", hidden, "a list of layer widths >= 1")
-        require(input_norm in INPUT_NORMS, "input_norm", input_norm, f"one of {INPUT_NORMS}")
-        self.hidden, self.activation, self.input_norm = hidden, activation, input_norm
+        self.hidden, self.activation, self.input_norm = list(hidden), activation, input_norm
         self.in_keys, self.out_keys = [in_key], [out_key]
         n_inputs = K * N_FEATURES
         self.preprocess = {"none": nn.Identity, "running": lambda: RunningNorm(n_inputs), "symlog": SymLog}[
@@ -123,6 +133,7 @@ class AggregationGNN(TensorDictModuleBase):
 
     def observe(self, tensordict: TensorDictBase) -> None:
         """Let the input statistics see training data (a no-op unless ``input_norm="running"``)."""
+        rules.instance(TensorDictBase, f"a TensorDict holding {self.in_keys[0]}")("tensordict", tensordict)
         if isinstance(self.preprocess, RunningNorm):
             self.preprocess.observe(tensordict.get(self.in_keys[0]).flatten(-2))
 

@@ -31,7 +31,6 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from flockrl.errors import BadInput
 from flockrl.sim.comms import CommsConfig
 from flockrl.sim.delay import DelayLine
 from flockrl.sim.neighbours import Pairs
@@ -95,8 +94,6 @@ class Channel:
         drawn, and the packets in flight before the start are the first ones."""
         n_flocks, n_agents = packet.shape[:2]
         c, device = self.config, packet.device
-        if c.failed_agents > n_agents:
-            raise BadInput(f"comms.failed_agents={c.failed_agents} is more than the flock's n_agents={n_agents}")
         key = torch.randint(0, 2**32, (n_flocks, 1), generator=generator, device=device, dtype=torch.int64)
         rank = torch.rand(n_flocks, n_agents, generator=generator, device=device).argsort(-1).argsort(-1)
         agent = {"fails": rank < c.failed_agents}

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from flockrl.errors import check, integer, number
+from flockrl.errors import check, integer, number, require
 from flockrl.options import FAILURES
 
 #: Bytes per float of a packet's payload.
@@ -30,6 +30,7 @@ class CommsConfig:
         check(
             "comms",
             [
+                (isinstance(self.name, str) and bool(self.name), "name", self.name, "a name, e.g. 'lossy'"),
                 (number(self.loss, 0.0, 1.0), "loss", self.loss, "a probability in [0, 1]"),
                 (integer(self.burst_length, 1), "burst_length", self.burst_length, "an integer >= 1 (steps)"),
                 (integer(self.delay, 0), "delay", self.delay, "an integer >= 0 (steps)"),
@@ -38,6 +39,31 @@ class CommsConfig:
                 (integer(self.fail_step, 0), "fail_step", self.fail_step, "an integer >= 0"),
             ],
         )
+
+    def fits(self, n_agents: int, max_steps: int, where: str = "scenario") -> None:
+        """The radio can show something in episodes of ``max_steps`` steps of ``n_agents`` agents
+        (``where``: how they are named): a packet that travels the whole episode never arrives,
+        agents that fail after it never fail, and a flock has only so many agents to fail."""
+        require(
+            self.delay < max_steps,
+            "comms.delay",
+            self.delay,
+            f"fewer steps than the episodes of {where}.max_steps={max_steps} (a packet that travels "
+            "the whole episode never arrives: every agent would fly alone)",
+        )
+        require(
+            self.failed_agents <= n_agents,
+            "comms.failed_agents",
+            self.failed_agents,
+            f"at most the flock's {where}.n_agents={n_agents}",
+        )
+        if self.failed_agents:
+            require(
+                self.fail_step < max_steps,
+                "comms.fail_step",
+                self.fail_step,
+                f"a step within the episodes of {where}.max_steps={max_steps}",
+            )
 
     @property
     def faulty(self) -> bool:

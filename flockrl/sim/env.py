@@ -18,14 +18,16 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from flockrl.errors import BadInput, require
+from flockrl import rules
+from flockrl.errors import BadInput, check
 from flockrl.keys import GROUP, N_FEATURES, Aggregation
+from flockrl.sim import devices
 from flockrl.sim.channel import Channel
 from flockrl.sim.comms import CommsConfig
 from flockrl.sim.diagnose import check_finite, check_observed, check_step
 from flockrl.sim.dynamics import FlockDynamics
 from flockrl.sim.neighbours import resolve_backend
-from flockrl.sim.scenario import Scenario, make_scenario
+from flockrl.sim.scenario import Scenario, available_scenarios, make_scenario
 
 #: What the agents observe of the state, besides the scenario's own state.
 OBSERVED = ("position", "velocity", "observation", "history", "expert_action", "local_expert_action")
@@ -65,13 +67,29 @@ class FlockingEnv(EnvBase):
         seed: int | None = None,
         **scenario_params,
     ):
+        if not isinstance(scenario, (str, Scenario)):
+            raise BadInput(
+                f"scenario={scenario!r} is not allowed: expected a scenario's name "
+                f"({', '.join(available_scenarios())}) or a flockrl.Scenario"
+            )
         if isinstance(scenario, str):
             scenario = make_scenario(scenario, **scenario_params)
         elif scenario_params:
             raise BadInput("pass parameters to the Scenario object itself, not to FlockingEnv, when giving one")
-        require(isinstance(num_envs, int) and num_envs >= 1, "num_envs", num_envs, "an integer >= 1")
         aggregation = Aggregation() if aggregation is None else aggregation
-        require(isinstance(aggregation, Aggregation), "aggregation", aggregation, "a flockrl.keys.Aggregation")
+        check(
+            "",
+            [
+                (rules.COUNT, "num_envs", num_envs),
+                (rules.instance(Aggregation, "a flockrl.keys.Aggregation"), "aggregation", aggregation),
+                (rules.NEIGHBOURS, "neighbours", neighbours),
+                (rules.instance(CommsConfig, "a flockrl.CommsConfig").or_none("the ideal channel"), "comms", comms),
+                (rules.RANDOM_SEED.or_none("a random seed"), "seed", seed),
+            ],
+        )
+        device = devices.device(device)
+        if comms is not None:  # a radio that cannot show anything in these episodes
+            comms.fits(scenario.config.n_agents, scenario.config.max_steps)
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self.scenario = scenario
         cfg = scenario.config
@@ -102,6 +120,7 @@ class FlockingEnv(EnvBase):
         shape, ``[B, N]``; resets of a few flocks stay eager rather than recompile. The cell list
         does not compile.
         """
+        rules.NATURAL.or_none("no eager steps first")("warmup", warmup)
         if self.backend == "dense":
             # One graph per (B, N, K): a sweep builds a few envs per job (training, quick and full
             # evaluation), more than dynamo's default of 8 graphs per function before it gives up.

@@ -26,7 +26,7 @@ def load_plugin(name: str) -> Any:
     """The object the entry point ``name`` names, imported, with a clear error when it cannot be had."""
     eps = scenario_entry_points()
     if name not in eps:
-        raise BadInput(f"unknown scenario {name!r}; available scenarios: {', '.join(sorted(eps)) or 'none'}")
+        raise BadInput(f"unknown scenario name {name!r}; available scenarios: {', '.join(sorted(eps)) or 'none'}")
     ep = eps[name]
     try:
         return ep.load()

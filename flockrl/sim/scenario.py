@@ -46,6 +46,16 @@ MAX_LENGTH = 1e6  # m: radii, spacings, discs
 MAX_SPEED = 1e6  # m/s (speeds), m/s^2 (accelerations)
 MAX_DT = 10.0  # s
 MAX_STEPS = 10**7
+#: float32's resolution at 1: a change of a velocity of 1 m/s (or of a position 1 radius out) below
+#: this is lost in the rounding, so a flock that cannot change more than this shows nothing.
+RESOLUTION = 2.0**-23
+
+
+def smallest_dt(u_max: float, max_steps: int, radius: float) -> float:
+    """The smallest time step at which a command can move a flock measurably: per step, the largest
+    command changes a velocity of 1 m/s by float32's resolution, and over an episode it moves an
+    agent from rest by that resolution of the radius (``1/2 u_max (max_steps dt)^2``)."""
+    return max(RESOLUTION / u_max, (2 * RESOLUTION * radius / u_max) ** 0.5 / max_steps)
 
 
 @dataclass
@@ -71,6 +81,15 @@ class ScenarioConfig:
         self.check(number(self.dt, 0, MAX_DT, above=True), "dt", f"a time step in (0, {MAX_DT:g}] s")
         self.check(number(self.u_max, 0, MAX_SPEED, above=True), "u_max", f"a saturation in (0, {MAX_SPEED:g}] m/s^2")
         self.check(integer(self.max_steps, 1, MAX_STEPS), "max_steps", f"an episode length in [1, {MAX_STEPS}] steps")
+        self.check(self.name is None or isinstance(self.name, str), "name", "the scenario's entry-point name, or None")
+        least = smallest_dt(self.u_max, self.max_steps, self.radius)
+        self.check(
+            self.dt >= least,
+            "dt",
+            f"a time step >= {least:.3g} s with scenario.u_max={self.u_max:g}, scenario.max_steps={self.max_steps} and "
+            f"scenario.radius={self.radius:g}: below it no command moves the flock measurably in float32 "
+            "(every controller would cost the same)",
+        )
 
     def check(self, ok: bool, name: str, allowed: str) -> None:
         """The error a bad parameter gets, naming it as the config does: ``scenario.<name>``."""
@@ -102,6 +121,12 @@ class Scenario:
         return self.config.u_max / self.command_scale
 
     def __init__(self, config: ScenarioConfig):
+        require(
+            isinstance(config, type(self).Config),
+            "config",
+            config,
+            f"a {type(self).Config.__name__} (the scenario {type(self).__name__}'s parameters)",
+        )
         self.config = config
 
     @property
@@ -144,6 +169,7 @@ def load_scenario_class(name: str) -> type[Scenario]:
 
 def make_scenario(name: str = "random_flock", **params: Any) -> Scenario:
     """Build a scenario from its name and parameters; ``None`` values keep the defaults."""
+    require(isinstance(name, str), "scenario", name, f"a scenario's name: one of {available_scenarios()}")
     cls = load_scenario_class(name)
     fields = {f.name for f in dataclasses.fields(cls.Config)}
     unknown = sorted(set(params) - fields)
