@@ -327,12 +327,14 @@ class Layout:
     chunks: list[tuple[int, int, set[int]]]  # [start, end), episode numbers
     summary_start: int
     size: int
+    metadata: tuple[int, int]  # [start, end) of flockrl's metadata record
 
     def intact(self, damaged=(), cut=None) -> set[int]:
         """The episodes none of whose chunks meet ``damaged`` (``[(lo, hi)]``) or lie past ``cut``.
 
         Bytes 9..25 of a chunk (its message time range) are not covered by its CRC and not used.
-        Without the summary (cut, or damage in it) the first chunk holds every channel definition.
+        Without the summary (cut, or damage in it) the first chunk holds every channel definition;
+        flockrl's metadata record (before it) keeps them too, unless it is damaged as well.
         """
         everything = set().union(*(episodes for *_, episodes in self.chunks))
         lost, first_lost = set(), False
@@ -342,7 +344,9 @@ class Layout:
                 lost |= episodes
                 first_lost |= k == 0
         forward = cut is not None or any(hi > self.summary_start for _, hi in damaged)
-        return set() if forward and first_lost else everything - lost
+        start, end = self.metadata
+        mapless = any(lo < end and hi > start for lo, hi in damaged) or (cut is not None and end > cut)
+        return set() if forward and first_lost and mapless else everything - lost
 
 
 def layout(path) -> Layout:
@@ -362,7 +366,8 @@ def layout(path) -> Layout:
                 episodes.add(json.loads(m.data)["episode"])
         chunks.append((start, end, episodes))
     summary_start = int.from_bytes(data[-8 - 29 + 9 : -8 - 29 + 17], "little")
-    return Layout(chunks, summary_start, len(data))
+    (index,) = [m for m in summary.metadata_indexes if m.name == "flockrl"]
+    return Layout(chunks, summary_start, len(data), (index.offset, index.offset + index.length))
 
 
 @pytest.fixture(scope="module")
@@ -583,7 +588,7 @@ def test_thinning_and_training_topics_only(tmp_path):
     every_step = tmp_path / "every_step.mcap"
     record_rollouts(every_step, rounds=1, view_hz=0)
     assert archive_info(every_step)[0].topics[schemas.AGENTS_TOPIC] == 2 * 8
-    with pytest.raises(BadInput, match="record.every=0"):
+    with pytest.raises(BadInput, match="every=0 is not allowed"):
         ArchiveWriter(tmp_path / "x.mcap", every=0)
     with pytest.raises(BadInput, match="record.topics='view'"):
         ArchiveWriter(tmp_path / "x.mcap", topics="view")

@@ -8,12 +8,15 @@ only the damaged chunks are lost. Nothing is guessed: a record is used only when
 exactly its length and, for chunks and attachments, its CRC checks; no length is trusted beyond
 the end of the file. What was lost is noted in the :class:`ScanReport` as byte ranges and why.
 
-A file with neither its summary nor its first chunk (which holds the channel definitions) has
-nothing decodable left: the messages of later chunks cannot be told apart.
+A file with neither its summary nor its first chunk (which holds the channel definitions) is
+read through the channel map flockrl's metadata record keeps (before the first chunk, with a
+checksum of its own): every later intact chunk is read. An archive an older flockrl wrote has no
+such map: its later chunks' messages cannot be told apart, and the report says so.
 """
 
 from __future__ import annotations
 
+import json
 import struct
 import zlib
 from collections import Counter
@@ -34,6 +37,7 @@ from mcap.records import (
     Statistics,
 )
 
+from flockrl.archive import schemas
 from flockrl.archive.records import (
     FOOTER,
     MAGIC,
@@ -65,6 +69,7 @@ class ScanReport:
     summary_problem: str | None = None  # why the summary was not used (None: it was)
     damage: list[Damage] = field(default_factory=list)
     orphans: int = 0  # messages whose channel was defined in damaged bytes: unreadable
+    recovered_channels: int = 0  # channels defined in damaged bytes, known from flockrl's channel map
     data_end: int | None = None  # offset of the DataEnd record, where it was found
     data_section_crc: int = 0  # what the DataEnd record says (0: not computed by the writer)
     start_ns: int | None = None
@@ -84,6 +89,8 @@ class ScanReport:
             parts.append(f"damaged regions: {len(self.damage)} ({shown})")
         if self.orphans:
             parts.append(f"{self.orphans} messages of channels defined in the damaged bytes cannot be read")
+        if self.recovered_channels:
+            parts.append(f"{self.recovered_channels} channels defined in the damaged bytes known from its metadata")
         return ", ".join(parts)
 
 
@@ -93,13 +100,34 @@ def _note_message(report: ScanReport, topic: str, message: Message) -> None:
     report.end_ns = message.log_time if report.end_ns is None else max(report.end_ns, message.log_time)
 
 
+def _metadata(report: ScanReport, record: Metadata, start: int, end: int) -> None:
+    """A metadata record, used once its checksum checks (flockrl's: MCAP gives metadata records none)."""
+    entries = dict(record.metadata)
+    crc = entries.get(schemas.METADATA_CRC)
+    if crc is not None and crc != schemas.metadata_crc(entries):
+        report.damage.append(Damage(start, end, f"its {record.name} metadata record (its checksum does not check)"))
+        return
+    report.metadata[record.name] = entries
+
+
 class _Channels:
-    """Channel id -> topic, and what the report says about each topic's schema and encoding."""
+    """Channel id -> topic, and what the report says about each topic's schema and encoding.
+
+    A channel whose definition was in damaged bytes (the first chunk, without a summary) is known
+    from the channel map flockrl's metadata record keeps, where the file has one."""
 
     def __init__(self, report: ScanReport):
         self.report = report
         self.schemas: dict[int, Schema] = {}
         self.topics: dict[int, str] = {}
+
+    def _mapped(self, channel: int) -> str | None:
+        known = self.report.metadata.get("flockrl", {}).get(schemas.METADATA_CHANNELS)
+        topic = json.loads(known).get(str(channel)) if known else None
+        if topic is not None:
+            self.topics[channel] = topic
+            self.report.recovered_channels += 1
+        return topic
 
     def add(self, record) -> None:
         if isinstance(record, Schema):
@@ -112,7 +140,7 @@ class _Channels:
     def messages(self, records) -> Iterator[tuple[str, Message]]:
         for record in records:
             if isinstance(record, Message):
-                topic = self.topics.get(record.channel_id)
+                topic = self.topics.get(record.channel_id) or self._mapped(record.channel_id)
                 if topic is None:
                     self.report.orphans += 1  # its channel was defined in damaged bytes
                     continue
@@ -189,7 +217,7 @@ def _indexed(file: File, summary: list, report: ScanReport) -> Iterator[tuple[st
             report.damage.append(Damage(index.offset, index.offset + index.length, f"{index.name}: {err.what}"))
             continue
         if isinstance(record, Metadata):
-            report.metadata[record.name] = dict(record.metadata)
+            _metadata(report, record, index.offset, end)
         else:
             report.attachments[record.name] = record.data
     chunks = sorted((r for r in summary if isinstance(r, ChunkIndex)), key=lambda c: c.chunk_start_offset)
@@ -232,7 +260,7 @@ def _forward(file: File, report: ScanReport) -> Iterator[tuple[str, Message]]:
         elif opcode == Opcode.MESSAGE:
             yield from channels.messages([record])
         elif opcode == Opcode.METADATA:
-            report.metadata[record.name] = dict(record.metadata)
+            _metadata(report, record, offset, end)
         elif opcode == Opcode.ATTACHMENT:
             report.attachments[record.name] = record.data
         elif opcode in (Opcode.DATA_END, Opcode.FOOTER):

@@ -161,3 +161,18 @@ METRICS_SCHEMA = {
 
 def json_schema(schema: dict) -> bytes:
     return json.dumps(schema).encode()
+
+
+#: The ``flockrl`` metadata record's own checksum (MCAP gives metadata records none): the CRC-32
+#: of its other entries, in key order, as JSON.
+METADATA_CRC = "crc32"
+#: Which topic each channel id is (JSON): what reads the chunks of a file whose first chunk (the
+#: channel definitions) and summary are both lost.
+METADATA_CHANNELS = "channels"
+
+
+def metadata_crc(entries: dict[str, str]) -> str:
+    import zlib
+
+    body = {k: v for k, v in entries.items() if k != METADATA_CRC}
+    return f"{zlib.crc32(json.dumps(body, sort_keys=True).encode()):08x}"

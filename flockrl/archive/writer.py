@@ -31,6 +31,7 @@ from pathlib import Path
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.schema import register_schema as register_protobuf_schema
+from tqdm.auto import tqdm
 
 from flockrl import files, rules
 from flockrl.archive import schemas
@@ -208,9 +209,9 @@ class ArchiveWriter:
         """
         self.failure = f"{error.strerror or error} at episode {self._episodes - 1}"
         self.closed = True
-        print(
-            f"flockrl: warning: archive {self.path}: {self.failure}; recording stopped, the run goes on",
-            file=sys.stderr,
+        # on a line of its own, above a progress bar if one is drawn
+        tqdm.write(
+            f"flockrl: warning: archive {self.path}: {self.failure}; recording stopped, the run goes on", sys.stderr
         )
         try:
             self._file.close()
