@@ -38,6 +38,8 @@ from flockrl.errors import BadInput
 
 #: Where a sealed JSON file keeps the SHA-256 of the rest of its content.
 SEAL = "sha256"
+#: The kernel's pseudo file systems: their symbolic links are not followed.
+SPECIAL = ("/proc/", "/sys/", "/dev/")
 
 
 # ---------------------------------------------------------------------------- the seam
@@ -121,6 +123,9 @@ def writable(path: str | Path, option: str, *, folder: bool = False) -> Path:
         raise BadInput(f"{option}={str(path)!r} is a directory: give a file")
     if folder and path.exists() and not path.is_dir():
         raise BadInput(f"{option}={str(path)!r} is a file, not a directory: give a directory")
+    blocking = next((a for a in (target, *target.parents) if a.exists()), None)
+    if blocking is not None and not blocking.is_dir():
+        raise BadInput(f"{option}={str(path)!r} cannot be created ({blocking} is a file): give another {option}")
     try:
         target.mkdir(parents=True, exist_ok=True)
     except OSError as error:
@@ -133,16 +138,25 @@ def writable(path: str | Path, option: str, *, folder: bool = False) -> Path:
 
 
 def find(folder: Path, name: str) -> list[Path]:
-    """Every file called ``name`` (a glob pattern) under ``folder``, symbolic links followed
-    (each real folder searched once, so a link that loops costs nothing), sorted."""
+    """Every file called ``name`` (a glob pattern) under ``folder``, symbolic links followed:
+    each real folder searched once, never a link back to a folder above ``folder`` (a loop), nor
+    the links of the kernel's pseudo file systems (``/proc/self/cwd``), sorted."""
+    start = os.path.realpath(folder)
+    above = {start} | {str(p) for p in Path(start).parents}
     found, seen = [], set()
     for top, dirs, _ in os.walk(folder, followlinks=True):
         real = os.path.realpath(top)
-        if real in seen:
+        if real in seen or (real in above and real != start):
             dirs[:] = []
             continue
         seen.add(real)
-        dirs.sort()
+        special = real.startswith(SPECIAL)  # /proc/self/cwd and the like are no folder of runs
+        dirs[:] = sorted(
+            d
+            for d in dirs
+            if os.path.realpath(os.path.join(top, d)) not in above
+            and not (special and os.path.islink(os.path.join(top, d)))
+        )
         found += [p for p in Path(top).glob(name) if p.is_file()]
     return sorted(found)
 

@@ -33,7 +33,9 @@ import yaml
 from matplotlib.ticker import MaxNLocator
 
 from flockrl.app.plots import plt
+from flockrl.app.rundir import read_results
 from flockrl.errors import BadInput
+from flockrl.files import find, writable
 
 POLICY_KEYS = ("policy.",)
 #: The training-seed axis: jobs that differ only in it are one setting, trained several times.
@@ -44,14 +46,14 @@ LEARNED_COLOURS = ["tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pin
 
 def load_jobs(root: Path) -> list[dict]:
     jobs = []
-    for result in sorted(root.rglob("results.json")):
+    for result in find(root, "results.json"):  # symbolic links followed: a folder of linked runs is a folder of runs
         overrides_file = result.parent / ".hydra" / "overrides.yaml"
         overrides = yaml.safe_load(overrides_file.read_text()) if overrides_file.is_file() else []
         params = {}
         for item in overrides or []:
             key, _, value = item.lstrip("+~").partition("=")
             params[key] = yaml.safe_load(value) if value else value
-        jobs.append({"dir": result.parent, "params": params, "results": json.loads(result.read_text())})
+        jobs.append({"dir": result.parent, "params": params, "results": read_results(result.parent)})
     return jobs
 
 
@@ -278,6 +280,11 @@ def figure(data, path: Path, title: str, seeded: bool = False) -> Path:
 
 
 def report(root: Path, x_key: str | None = None, title: str = "", figure_view: bool = True) -> dict:
+    if not Path(root).is_dir():
+        raise BadInput(
+            f"directory={str(root)!r} is not a directory: give a flockrl-train or flockrl-eval (multi)run one"
+        )
+    writable(Path(root) / "report.md", "directory")  # where the report goes, before any run is read
     jobs = load_jobs(root)
     if not jobs:
         raise BadInput(f"no results.json under {root}: give a flockrl-train or flockrl-eval (multi)run directory")

@@ -23,6 +23,8 @@ from pathlib import Path
 
 from flockrl.app.cli import OTHER_APP
 from flockrl.app.report import report
+from flockrl.errors import BadInput
+from flockrl.files import writable
 
 ROOT = Path("outputs/experiments")
 
@@ -113,7 +115,11 @@ def main(argv: list[str] | None = None) -> None:
     if unknown:
         parser.error(f"unknown experiment(s) {unknown}; choose from {names}")
     chosen = chosen or names
-    ROOT.mkdir(parents=True, exist_ok=True)
+    try:
+        writable(ROOT, "the output folder", folder=True)  # before any experiment runs
+    except BadInput as err:
+        print(f"flockrl-reproduce: error: {err}", file=sys.stderr)
+        sys.exit(2)
     timings_file = ROOT / "timings.json"
     timings = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
     by_name = {e.name: e for e in EXPERIMENTS}

@@ -53,9 +53,10 @@ def _hydras() -> set[str]:
     return {hydra.output_subdir or ".hydra", f"{hydra.job.name}.log"}
 
 
-def foreign(directory: Path) -> list[str]:
-    """What ``directory`` holds that no flockrl run nor Hydra wrote there."""
-    ours = set(OUTPUTS) | set(LEFT) | _hydras()
+def foreign(directory: Path, hydras: set[str] | None = None) -> list[str]:
+    """What ``directory`` holds that no flockrl run nor Hydra (``hydras``: what it writes for the
+    job; by default this job's) wrote there."""
+    ours = set(OUTPUTS) | set(LEFT) | (_hydras() if hydras is None else hydras)
     ours |= {f"{name}.tmp" for name in ours}  # a killed write's leftovers
     held = sorted(p.name for p in directory.iterdir()) if directory.is_dir() else []
     return [name for name in held if name not in ours and not name.endswith((".mcap", ".mcap.tmp"))]
@@ -154,19 +155,27 @@ def look(directory: Path, app: str) -> tuple[dict | None, list[str]]:
     and the run outputs there; another app's run, or files without a manifest (run outputs or
     anything else but what Hydra wrote for this job), are refused."""
     manifest, found = read_manifest(directory), outputs(directory)
-    held = found + [name for name in foreign(directory) if name not in found]
-    if manifest is None and held:
-        listed = ", ".join(held[:6]) + (f" and {len(held) - 6} more" if len(held) > 6 else "")
-        raise BadInput(
-            f"hydra.run.dir={str(directory)!r} holds {listed} but no {MANIFEST} (another program's or an older "
-            f"flockrl's files): {APP_NAMES[app]} does not write into them; give another hydra.run.dir"
-        )
+    if manifest is None:
+        refuse_unclaimed(directory, app)
     if manifest is not None and manifest["app"] != app:
         verb = "train" if app == "train" else "evaluate"
         raise BadInput(
             f"hydra.run.dir={str(directory)!r} holds a flockrl-{manifest['app']} run: {verb} into another hydra.run.dir"
         )
     return manifest, found
+
+
+def refuse_unclaimed(directory: Path, app: str, hydras: set[str] | None = None) -> None:
+    """A directory without a manifest that holds anything (run outputs, or any file but what Hydra
+    writes for the job) is not written into: it is refused with what it holds."""
+    found = outputs(directory)
+    held = found + [name for name in foreign(directory, hydras) if name not in found]
+    if held and not (directory / MANIFEST).is_file():
+        listed = ", ".join(held[:6]) + (f" and {len(held) - 6} more" if len(held) > 6 else "")
+        raise BadInput(
+            f"hydra.run.dir={str(directory)!r} holds {listed} but no {MANIFEST} (another program's or an older "
+            f"flockrl's files): {APP_NAMES[app]} does not write into them; give another hydra.run.dir"
+        )
 
 
 def metrics_state(directory: Path) -> dict:

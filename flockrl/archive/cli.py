@@ -19,6 +19,7 @@ from pathlib import Path
 from flockrl.archive.check import FileInfo, archive_info, validate_archive
 from flockrl.archive.reader import read_files
 from flockrl.errors import BadInput
+from flockrl.files import writable
 
 
 def _time(ns: int | None) -> str:
@@ -86,6 +87,7 @@ def validate_command(args) -> int:
 def render_command(args) -> int:
     from flockrl.archive.render import RENDER_KEYS, default_every, render_episode  # matplotlib: only here
 
+    writable(args.out, "--out")  # before anything is decoded
     filters = {"source": args.source} if args.source else {}
     path = args.path
     if args.episode is None:  # the first episode (of the source): its record, no tensor decoded

@@ -1,0 +1,50 @@
+"""The paths an app writes, checked before any work starts: a Hydra callback that checks the run
+directory (``hydra.run.dir``) or the sweep's (``hydra.sweep.dir``) before Hydra makes it, and
+ends the app with one line naming the option where it cannot be made or written in (Hydra's own
+error there is a traceback), or where it holds another program's files (before Hydra writes
+its own beside them). The other paths (``record.path``, ``flockrl-report``'s and
+``flockrl-archive render --out``'s outputs) are checked where they are read, with
+:func:`flockrl.files.writable`. Torch-free.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig
+
+from flockrl.errors import BadInput
+from flockrl.files import writable
+
+
+def check(path: str, option: str) -> None:
+    """``path`` can be a run directory (made, and written in), or the app ends with exit status 2."""
+    try:
+        writable(path, option, folder=True)
+    except BadInput as err:
+        print(f"flockrl: error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+class CheckPaths(Callback):
+    """``hydra.run.dir`` (a run) and ``hydra.sweep.dir`` (a sweep), before Hydra makes them."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        path = str(config.hydra.run.dir)
+        check(path, "hydra.run.dir")
+        app = {"flockrl-train": "train", "flockrl-eval": "eval"}.get(str(config.hydra.job.name))
+        if app is not None:  # another program's files: refused before Hydra writes its own beside them
+            from flockrl.app import rundir
+
+            try:
+                hydras = {config.hydra.output_subdir or ".hydra", f"{config.hydra.job.name}.log"}
+                rundir.refuse_unclaimed(Path(path), app, hydras)
+            except BadInput as err:
+                print(f"flockrl: error: {err}", file=sys.stderr)
+                sys.exit(2)
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        check(str(config.hydra.sweep.dir), "hydra.sweep.dir")
