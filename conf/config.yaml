@@ -47,7 +47,7 @@ eval:
   steps: null
   seed: 1234
   baselines: [local_expert, global_expert]
-  snapshot_steps: [0, 300]
+  snapshot_steps: null  # the first and the last step
   plots: true
   scenario: {}
   validation_episodes: 0
@@ -61,3 +61,6 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  callbacks:
+    check_paths:  # hydra.run.dir and hydra.sweep.dir, before they are made: one line where they cannot be
+      _target_: flockrl.app.paths.CheckPaths

@@ -96,7 +96,13 @@ OPTIONS = [
     Option("eval.steps", ["0", "-1", "1.5", "abc", "''"], ["null", "1", "3"]),
     Option("eval.seed", ["-1", "1.5", "abc", "null", str(2**70)], ["0", "99"]),
     Option("eval.baselines", ["[foo]", "[local_expert,local_expert]", "local_expert", "[1]"], ["[]", "[local_expert]"]),
-    Option("eval.snapshot_steps", ["[-1]", "[abc]", "[1.5]", "3"], ["[]", "[0,2]", "[0,300]"]),
+    # snapshot steps beyond the test episodes (4 steps here) show nothing: refused, not clamped
+    Option(
+        "eval.snapshot_steps",
+        ["[-1]", "[abc]", "[1.5]", "3", "[100000]", "[0,300]", "[5]"],
+        ["[]", "[0,2]", "[0,4]", "null"],
+    ),
+    Option("eval.snapshot_steps", ["[3]"], ["[2]"], extra=["eval.steps=2"]),
     Option("eval.plots", ["abc", "2", "null"], ["true", "false"]),
     Option("eval.validation_episodes", NATURALS, ["0", "1"]),
     Option(
@@ -150,7 +156,9 @@ OPTIONS = [
     # comms
     Option("comms.loss", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0", "0.5", "1"]),
     Option("comms.burst_length", COUNTS, ["1", "5"]),
-    Option("comms.delay", NATURALS, ["0", "2"]),
+    # a delay as long as the episode (4 steps here): no packet ever arrives
+    Option("comms.delay", [*NATURALS, "4", "1000"], ["0", "3"]),
+    Option("comms.delay", ["2"], ["1"], extra=["eval.steps=2"]),
     Option("comms.failed_agents", [*NATURALS, "6", "1000"], ["0", "5"]),
     Option("comms.failure", ["explode", "''", "1"], ["silent", "crash"]),
     Option("comms.fail_step", [*NATURALS, "4", "1000"], ["0", "3"], extra=["comms.failed_agents=1"]),
@@ -159,7 +167,9 @@ OPTIONS = [
     _scenario("random_flock", "n_agents", ["2", "1", "0", "-1", "1.5", "abc", str(10**7)], ["3", "8"]),
     _scenario("random_flock", "radius", [*POSITIVE, "1e7"], ["1", "2.5"]),
     _scenario("random_flock", "rho", [*POSITIVE, "1e7"], ["null", "0.5"]),
-    _scenario("random_flock", "dt", [*POSITIVE, "100"], ["0.01", "0.1"]),
+    # a time step at which no command moves the flock measurably: every controller costs the same
+    _scenario("random_flock", "dt", [*POSITIVE, "100", "1e-12", "1e-9", "1e-6"], ["0.01", "0.1"]),
+    Option("scenario.u_max", ["1e-9", "1e-12"], ["1"], names=("scenario.dt",)),
     _scenario("random_flock", "u_max", [*POSITIVE, "1e7"], ["1", "100"]),
     _scenario("random_flock", "max_steps", [*COUNTS, str(10**8)], ["1", "6"]),
     _scenario("random_flock", "v_init", SPEEDS, ["0", "2"]),
@@ -199,6 +209,13 @@ OPTIONS = [
     Option("policy", ["gnn"], [], app="flockrl-eval", names=("checkpoint",)),
     Option("checkpoint", ["/tmp/flockrl-no-such.pt", "''"], [], app="flockrl-eval"),
     Option("policy", [], ["local_expert", "global_expert"], app="flockrl-eval"),
+    # an option the chosen policy ignores: a checkpoint with an expert policy
+    Option("checkpoint", ["{checkpoint}"], [], app="flockrl-eval", extra=["policy=local_expert"]),
+    Option("checkpoint", ["{checkpoint}"], [], app="flockrl-eval", extra=["policy=global_expert"]),
+    Option("policy", ["local_expert"], [], names=("policy",)),  # flockrl-train: nothing to train
+    # paths the apps write, checked before any work
+    Option("hydra.run.dir", ["{archive}", "/proc/flockrl-no-such/run", "/proc/version/run"], []),
+    Option("record.path", ["/proc/flockrl-no-such/a.mcap", "/proc/version/a.mcap"], [], extra=["record.enabled=true"]),
 ]
 
 
@@ -239,7 +256,8 @@ def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
     from flockrl.app import cli
 
     argv, threads = sys.argv, torch.get_num_threads()  # a run's threads= must not outlive it here
-    sys.argv = [app, *overrides, f"hydra.run.dir={out}"]
+    given = any(o.startswith("hydra.run.dir=") for o in overrides)
+    sys.argv = [app, *overrides] + ([] if given else [f"hydra.run.dir={out}"])
     err, out_text = io.StringIO(), io.StringIO()
     code = 0
     try:
@@ -256,7 +274,10 @@ def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
 def try_value(opt: Option, value: str, out: Path, archive: Path | None = None) -> Outcome:
     """``opt`` at ``value`` in a tiny job; ``archive`` (:func:`tiny_archive`) where it needs one."""
     base = TINY if opt.app == "flockrl-train" else TINY_EVAL
-    overrides = [o.replace("{archive}", str(archive)) for o in [*base, *opt.extra, opt.override(value)]]
+    found = {"{archive}": str(archive), "{checkpoint}": str(Path(str(archive)).parent / "checkpoint.pt")}
+    overrides = [*base, *opt.extra, opt.override(value)]
+    for placeholder, path in found.items():
+        overrides = [o.replace(placeholder, path) for o in overrides]
     return run_app(opt.app, overrides, out)
 
 

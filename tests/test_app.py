@@ -209,7 +209,7 @@ def test_bad_input_gets_clear_errors(trained, tmp_path):
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes((trained / "checkpoint.pt").read_bytes()[:500])
     p = run("flockrl-eval", f"checkpoint={corrupt}", "env.compile=false", ok=False)
-    assert p.returncode == 2 and "is not a readable flockrl checkpoint" in p.stderr
+    assert p.returncode == 2 and "corrupt.pt is damaged (its zip layout does not read" in p.stderr
     p = run("flockrl-eval", "env.compile=false", ok=False)
     assert p.returncode == 2 and "policy=gnn needs checkpoint=PATH" in p.stderr
     p = run("flockrl-train", "policy=global_expert", "env.compile=false", ok=False)

@@ -7,3 +7,4 @@ trainer:
   episodes: 400
 eval:
   episodes: 20
+  snapshot_steps: [0, 300]  # the original code's figure

@@ -26,8 +26,8 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from flockrl.app import store
 from flockrl.app.config import unknown_keys
-from flockrl.app.store import register_configs
 from flockrl.errors import BadInput
 
 # Hydra 1.3 deep-copies its config repository, and with it the ConfigStore singleton and every
@@ -85,7 +85,7 @@ def make_run(cfg: DictConfig, task: str):
     checkpoint = None
     if task == "evaluate" and cfg.checkpoint is not None and cfg.policy.name == "gnn":
         cfg, checkpoint = eval_app.configure(cfg, hydra_cfg.job.config_name, overrides, asked)
-    return Run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), asked, jobs, checkpoint)
+    return Run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), asked, jobs, checkpoint, app=task)
 
 
 def _app(task: str, config_name: str) -> None:
@@ -93,6 +93,7 @@ def _app(task: str, config_name: str) -> None:
 
     def main(cfg: DictConfig):
         started.append(task)
+        store.say_broken(broken, OmegaConf.select(cfg, "scenario.name"))  # the chosen one's is the run's error
         try:
             run = make_run(cfg, task)
             if task == "train":
@@ -109,21 +110,21 @@ def _app(task: str, config_name: str) -> None:
             print("flockrl: interrupted", file=sys.stderr)
             sys.exit(130)
         except MemoryError:
-            print(
-                "flockrl: error: out of memory: make the run smaller (scenario.n_agents, collector.num_envs, "
-                "trainer.buffer_capacity, eval.episodes)",
-                file=sys.stderr,
-            )
+            smaller = "scenario.n_agents, collector.num_envs, trainer.buffer_capacity, eval.episodes"
+            print(f"flockrl: error: out of memory: make the run smaller ({smaller})", file=sys.stderr)
             sys.exit(2)
 
-    main.__name__ = task
-    register_configs(cached=_reads_config_only(sys.argv[1:]))
+    main.__name__, config_only = task, _reads_config_only(sys.argv[1:])
+    broken = store.register_configs(cached=config_only, quiet=not config_only)
+    if not config_only:
+        store.refuse_broken(broken, sys.argv[1:])
     try:
         hydra.main(config_path="pkg://flockrl_conf", config_name=config_name, version_base="1.3")(main)()
     except SystemExit as stop:
         # Hydra reports a config it cannot compose (a wrong type or key, a bad override) and exits
         # with 1 before any job starts: that is bad input too.
         if stop.code == 1 and not started:
+            store.say_broken({} if config_only else broken)  # the cause, where a plugin failed to import
             raise SystemExit(2) from None
         raise
     except BrokenPipeError:  # `flockrl-train --help | head`: the reader has gone, nothing is wrong

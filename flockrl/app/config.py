@@ -27,8 +27,8 @@ from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from flockrl import rules
 from flockrl.app.groups import (
-    MAX_SEED,
     DAggerConfig,
     EnvConfig,
     EvalConfig,
@@ -41,7 +41,7 @@ from flockrl.app.groups import (
     TrainerConfig,
     WandbConfig,
 )
-from flockrl.errors import BadInput, check, integer, require
+from flockrl.errors import BadInput, check, integer
 from flockrl.sim.comms import CommsConfig
 
 
@@ -130,7 +130,7 @@ class AppConfig:
     def __post_init__(self):
         cores = os.cpu_count() or 1
         checks = [
-            (integer(self.seed, 0, MAX_SEED), "seed", self.seed, f"an integer in [0, {MAX_SEED}]"),
+            (rules.SEED, "seed", self.seed),
             (bool(self.device), "device", self.device, "a torch device: cpu, cuda, cuda:1, ..."),
             (
                 self.threads is None or integer(self.threads, 1, cores),
@@ -144,27 +144,30 @@ class AppConfig:
         check("", checks)
 
     # ------------------------------------------------------------------ the settings together
-    def validate(self) -> Derived:
+    def validate(self, app: str | None = None) -> Derived:
         """Every rule that compares settings (each one alone was checked when it was read), and
-        the sizes that follow from them, computed once."""
+        the sizes that follow from them, computed once; ``app``: "train" or "evaluate"."""
+        name = getattr(self.policy, "name", "gnn")
+        if app == "train" and name != "gnn":
+            raise BadInput(
+                f"policy={name} has nothing to train: use policy=gnn, or flockrl-eval policy={name} to evaluate it"
+            )
         if isinstance(self.scenario, dict):  # a scenario plugin that failed to import: loading it gives its error
             from flockrl.sim.plugins import load_plugin
 
             load_plugin(self.scenario["name"])
         test = self._test_scenario()
-        for scenario in (self.scenario, test):
-            require(
-                self.comms.failed_agents <= scenario.n_agents,
-                "comms.failed_agents",
-                self.comms.failed_agents,
-                f"at most the flock's scenario.n_agents={scenario.n_agents}",
-            )
-        if self.comms.failed_agents:
-            require(
-                self.comms.fail_step < self.scenario.max_steps,
-                "comms.fail_step",
-                self.comms.fail_step,
-                f"a step within the episodes of scenario.max_steps={self.scenario.max_steps}",
+        self.comms.fits(self.scenario.n_agents, self.scenario.max_steps)
+        self.comms.fits(test.n_agents, test.max_steps, "the test's scenario" if test != self.scenario else "scenario")
+        steps = self.eval.snapshot_steps
+        if steps is not None:
+            length = f"the test episodes are {test.max_steps} steps long (scenario.max_steps, eval.steps)"
+            rules.steps_within(test.max_steps, length)("eval.snapshot_steps", steps)
+        if self.checkpoint is not None and name != "gnn":  # an option the chosen policy ignores
+            raise BadInput(
+                f"checkpoint={self.checkpoint!r} is read by policy=gnn only: policy={name} evaluates the expert alone, "
+                "on the command line's protocol, not the checkpoint's. Drop checkpoint=, or give policy=gnn with "
+                f"eval.baselines=[{name}] to compare the two on the checkpoint's protocol"
             )
         c, t = self.collector, self.trainer
         if isinstance(c, OfflineConfig):

@@ -42,7 +42,7 @@ class Run:
 
     ``asked`` are the policy keys the user set (``policy.K=3``), which a checkpoint must match;
     ``jobs``, the jobs a parallel launcher runs side by side; ``checkpoint``, flockrl-eval's
-    checkpoint (its file and content, read already).
+    checkpoint (its file and content, read already); ``app``: "train" or "evaluate".
     """
 
     def __init__(
@@ -52,8 +52,9 @@ class Run:
         asked: frozenset[str] = frozenset(),
         jobs: int | None = None,
         checkpoint: tuple[Path, dict] | None = None,
+        app: str | None = None,
     ):
-        self.derived = cfg.validate()
+        self.derived = cfg.validate(app)
         self.cfg, self.out, self.asked, self.checkpoint = cfg, out, asked, checkpoint
         machine.setup(cfg, jobs)
         self.scenario = scenario_of(cfg.scenario)
@@ -94,11 +95,7 @@ class Run:
 
     # ---------------------------------------------------------------------- policies
     def gnn(self) -> AggregationGNN:
-        p = self.cfg.policy
-        if p.name != "gnn":
-            raise BadInput(
-                f"policy={p.name} has nothing to train: use policy=gnn, or flockrl-eval policy={p.name} to evaluate it"
-            )
+        p = self.cfg.policy  # a GNN: AppConfig.validate refuses anything else to train
         gnn = AggregationGNN(K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift, input_norm=p.input_norm)
         return gnn.to(self.cfg.device)
 

@@ -24,13 +24,13 @@ from flockrl.app.config import flatten
 
 #: The groups whose option, when another than the checkpoint's, brings its own defaults.
 GROUPS = ("scenario", "comms")
-#: The evaluation settings a checkpoint's own test fixes (``eval.*``).
+#: The evaluation settings a checkpoint's own test fixes (``eval.*``; the snapshot steps are no
+#: part of it: they only pick what a plot shows, and an episode of another length has others).
 EVAL_KEYS = (
     "episodes",
     "steps",
     "seed",
     "baselines",
-    "snapshot_steps",
     "plots",
     "scenario",
     "validation_episodes",

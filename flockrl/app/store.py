@@ -22,16 +22,18 @@ from flockrl.errors import BadInput
 from flockrl.sim.plugins import load_plugin, scenario_entry_points
 
 
-def register_configs(cached: bool = False) -> dict[str, str]:
+def register_configs(cached: bool = False, quiet: bool = False) -> dict[str, str]:
     """Store the schemas and the installed scenarios' configs (``cached``: from the schema cache,
-    importing no plugin); returns the plugins that failed to import (name -> error)."""
+    importing no plugin); returns the plugins that failed to import (name -> error), each said on
+    stderr unless ``quiet`` (a job says them once it knows its scenario: see flockrl.app.cli)."""
     OmegaConf.register_new_resolver(help.RESOLVER, help.options, replace=True)
     cs = ConfigStore.instance()
     for schema in (AppConfig, *SCHEMAS):  # at the root, not a group: kept out of --help's groups
         cs.store(name=schema.__name__, node=schema)
     configs, broken = schema_cache.scenario_configs(_scenario_class, cached)
     for name, err in broken.items():
-        print(f"flockrl: {err}", file=sys.stderr)
+        if not quiet:
+            print(f"flockrl: {err}", file=sys.stderr)
         cs.store(group="scenario", name=name, node={"name": name})
     for name, config in configs.items():
         if not (dataclasses.is_dataclass(config) and "name" in {f.name for f in dataclasses.fields(config)}):
@@ -47,3 +49,22 @@ def _scenario_class(name: str) -> type:
     from flockrl.sim.scenario import load_scenario_class
 
     return load_scenario_class(name)
+
+
+def say_broken(broken: dict[str, str], chosen: str | None = None) -> None:
+    """Each plugin that failed to import, in one line on stderr, but the ``chosen`` one: a run of
+    that scenario ends with its error instead."""
+    for name, err in broken.items():
+        if name != chosen:
+            print(f"flockrl: {err}", file=sys.stderr)
+
+
+def refuse_broken(broken: dict[str, str], argv: list[str]) -> None:
+    """A command line that chooses a plugin that failed to import ends here, with its error in one
+    line and exit status 2 (Hydra could not compose that scenario's options: its own message would
+    hide the cause)."""
+    chosen = [arg.split("=", 1)[1] for arg in argv if arg.startswith("scenario=")]
+    if chosen and chosen[-1] in broken:
+        say_broken(broken, chosen[-1])
+        print(f"flockrl: error: {broken[chosen[-1]]}", file=sys.stderr)
+        sys.exit(2)
