@@ -2,12 +2,12 @@
 
 A training run defers the first one to the end of its round, so that it can commit a checkpoint
 and close its archive; a second one, or one outside a round, stops at once (:class:`Stop`).
+Either way the app ends with one line, which says what is intact and how to continue.
 """
 
 from __future__ import annotations
 
 import signal
-import sys
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
@@ -28,13 +28,8 @@ class StopSignals:
         self.deferred, self.received, self._previous = False, None, {}
 
     def _handle(self, signum, frame):
-        if self.deferred and self.received is None:
+        if self.deferred and self.received is None:  # said once, by the line the run ends with
             self.received = signum
-            print(
-                f"flockrl: {signal.Signals(signum).name}: stopping after the round in flight (again: at once)",
-                file=sys.stderr,
-                flush=True,
-            )
             return
         raise Stop(signum)
 

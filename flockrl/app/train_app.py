@@ -75,7 +75,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
             state.restore(start)
         bar = tqdm(total=collector.total_episodes, initial=collector.episodes, desc="training", unit="ep")
         eval_cost, saved_at = math.nan, collector.episodes
-        with open(out / rundir.METRICS, "ab") as metrics:
+        with open(out / rundir.METRICS, "ab") as metrics, bar:  # the bar closed however the loop ends: a line after it
             stop.deferred = True
             round_start = state.elapsed
             for batch in collector:
@@ -115,7 +115,6 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
                     break
                 round_start = state.elapsed
             stop.deferred = False
-        bar.close()
         if saved_at != collector.episodes:  # nothing was collected after the resumed checkpoint
             state.save()
         collector.shutdown()
