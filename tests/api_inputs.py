@@ -513,7 +513,7 @@ def _params() -> list[Param]:
     p += [
         _p("ImitationLearner", "policy", _kw(fitted, "policy"), [GlobalExpert(), 5, None], []),
         _p("ImitationLearner", "label_key", _kw(fitted, "label_key"), KEY + [("agents", "nope")], []),
-        _p("ImitationLearner", "action_key", _kw(fitted, "action_key"), KEY, []),
+        _p("ImitationLearner", "action_key", _kw(fitted, "action_key"), KEY + [("agents", "nope")], []),
         _p(
             "ImitationLearner",
             "obs_keys",
@@ -521,7 +521,13 @@ def _params() -> list[Param]:
             ["history", [], [5]],
             [[("agents", "history")]],
         ),  # fmt: skip
-        _p("ImitationLearner", "obs_key", _kw(fitted, "obs_key"), KEY, [("agents", "history")]),
+        _p(
+            "ImitationLearner",
+            "obs_key",
+            _kw(fitted, "obs_key"),
+            KEY + [("agents", "observation")],
+            [("agents", "history")],
+        ),  # fmt: skip
         _p(
             "ImitationLearner", "lr", _kw(fitted, "lr"), [0, -1, 1.5, NAN, INF, "1e-3", None, True], [1e-4, 1.0], "lr"
         ),  # fmt: skip
@@ -586,7 +592,7 @@ def _params() -> list[Param]:
             [{}, 5, {"g": 5}, {"g": gnn}, {1: GlobalExpert()}],
             [{"global_expert": GlobalExpert(), "gnn": gnn()}],
         ),  # fmt: skip
-        _p("evaluate", "make_env", _kw(evaluation, "make_env"), [5, None, lambda a: 5], []),
+        _p("evaluate", "make_env", _kw(evaluation, "make_env"), [5, None, lambda a: 5, lambda a: env()], []),
         _p("evaluate", "steps", _kw(evaluation, "steps"), COUNT, [2, 8], "count"),
         _p("evaluate", "seed", _kw(evaluation, "seed"), SEED, [0, 3], "seed"),
         _p(

@@ -149,9 +149,12 @@ def evaluate(
         aggregation = policy.aggregation
         if aggregation not in envs:
             envs[aggregation] = make_env(aggregation)
-            if not isinstance(envs[aggregation], FlockingEnv):
+            made = envs[aggregation]
+            if not isinstance(made, FlockingEnv) or made.aggregation != aggregation:
+                what = f"an env of {made.aggregation}" if isinstance(made, FlockingEnv) else f"{made!r}"
                 raise BadInput(
-                    f"make_env={make_env!r} is not allowed: it returned {envs[aggregation]!r}, not a FlockingEnv"
+                    f"make_env={make_env!r} is not allowed: make_env({aggregation}) returned {what}, not a "
+                    "FlockingEnv of that aggregation"
                 )
         if hook is not None:
             hook()

@@ -109,6 +109,13 @@ class ImitationLearner:
             obs_keys = list(getattr(policy, "in_keys", []))
         if not obs_keys:
             raise BadInput("the learner needs obs_keys: the policy has no in_keys to read them from")
+        reads, writes = list(getattr(policy, "in_keys", []) or []), list(getattr(policy, "out_keys", []) or [])
+        missing = [key for key in reads if key not in list(obs_keys)]
+        if missing:  # the policy would not find them in a stored step
+            given = f"obs_key={obs_key!r}" if obs_key is not None else f"obs_keys={list(obs_keys)!r}"
+            raise BadInput(f"{given} is not allowed: it lacks the policy's in_keys {missing}")
+        if writes and action_key not in writes:  # the loss would find no prediction
+            raise BadInput(f"action_key={action_key!r} is not allowed: expected one of the policy's out_keys {writes}")
         self.policy = policy
         self.obs_keys, self.label_key, self.action_key = list(obs_keys), label_key, action_key
         self.batch_size = batch_size
@@ -121,6 +128,7 @@ class ImitationLearner:
         self.device = torch.device(device)
         self._fused = FusedMLPUpdate.build(policy, self.optimizer) if fused and len(self.obs_keys) == 1 else None
         self._fused_checked = False
+        self._shapes = None  # what one stored step holds, per key: fixed by the first batch
 
     @property
     def fused(self) -> bool:
@@ -148,9 +156,14 @@ class ImitationLearner:
                 f"batch is not allowed: its {bad!r} holds non-finite values (nothing non-finite may enter "
                 "the replay buffer: it would turn every weight to NaN)"
             )
+        flat = steps.reshape(-1)
+        shapes = {key: tuple(flat.get(key).shape[1:]) for key in keys}
+        if self._shapes is not None and shapes != self._shapes:  # the buffer holds one shape of step
+            raise BadInput(f"batch is not allowed: its steps are {shapes}, the replay buffer's {self._shapes}")
+        self._shapes = shapes
         if observe and callable(getattr(self.policy, "observe", None)):
             self.policy.observe(batch)
-        self.buffer.extend(steps.reshape(-1))
+        self.buffer.extend(flat)
 
     def update(self, n_updates: int) -> float:
         """``n_updates`` Adam steps on batches of ``batch_size`` steps; returns the mean loss.

@@ -39,6 +39,7 @@ class OfflineCollector:
         self.path, self.aggregation, self.label_key = path, aggregation, label_key
         self.epochs, self.sources = epochs, sources
         self.episodes = 0  # episodes given so far
+        self._agents = None  # the archive's flock size
         self.total_episodes = None  # not known before the archive is read
         self._iterator: Iterator[TensorDictBase] | None = None
 
@@ -71,6 +72,14 @@ class OfflineCollector:
                 f"archive={self.path!r} holds labels {held}, not {self.label_key[-1]!r}: choose the expert the "
                 f"archive was recorded with (expert=global_expert for 'expert_action', expert=local_expert for "
                 f"'local_expert_action')"
+            )
+        agents = episode[HISTORY].shape[-3]
+        if self._agents is None:
+            self._agents = agents
+        elif agents != self._agents:  # the replay buffer holds steps of one flock size
+            raise BadInput(
+                f"archive={self.path!r} holds episodes of {self._agents} and of {agents} agents: the replay buffer "
+                "holds steps of one flock size; give an archive of one (collector.sources, or one run's archive)"
             )
         held_k = episode[HISTORY].shape[-2]
         if held_k != self.aggregation.K:
