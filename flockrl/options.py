@@ -29,3 +29,13 @@ FAILURES = ("silent", "crash")
 LOGGERS = ("none", "csv", "tensorboard", "wandb", "mlflow")
 #: What the archive records (flockrl.archive): the training data and the Foxglove view, or the training data.
 RECORD_TOPICS = ("all", "training")
+#: How neighbours' messages travel (flockrl.sim.comms, flockrl.flight): their floats' type on the wire.
+MESSAGE_DTYPES = ("float32", "float16")
+#: What flockrl-export writes (flockrl.flight.export): an ONNX model, or one dependency-free C file.
+EXPORT_FORMATS = ("onnx", "c")
+#: How a flight keeps time (flockrl.flight.world): every period waits for every robot, or a wall clock.
+FLIGHT_MODES = ("lockstep", "realtime")
+#: How zenoh sessions join the swarm (flockrl.flight.transport).
+ZENOH_MODES = ("client", "peer", "router")
+#: Where a run is watched live (flockrl.flight.live): nowhere, or foxglove-sdk's WebSocket server.
+VIEWERS = ("none", "foxglove")

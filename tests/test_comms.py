@@ -38,8 +38,10 @@ def trajectory(roll):
     ],
 )
 def test_zero_faults_are_bit_identical_to_the_ideal_channel(comms):
-    _, ideal = rollout(None)
-    _, same = rollout(comms)
+    """A radio without faults is the ideal channel: the env carries no radio state and steps the same."""
+    env_ideal, ideal = rollout(None)
+    env_same, same = rollout(comms)
+    assert env_same.channel is None and env_same.state_spec == env_ideal.state_spec
     keys = [
         ("agents", k)
         for k in ("position", "velocity", "observation", "history", "expert_action", "local_expert_action", "reward")
@@ -193,3 +195,19 @@ def test_bad_channel_parameters():
         BadInput, match="comms.failed_agents=30 is not allowed: expected at most the flock's scenario.n_agents=24"
     ):
         rollout(CommsConfig(failed_agents=30), steps=1)
+
+
+def test_float16_messages_are_what_a_neighbour_receives():
+    """comms.message_dtype=float16: each agent aggregates its neighbours' messages rounded to float16
+    (saturated at its largest value), its own features untouched; float32 is the ideal channel."""
+    env32, full = rollout(CommsConfig(message_dtype="float32"), steps=5)
+    env16, half = rollout(CommsConfig(message_dtype="float16"), steps=5)
+    assert env16.channel is None and torch.equal(env32.reset()["agents", "history"], env16.reset()["agents", "history"])
+    h32, h16 = full["next", "agents", "history"], half["next", "agents", "history"]
+    assert torch.equal(h32[:, 0, :, 0], h16[:, 0, :, 0])  # slot 0: the agent's own features
+    assert not torch.equal(h32[:, 0, :, 1:], h16[:, 0, :, 1:])  # the neighbours' slots: rounded
+    # Each message is rounded by at most 2^-11 of itself (float16's 11 significant bits), so their mean by
+    # at most 2^-11 of the largest message the neighbours sent (the features at reset).
+    largest = full["agents", "history"][:, 0, :, 0].abs().amax()
+    assert float((h32[:, 0, :, 1:] - h16[:, 0, :, 1:]).abs().max()) <= 2**-11 * float(largest)
+    assert bytes_per_packet(3, "float16") == 16 + 24 and bytes_per_packet(3) == 16 + 48

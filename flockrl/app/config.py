@@ -28,6 +28,7 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from flockrl import rules
+from flockrl.app.flight_config import ExportConfig, FlyConfig, ViewerConfig
 from flockrl.app.groups import (
     DAggerConfig,
     EnvConfig,
@@ -66,6 +67,7 @@ ADDED_OPTIONS = {
     "trainer.lr_final": 0.0,
     "eval.validation_episodes": 0,
     "eval.validation_seed": 777,
+    "comms.message_dtype": "float32",
 }
 
 
@@ -118,9 +120,12 @@ class AppConfig:
     collector: Any = MISSING  # where training data comes from
     record: RecordConfig = MISSING
     logger: Any = MISSING  # experiment tracking: none, csv, tensorboard, wandb or mlflow
+    viewer: ViewerConfig = MISSING  # watching the run live: none or foxglove
     env: EnvConfig = MISSING
     trainer: TrainerConfig = MISSING
     eval: EvalConfig = MISSING
+    export: ExportConfig = MISSING  # flockrl-export: the controller as ONNX or C
+    fly: FlyConfig = MISSING  # flockrl-fly: the controller flown by robot processes
     checkpoint: str | None = MISSING  # flockrl-eval: a checkpoint.pt, or a folder of runs (the asked policy.K picks)
     archive: str | None = MISSING  # collector=offline: the archive (an .mcap file or a folder) to train from
     seed: int = MISSING
@@ -146,7 +151,7 @@ class AppConfig:
     # ------------------------------------------------------------------ the settings together
     def validate(self, app: str | None = None) -> Derived:
         """Every rule that compares settings (each one alone was checked when it was read), and
-        the sizes that follow from them, computed once; ``app``: "train" or "evaluate"."""
+        the sizes that follow from them, computed once; ``app``: "train", "evaluate", "export" or "fly"."""
         name = getattr(self.policy, "name", "gnn")
         if app == "train" and name != "gnn":
             raise BadInput(
@@ -164,6 +169,11 @@ class AppConfig:
             length = f"the test episodes are {test.max_steps} steps long (scenario.max_steps, eval.steps)"
             rules.steps_within(test.max_steps, length)("eval.snapshot_steps", steps)
         if self.checkpoint is not None and name != "gnn":  # an option the chosen policy ignores
+            if app in ("export", "fly"):
+                raise BadInput(
+                    f"checkpoint={self.checkpoint!r} is read by policy=gnn only, and policy={name} is an expert: "
+                    f"flockrl-{app} takes a trained GNN (policy=gnn checkpoint=PATH)"
+                )
             raise BadInput(
                 f"checkpoint={self.checkpoint!r} is read by policy=gnn only: policy={name} evaluates the expert alone, "
                 "on the command line's protocol, not the checkpoint's. Drop checkpoint=, or give policy=gnn with "
@@ -246,4 +256,5 @@ SCHEMAS = (
     LoggerConfig,
     WandbConfig,
     MLflowConfig,
+    ViewerConfig,
 )

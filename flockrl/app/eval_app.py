@@ -55,8 +55,12 @@ def main(run: Run) -> dict:
             print(f"flockrl: evaluating {run.checkpoint[0]} on {protocol.describe(results.protocol_of(run))}")
         memory.check_run(run, "eval", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
         try:
-            with run.archive(policy.aggregation, continuing=bool(held)) as archive, run.tracking() as tracker:
-                summary = results.score(run, name, policy, archive)
+            with (
+                run.archive(policy.aggregation, continuing=bool(held)) as archive,
+                run.tracking() as tracker,
+                run.viewer() as view,
+            ):
+                summary = results.score(run, name, policy, archive, view)
                 loggers.log_evaluation(tracker, summary, step=0)
                 return summary
         except Stop as stopped:
@@ -64,20 +68,21 @@ def main(run: Run) -> dict:
             raise SystemExit(128 + stopped.signum) from None
 
 
-def start(directory: Path, config: dict) -> bool:
-    """Decide how flockrl-eval starts in ``directory``: True if its evaluation is done already."""
-    manifest, _ = rundir.look(directory, "eval")
+def start(directory: Path, config: dict, app: str = "eval", result: str = rundir.RESULTS) -> bool:
+    """Decide how flockrl-eval (or ``app``, another that writes its ``result`` once: flockrl-export,
+    flockrl-fly) starts in ``directory``: True if that is done already (an interrupted one is redone)."""
+    manifest, _ = rundir.look(directory, app)
     if manifest is None:
-        rundir.write_manifest(directory, "eval", config)
+        rundir.write_manifest(directory, app, config)
         return False
     diffs = differences(manifest["config"], config)
     diffs = {k: v for k, v in diffs.items() if not any(k == p or k.startswith(p + ".") for p in IGNORES)}
     if diffs:
         raise BadInput(
-            f"hydra.run.dir={str(directory)!r} holds an evaluation with another config ({listing(diffs)}): "
+            f"hydra.run.dir={str(directory)!r} holds a flockrl-{app} run with another config ({listing(diffs)}): "
             "give another hydra.run.dir"
         )
-    return (directory / rundir.RESULTS).is_file()
+    return (directory / result).is_file()
 
 
 def controller(run: Run) -> tuple[str, object]:

@@ -35,10 +35,10 @@ class CheckPaths(Callback):
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
         path = str(config.hydra.run.dir)
         check(path, "hydra.run.dir")
-        app = {"flockrl-train": "train", "flockrl-eval": "eval"}.get(str(config.hydra.job.name))
-        if app is not None:  # another program's files: refused before Hydra writes its own beside them
-            from flockrl.app import rundir
+        from flockrl.app import rundir
 
+        app = {name: app for app, name in rundir.APP_NAMES.items()}.get(str(config.hydra.job.name))
+        if app is not None:  # another program's files: refused before Hydra writes its own beside them
             try:
                 hydras = {config.hydra.output_subdir or ".hydra", f"{config.hydra.job.name}.log"}
                 rundir.refuse_unclaimed(Path(path), app, hydras)

@@ -29,9 +29,21 @@ from flockrl.options import LOGGERS
 MANIFEST = "run.json"
 METRICS = "metrics.jsonl"
 RESULTS = "results.json"
+FLIGHT = "flight.json"
 LOCK = ".flockrl.lock"
 #: What a run writes (besides its archive): any of them marks a directory as holding a run.
-OUTPUTS = (MANIFEST, METRICS, RESULTS, "plots", checkpoint.NAME, checkpoint.REPLAY)
+OUTPUTS = (
+    MANIFEST,
+    METRICS,
+    RESULTS,
+    "plots",
+    checkpoint.NAME,
+    checkpoint.REPLAY,
+    FLIGHT,
+    "export.json",
+    "model",
+    "robots",
+)
 #: What else a run may leave in its directory: the previous checkpoint, the lock, the trackers' folders.
 LEFT = (checkpoint.PREVIOUS, LOCK, *LOGGERS)
 
@@ -92,30 +104,37 @@ def write_manifest(directory: Path, app: str, config: dict, results: str | None 
         raise BadInput(f"cannot write {directory / MANIFEST} ({files.why(error)}): free some space") from None
 
 
-def write_results(directory: Path, text: str, intact: str) -> None:
-    """``results.json`` whole or not at all, and its SHA-256 in ``run.json`` (dropped while it is
+def write_results(directory: Path, text: str, intact: str, name: str = RESULTS) -> None:
+    """The app's result file ``name`` (results.json; flockrl-export's export.json, flockrl-fly's
+    flight.json) whole or not at all, and its SHA-256 in ``run.json`` (dropped while it is
     written, so that no instant holds a stale one); ``intact`` says what a failure leaves."""
     manifest = read_manifest(directory)
     if manifest is not None and "results" in manifest:
         write_manifest(directory, manifest["app"], manifest["config"])
     try:
-        files.write_atomically(directory / RESULTS, text.encode())
+        files.write_atomically(directory / name, text.encode())
     except OSError as error:
-        raise BadInput(f"cannot write {directory / RESULTS} ({files.why(error)}): free some space; {intact}") from None
+        raise BadInput(f"cannot write {directory / name} ({files.why(error)}): free some space; {intact}") from None
     if manifest is not None:
         write_manifest(directory, manifest["app"], manifest["config"], files.digest(text.encode()))
 
 
-def read_results(directory: Path) -> dict:
-    """``results.json``, once its SHA-256 is the one ``run.json`` records (where it records one)."""
-    path = directory / RESULTS
+def seal_results(directory: Path, name: str, intact: str) -> None:
+    """The result file ``name`` another module wrote (flight.json), rewritten through the write
+    path with its SHA-256 in ``run.json``, as :func:`write_results` writes one."""
+    write_results(directory, (directory / name).read_text(), intact, name)
+
+
+def read_results(directory: Path, name: str = RESULTS) -> dict:
+    """The result file ``name``, once its SHA-256 is the one ``run.json`` records (where it records one)."""
+    path = directory / name
     data = path.read_bytes()
     manifest = read_manifest(directory)
     recorded = None if manifest is None else manifest.get("results")
     if recorded is not None and files.digest(data) != recorded:
         raise BadInput(
-            f"{path} is damaged (its SHA-256 is not the one {MANIFEST} records): the run's checkpoint is "
-            f"intact; remove {path} and run the same command again to redo the final test"
+            f"{path} is damaged (its SHA-256 is not the one {MANIFEST} records): what it was made from is "
+            f"intact; remove {path} and run the same command again to redo it"
         )
     try:
         return json.loads(data)
@@ -147,20 +166,21 @@ def lock(directory: Path) -> Iterator[None]:
         yield
 
 
-APP_NAMES = {"train": "flockrl-train", "eval": "flockrl-eval"}
+APP_NAMES = {"train": "flockrl-train", "eval": "flockrl-eval", "export": "flockrl-export", "fly": "flockrl-fly"}
+VERBS = {"train": "train", "eval": "evaluate", "export": "export", "fly": "fly"}
 
 
 def look(directory: Path, app: str) -> tuple[dict | None, list[str]]:
-    """What ``directory`` holds for ``app`` ("train" or "eval"): its manifest (None: no run yet)
-    and the run outputs there; another app's run, or files without a manifest (run outputs or
-    anything else but what Hydra wrote for this job), are refused."""
+    """What ``directory`` holds for ``app`` ("train", "eval", "export", "fly"): its manifest (None:
+    no run yet) and the run outputs there; another app's run, or files without a manifest (run
+    outputs or anything else but what Hydra wrote for this job), are refused."""
     manifest, found = read_manifest(directory), outputs(directory)
     if manifest is None:
         refuse_unclaimed(directory, app)
     if manifest is not None and manifest["app"] != app:
-        verb = "train" if app == "train" else "evaluate"
         raise BadInput(
-            f"hydra.run.dir={str(directory)!r} holds a flockrl-{manifest['app']} run: {verb} into another hydra.run.dir"
+            f"hydra.run.dir={str(directory)!r} holds a flockrl-{manifest['app']} run: {VERBS[app]} into another "
+            "hydra.run.dir"
         )
     return manifest, found
 

@@ -67,8 +67,9 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
     with (
         run.archive(policy.aggregation, first_episode=start.episode, continuing=start.here) as archive,
         run.tracking() as tracker,
+        run.viewer() as view,
     ):
-        collector = run.collector(policy, archive)
+        collector = run.collector(policy, archive, view)
         replay = checkpoint.ReplayLog(out, t.buffer_capacity)
         state = resume.TrainingState(out, run.config_dict(), policy, learner, collector, replay)
         if start.data is not None:
@@ -122,7 +123,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
             raise Stop(stop.received)
         train_seconds = state.elapsed
         print(f"trained in {train_seconds:.1f} s; checkpoint: {out / checkpoint.NAME}")
-        summary = results.score(run, "gnn", policy, archive)
+        summary = results.score(run, "gnn", policy, archive, view)
         loggers.log_evaluation(tracker, summary, step=collector.episodes)
     summary["train_seconds"] = train_seconds
     results.write(out, summary)

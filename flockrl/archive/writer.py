@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 from flockrl import files, rules
 from flockrl.archive import schemas
 from flockrl.archive.foxglove import FOXGLOVE_MESSAGES
-from flockrl.errors import check, integer
+from flockrl.errors import BadInput, check, integer
 
 TOPIC_SETS = {"all": schemas.TRAINING_TOPICS + schemas.VIEW_TOPICS, "training": schemas.TRAINING_TOPICS}
 #: Chunks close at this size (and at every episode's end): bounds what the writer holds in memory.
@@ -181,6 +181,15 @@ class ArchiveWriter:
                 encoding = MessageEncoding.Protobuf
             channels[topic] = self._mcap.register_channel(topic, encoding, sid)
         return channels
+
+    def add_json_topics(self, topics, schema: dict) -> None:
+        """Topics of JSON messages under the JSON ``schema`` (a dict with a ``title``), beyond the
+        archive's own: what a collection adds of its own (a flight's per-robot timing, say)."""
+        sid = self._mcap.register_schema(schema["title"], SchemaEncoding.JSONSchema, schemas.json_schema(schema))
+        for topic in topics:
+            if topic in self._channels:
+                raise BadInput(f"topic {topic!r} is in the archive already")
+            self._channels[topic] = self._mcap.register_channel(topic, MessageEncoding.JSON, sid)
 
     # ----------------------------------------------------------- used by the recorders
     def new_episode(self, steps: int, tick_ns: int, source: str) -> Episode:

@@ -99,8 +99,9 @@ class FlockingEnv(EnvBase):
         self.aggregation = aggregation
         self.max_steps = cfg.max_steps
         self.backend = resolve_backend(neighbours, cfg.n_agents)
-        self.channel = None if comms is None else Channel(comms)
-        self.dynamics = FlockDynamics(scenario, aggregation, self.backend, self.channel)
+        self.channel = Channel(comms) if comms is not None and comms.faulty else None  # else: the ideal one
+        message_dtype = "float32" if comms is None else comms.message_dtype
+        self.dynamics = FlockDynamics(scenario, aggregation, self.backend, self.channel, message_dtype)
         self.observation_delay = self.dynamics.observation_delay
         self._compiled_transition, self._compile_after = None, 0
         self.transitions = 0  # steps made so far (compile's warm-up counts them)
