@@ -463,10 +463,20 @@ def test_truncated_files_give_every_episode_before_the_cut(forty, tmp_path):
     expected = lay.intact(damage, cut=size)
     assert_recovers_exactly(cut, reference, expected)
     assert len(expected) >= 24
-    # with neither the summary nor the first chunk, no channel is defined: nothing can be read, and it says so
+    # with neither the summary nor the first chunk, the channels are known from flockrl's metadata
+    # record: every later intact chunk is read
     first = [(lay.chunks[0][0] + 100, lay.chunks[0][0] + 101)]
     cut.write_bytes(flipped(data, *first)[:size])
-    assert lay.intact(first, cut=size) == set()
+    expected = lay.intact(first, cut=size)
+    assert expected and not expected & lay.chunks[0][2]
+    assert_recovers_exactly(cut, reference, expected)
+    assert "channels defined in the damaged bytes known from its metadata" in archive_info(cut)[0].state
+    # and without that record too (or from an older flockrl, which wrote none), no channel is
+    # defined: nothing can be read, and it says so
+    start, end = lay.metadata
+    both = [*first, (start + (end - start) // 2, start + (end - start) // 2 + 1)]
+    cut.write_bytes(flipped(data, *both)[:size])
+    assert lay.intact(both, cut=size) == set()
     assert_recovers_exactly(cut, reference, set())
     assert "messages of channels defined in the damaged bytes cannot be read" in archive_info(cut)[0].state
 
@@ -590,7 +600,7 @@ def test_thinning_and_training_topics_only(tmp_path):
     assert archive_info(every_step)[0].topics[schemas.AGENTS_TOPIC] == 2 * 8
     with pytest.raises(BadInput, match="every=0 is not allowed"):
         ArchiveWriter(tmp_path / "x.mcap", every=0)
-    with pytest.raises(BadInput, match="record.topics='view'"):
+    with pytest.raises(BadInput, match="topics='view' is not allowed"):
         ArchiveWriter(tmp_path / "x.mcap", topics="view")
 
 
