@@ -9,6 +9,7 @@ that names the option, or Hydra's own message for a wrong type or key (it names 
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import re
 import sys
@@ -34,6 +35,7 @@ TINY = [
 COUNTS = ["0", "-1", "-7", "1.5", "abc", "null", "true", "''"]  # for an integer >= 1
 NATURALS = ["-1", "-7", "1.5", "abc", "null", "true"]  # for an integer >= 0
 NON_FINITE = ["nan", "inf", "-inf"]
+HAS_RAY = importlib.util.find_spec("ray") is not None
 #: flockrl-eval's tiny job: TINY less what only flockrl-train reads.
 TINY_EVAL = [o for o in TINY if not o.startswith(("trainer.", "collector."))]
 #: A trained GNN, for the apps that need one (flockrl-export, flockrl-fly).
@@ -127,7 +129,8 @@ OPTIONS = [
     Option("collector.beta_start", ["-0.1", "1.5", *NON_FINITE, "abc"], ["1", "0.5"], names=("collector.beta_min",)),
     Option("collector.beta_decay", ["0", "-1", "1.5", *NON_FINITE, "abc"], ["1", "0.9"]),
     Option("collector.beta_min", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0.5", "1"], names=("collector.beta_start",)),
-    Option("collector.backend", ["ray", "threads", "''", "1"], ["direct"]),
+    # ray: refused where Ray is not installed (pip install 'flockrl[ray]'), the only case a tiny job shows
+    Option("collector.backend", [*([] if HAS_RAY else ["ray"]), "threads", "''", "1"], ["direct"]),
     Option("collector.num_workers", COUNTS, ["1", "4"]),
     Option("collector.name", ["offline", "foo"], ["dagger"]),
     # collector=offline: from the archive of a tiny recorded run ({archive})
@@ -162,6 +165,9 @@ OPTIONS = [
     Option("comms.delay", [*NATURALS, "4", "1000"], ["0", "3"]),
     Option("comms.delay", ["2"], ["1"], extra=["eval.steps=2"]),
     Option("comms.failed_agents", [*NATURALS, "6", "1000"], ["0", "5"]),
+    # every agent crashed from the first step: no command is obeyed, every controller costs the same
+    Option("comms.failed_agents", ["5"], ["4"], extra=["comms.failure=crash"]),
+    Option("comms.failed_agents", ["5"], ["5"], extra=["comms.failure=crash", "comms.fail_step=1"]),
     Option("comms.failure", ["explode", "''", "1"], ["silent", "crash"]),
     Option("comms.fail_step", [*NATURALS, "4", "1000"], ["0", "3"], extra=["comms.failed_agents=1"]),
     Option("comms.name", ["foo", "''"], ["ideal"]),

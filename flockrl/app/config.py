@@ -164,6 +164,7 @@ class AppConfig:
         test = self._test_scenario()
         self.comms.fits(self.scenario.n_agents, self.scenario.max_steps)
         self.comms.fits(test.n_agents, test.max_steps, "the test's scenario" if test != self.scenario else "scenario")
+        said = [w for w in (self.comms.silence(self.scenario.n_agents), self.comms.silence(test.n_agents)) if w]
         steps = self.eval.snapshot_steps
         if steps is not None:
             length = f"the test episodes are {test.max_steps} steps long (scenario.max_steps, eval.steps)"
@@ -202,6 +203,7 @@ class AppConfig:
             episodes_per_round=per_round,
             rounds=t.episodes // per_round,
             total_updates=t.episodes * t.updates_per_episode,
+            warnings=tuple(dict.fromkeys(said)),
         )
 
     def _test_scenario(self):
@@ -243,6 +245,7 @@ class Derived:
     episodes_per_round: int  # flocks flown per training round, over every collector worker (1 offline)
     rounds: int  # training rounds (DAgger)
     total_updates: int  # the learner's updates over the run
+    warnings: tuple[str, ...] = ()  # settings a user may mean whose experiment shows less than asked: said once
 
 
 #: Every option file's schema, stored by class: ``- /<ClassName>@_here_`` in its defaults.

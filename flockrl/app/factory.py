@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
+import sys
 from pathlib import Path
 
 from flockrl.app import loggers, machine, rundir, threads
@@ -58,6 +59,8 @@ class Run:
     ):
         machine.check(cfg)
         self.derived = cfg.validate(app)
+        for said in self.derived.warnings:  # one line each, before any work
+            print(f"flockrl: warning: {said}", file=sys.stderr)
         self.cfg, self.out, self.asked, self.checkpoint = cfg, out, asked, checkpoint
         machine.setup(cfg, jobs)
         self.scenario = scenario_of(cfg.scenario)

@@ -66,6 +66,26 @@ class CommsConfig:
                 self.fail_step,
                 f"a step within the episodes of {where}.max_steps={max_steps}",
             )
+        everyone = self.failed_agents == n_agents and self.fail_step == 0
+        require(
+            not (everyone and self.failure == "crash"),
+            "comms.failed_agents",
+            self.failed_agents,
+            f"fewer than the flock's {where}.n_agents={n_agents}, or a later comms.fail_step, with "
+            "comms.failure=crash (no agent would ever obey a command: every controller would cost the same)",
+        )
+
+    def silence(self, n_agents: int) -> str | None:
+        """Why no packet ever arrives on this radio, where none does: the flock without its radio,
+        which a user may mean (a baseline), so the app says it in one line rather than refusing."""
+        if self.loss == 1:
+            return "comms.loss=1: every packet is lost, so every agent flies alone (the flock without its radio)"
+        if self.failed_agents == n_agents and self.fail_step == 0:
+            return (
+                f"comms.failed_agents={n_agents} at comms.fail_step=0: every agent is silent from the start, so "
+                "every agent flies alone (the flock without its radio)"
+            )
+        return None
 
     @property
     def faulty(self) -> bool:
