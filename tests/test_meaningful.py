@@ -53,7 +53,7 @@ def test_a_time_step_at_which_nothing_moves_is_refused_by_the_library_too():
     "radio, said",
     [
         (["comms=lossy", "comms.loss=1"], "comms.loss=1: every packet is lost"),
-        (["comms=failing", "comms.failed_agents=5", "comms.failure=silent"], "comms.failed_agents=5 at comms.fail"),
+        (["comms=failures", "comms.failed_agents=5"], "comms.failed_agents=5 at comms.fail_step=0"),
     ],
 )
 def test_a_radio_that_delivers_nothing_runs_with_one_warning_line(tmp_path, radio, said):
