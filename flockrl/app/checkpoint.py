@@ -39,9 +39,13 @@ from flockrl import files
 from flockrl.errors import BadInput
 from flockrl.learn.policy import AggregationGNN
 
+#: The format this flockrl writes: 5, the first whose files carry checksums (each replay file's
+#: SHA-256, the length and SHA-256 of metrics.jsonl). Nothing else tests the number: a checkpoint
+#: without those entries (formats 3 and 4) is read unverified beyond its zip CRC-32s
+#: (:func:`replay_files`, :func:`flockrl.app.rundir.check_metrics`): renumbering changes this line only.
 FORMAT = 5
 #: Formats whose policy this flockrl reads (format 2 checkpoints evaluate, but do not resume).
-READABLE = (2, 3, 4, 5)
+READABLE = (2, 3, 4, FORMAT)
 #: The architecture keys a checkpoint fixes, as the policy config names them, with the value an
 #: architecture that does not mention one has.
 ARCH_KEYS = {"K": None, "shift": None, "hidden": None, "activation": None, "input_norm": "none"}
