@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import socket
 import struct
@@ -26,6 +27,18 @@ def test_export_writes_onnx_or_c_with_the_manifest_and_refuses_bad_options(tmp_p
     assert (tmp_path / "c" / "model" / "controller.c").is_file() and "controller.c" in proc.stdout
     again = run("flockrl-export", f"checkpoint={TRAINED}", "export.format=c", f"hydra.run.dir={tmp_path / 'c'}")
     assert "holds this export: nothing to do" in again.stdout
+    summary = tmp_path / "c" / "export.json"  # its SHA-256 is in run.json: a damaged one is named
+    sealed = json.loads((tmp_path / "c" / "run.json").read_text())
+    assert sealed["results"] == hashlib.sha256(summary.read_bytes()).hexdigest()
+    summary.write_text(summary.read_text().replace('"model"', '"modell"'))
+    damaged = run("flockrl-export", f"checkpoint={TRAINED}", "export.format=c", f"hydra.run.dir={tmp_path / 'c'}",
+                  ok=False)  # fmt: skip
+    assert damaged.returncode == 2 and f"{summary} is damaged (its SHA-256 is not the one run.json" in damaged.stderr
+    out = tmp_path / "model_here"
+    out.write_text("a file")  # export.out: checked before any work
+    proc = run("flockrl-export", f"checkpoint={TRAINED}", f"export.out={out}", f"hydra.run.dir={tmp_path / 'o'}",
+               ok=False)  # fmt: skip
+    assert proc.returncode == 2 and f"export.out='{out}' is a file, not a directory" in proc.stderr
     for bad, named in (("export.format=tflite", "export.format='tflite'"), ("trainer.lr=0.1", "trainer.lr")):
         proc = run("flockrl-export", f"checkpoint={TRAINED}", bad, f"hydra.run.dir={tmp_path / 'bad'}", ok=False)
         assert proc.returncode == 2 and named in proc.stderr and "Traceback" not in proc.stderr
