@@ -167,7 +167,7 @@ OPTIONS = [
     Option("comms.failed_agents", [*NATURALS, "6", "1000"], ["0", "5"]),
     # every agent crashed from the first step: no command is obeyed, every controller costs the same
     Option("comms.failed_agents", ["5"], ["4"], extra=["comms.failure=crash"]),
-    Option("comms.failed_agents", ["5"], ["5"], extra=["comms.failure=crash", "comms.fail_step=1"]),
+    Option("comms.failed_agents", [], ["5"], extra=["comms.failure=crash", "comms.fail_step=1"]),
     Option("comms.failure", ["explode", "''", "1"], ["silent", "crash"]),
     Option("comms.fail_step", [*NATURALS, "4", "1000"], ["0", "3"], extra=["comms.failed_agents=1"]),
     Option("comms.name", ["foo", "''"], ["ideal"]),
