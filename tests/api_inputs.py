@@ -358,6 +358,14 @@ def _params() -> list[Param]:
         _p("CommsConfig", "failed_agents", _kw(_comms, "failed_agents"), NATURAL, [0, 3], "natural"),
         _p("CommsConfig", "failure", _kw(_comms, "failure"), CHOICE, ["silent", "crash"], "choice"),
         _p("CommsConfig", "fail_step", _kw(_comms, "fail_step"), NATURAL, [0, 3], "natural"),
+        _p(
+            "CommsConfig",
+            "message_dtype",
+            _kw(_comms, "message_dtype"),
+            [*CHOICE, "float64", "half"],
+            ["float32", "float16"],
+            "choice",
+        ),  # fmt: skip
         _p("CommsConfig", "name", _kw(_comms, "name"), [5, "", None], ["lossy"]),
         _p(
             "RandomFlockConfig",
