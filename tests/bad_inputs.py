@@ -9,6 +9,7 @@ that names the option, or Hydra's own message for a wrong type or key (it names 
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import re
 import sys
@@ -34,6 +35,7 @@ TINY = [
 COUNTS = ["0", "-1", "-7", "1.5", "abc", "null", "true", "''"]  # for an integer >= 1
 NATURALS = ["-1", "-7", "1.5", "abc", "null", "true"]  # for an integer >= 0
 NON_FINITE = ["nan", "inf", "-inf"]
+HAS_RAY = importlib.util.find_spec("ray") is not None
 #: flockrl-eval's tiny job: TINY less what only flockrl-train reads.
 TINY_EVAL = [o for o in TINY if not o.startswith(("trainer.", "collector."))]
 #: A trained GNN, for the apps that need one (flockrl-export, flockrl-fly).
@@ -98,7 +100,13 @@ OPTIONS = [
     Option("eval.steps", ["0", "-1", "1.5", "abc", "''"], ["null", "1", "3"]),
     Option("eval.seed", ["-1", "1.5", "abc", "null", str(2**70)], ["0", "99"]),
     Option("eval.baselines", ["[foo]", "[local_expert,local_expert]", "local_expert", "[1]"], ["[]", "[local_expert]"]),
-    Option("eval.snapshot_steps", ["[-1]", "[abc]", "[1.5]", "3"], ["[]", "[0,2]", "[0,300]"]),
+    # snapshot steps beyond the test episodes (4 steps here) show nothing: refused, not clamped
+    Option(
+        "eval.snapshot_steps",
+        ["[-1]", "[abc]", "[1.5]", "3", "[100000]", "[0,300]", "[5]"],
+        ["[]", "[0,2]", "[0,4]", "null"],
+    ),
+    Option("eval.snapshot_steps", ["[3]"], ["[2]"], extra=["eval.steps=2"]),
     Option("eval.plots", ["abc", "2", "null"], ["true", "false"]),
     Option("eval.validation_episodes", NATURALS, ["0", "1"]),
     Option(
@@ -121,7 +129,8 @@ OPTIONS = [
     Option("collector.beta_start", ["-0.1", "1.5", *NON_FINITE, "abc"], ["1", "0.5"], names=("collector.beta_min",)),
     Option("collector.beta_decay", ["0", "-1", "1.5", *NON_FINITE, "abc"], ["1", "0.9"]),
     Option("collector.beta_min", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0.5", "1"], names=("collector.beta_start",)),
-    Option("collector.backend", ["ray", "threads", "''", "1"], ["direct"]),
+    # ray: refused where Ray is not installed (pip install 'flockrl[ray]'), the only case a tiny job shows
+    Option("collector.backend", [*([] if HAS_RAY else ["ray"]), "threads", "''", "1"], ["direct"]),
     Option("collector.num_workers", COUNTS, ["1", "4"]),
     Option("collector.name", ["offline", "foo"], ["dagger"]),
     # collector=offline: from the archive of a tiny recorded run ({archive})
@@ -152,8 +161,13 @@ OPTIONS = [
     # comms
     Option("comms.loss", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0", "0.5", "1"]),
     Option("comms.burst_length", COUNTS, ["1", "5"]),
-    Option("comms.delay", NATURALS, ["0", "2"]),
+    # a delay as long as the episode (4 steps here): no packet ever arrives
+    Option("comms.delay", [*NATURALS, "4", "1000"], ["0", "3"]),
+    Option("comms.delay", ["2"], ["1"], extra=["eval.steps=2"]),
     Option("comms.failed_agents", [*NATURALS, "6", "1000"], ["0", "5"]),
+    # every agent crashed from the first step: no command is obeyed, every controller costs the same
+    Option("comms.failed_agents", ["5"], ["4"], extra=["comms.failure=crash"]),
+    Option("comms.failed_agents", [], ["5"], extra=["comms.failure=crash", "comms.fail_step=1"]),
     Option("comms.failure", ["explode", "''", "1"], ["silent", "crash"]),
     Option("comms.fail_step", [*NATURALS, "4", "1000"], ["0", "3"], extra=["comms.failed_agents=1"]),
     Option("comms.name", ["foo", "''"], ["ideal"]),
@@ -167,7 +181,14 @@ OPTIONS = [
     # flockrl-export
     Option("export.format", ["tflite", "''", "1", "ONNX"], ["onnx", "c"], app="flockrl-export", extra=[GNN]),
     Option("export.max_neighbours", [*COUNTS, "5000"], ["1", "8"], app="flockrl-export", extra=[GNN]),
-    Option("export.out", ["''"], [], app="flockrl-export", extra=[GNN]),
+    # the folder flockrl-export writes, checked before any work
+    Option(
+        "export.out",
+        ["''", "/proc/version/model", "/proc/flockrl-no-such/model"],
+        [],
+        app="flockrl-export",
+        extra=[GNN],
+    ),  # fmt: skip
     Option("policy", ["local_expert"], [], app="flockrl-export"),
     Option("trainer.lr", ["0.01"], [], app="flockrl-export", extra=[GNN]),
     Option("fly.robots", ["3"], [], app="flockrl-export", extra=[GNN]),
@@ -199,7 +220,9 @@ OPTIONS = [
     _scenario("random_flock", "n_agents", ["2", "1", "0", "-1", "1.5", "abc", str(10**7)], ["3", "8"]),
     _scenario("random_flock", "radius", [*POSITIVE, "1e7"], ["1", "2.5"]),
     _scenario("random_flock", "rho", [*POSITIVE, "1e7"], ["null", "0.5"]),
-    _scenario("random_flock", "dt", [*POSITIVE, "100"], ["0.01", "0.1"]),
+    # a time step at which no command moves the flock measurably: every controller costs the same
+    _scenario("random_flock", "dt", [*POSITIVE, "100", "1e-12", "1e-9", "1e-6"], ["0.01", "0.1"]),
+    Option("scenario.u_max", ["1e-9", "1e-12"], ["1"], names=("scenario.dt",)),
     _scenario("random_flock", "u_max", [*POSITIVE, "1e7"], ["1", "100"]),
     _scenario("random_flock", "max_steps", [*COUNTS, str(10**8)], ["1", "6"]),
     _scenario("random_flock", "v_init", SPEEDS, ["0", "2"]),
@@ -239,6 +262,18 @@ OPTIONS = [
     Option("policy", ["gnn"], [], app="flockrl-eval", names=("checkpoint",)),
     Option("checkpoint", ["/tmp/flockrl-no-such.pt", "''"], [], app="flockrl-eval"),
     Option("policy", [], ["local_expert", "global_expert"], app="flockrl-eval"),
+    # an option the chosen policy ignores: a checkpoint with an expert policy
+    Option("checkpoint", ["{checkpoint}"], [], app="flockrl-eval", extra=["policy=local_expert"]),
+    Option("checkpoint", ["{checkpoint}"], [], app="flockrl-eval", extra=["policy=global_expert"]),
+    Option("policy", ["local_expert"], [], names=("policy",)),  # flockrl-train: nothing to train
+    # paths the apps write, checked before any work
+    Option("hydra.run.dir", ["{archive}", "/proc/flockrl-no-such/run", "/proc/version/run"], []),
+    Option("hydra.run.dir", ["/proc/version/run"], [], app="flockrl-export", extra=[GNN]),
+    Option("hydra.run.dir", ["/proc/version/run"], [], app="flockrl-fly", extra=[GNN]),
+    # a checkpoint with an expert policy: flockrl-export and flockrl-fly take a trained GNN
+    Option("policy", ["local_expert"], [], app="flockrl-export", extra=[GNN], names=("checkpoint",)),
+    Option("policy", ["global_expert"], [], app="flockrl-fly", extra=[GNN], names=("checkpoint",)),
+    Option("record.path", ["/proc/flockrl-no-such/a.mcap", "/proc/version/a.mcap"], [], extra=["record.enabled=true"]),
 ]
 
 
@@ -279,7 +314,8 @@ def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
     from flockrl.app import cli
 
     argv, threads = sys.argv, torch.get_num_threads()  # a run's threads= must not outlive it here
-    sys.argv = [app, *overrides, f"hydra.run.dir={out}"]
+    given = any(o.startswith("hydra.run.dir=") for o in overrides)
+    sys.argv = [app, *overrides] + ([] if given else [f"hydra.run.dir={out}"])
     err, out_text = io.StringIO(), io.StringIO()
     code = 0
     try:
@@ -296,7 +332,10 @@ def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
 def try_value(opt: Option, value: str, out: Path, archive: Path | None = None) -> Outcome:
     """``opt`` at ``value`` in a tiny job; ``archive`` (:func:`tiny_archive`) where it needs one."""
     base = TINY if opt.app == "flockrl-train" else TINY_EVAL
-    overrides = [o.replace("{archive}", str(archive)) for o in [*base, *opt.extra, opt.override(value)]]
+    found = {"{archive}": str(archive), "{checkpoint}": str(Path(str(archive)).parent / "checkpoint.pt")}
+    overrides = [*base, *opt.extra, opt.override(value)]
+    for placeholder, path in found.items():
+        overrides = [o.replace(placeholder, path) for o in overrides]
     return run_app(opt.app, overrides, out)
 
 

@@ -17,6 +17,7 @@ from flockrl.app import rundir
 from flockrl.app.eval_app import controller, start
 from flockrl.app.factory import Run
 from flockrl.errors import BadInput
+from flockrl.files import writable
 
 
 def main(run: Run) -> dict:
@@ -24,10 +25,12 @@ def main(run: Run) -> dict:
 
     e = run.cfg.export
     out = Path(e.out) if e.out else run.out / "model"
+    if e.out:  # where the model goes, before any work (the run directory was checked already)
+        writable(out, "export.out", folder=True)
     with rundir.lock(run.out):
         if start(run.out, run.config_dict(), app="export", result="export.json"):
             print(f"flockrl: {run.out} holds this export: nothing to do")
-            return json.loads((run.out / "export.json").read_text())
+            return rundir.read_results(run.out, "export.json")
         name, policy = controller(run)
         if name != "gnn":
             raise BadInput(
@@ -51,5 +54,10 @@ def main(run: Run) -> dict:
             f"{made['max_neighbours']} neighbours, messages of {message['bytes']} bytes ({message['dtype']})"
         )
         summary = {"model": str(out / made["model"]), "manifest": str(manifest), **source}
-        (run.out / "export.json").write_text(json.dumps(summary, indent=1))
+        rundir.write_results(
+            run.out,
+            json.dumps(summary, indent=1),
+            "the model is written: run the same command again to write its summary",
+            "export.json",
+        )
         return summary

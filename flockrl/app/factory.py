@@ -15,12 +15,15 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
+import sys
 from pathlib import Path
 
 from flockrl.app import loggers, machine, rundir, threads
 from flockrl.app.config import AppConfig
 from flockrl.app.results import chained
+from flockrl.archive.reader import archive_files
 from flockrl.errors import BadInput
+from flockrl.files import writable
 from flockrl.keys import ACTION, HISTORY, Aggregation
 from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.experts import EXPERTS
@@ -42,7 +45,7 @@ class Run:
 
     ``asked`` are the policy keys the user set (``policy.K=3``), which a checkpoint must match;
     ``jobs``, the jobs a parallel launcher runs side by side; ``checkpoint``, flockrl-eval's
-    checkpoint (its file and content, read already).
+    checkpoint (its file and content, read already); ``app``: "train", "evaluate", "export" or "fly".
     """
 
     def __init__(
@@ -52,14 +55,19 @@ class Run:
         asked: frozenset[str] = frozenset(),
         jobs: int | None = None,
         checkpoint: tuple[Path, dict] | None = None,
+        app: str | None = None,
     ):
         machine.check(cfg)
-        self.derived = cfg.validate()
+        self.derived = cfg.validate(app)
+        for said in self.derived.warnings:  # one line each, before any work
+            print(f"flockrl: warning: {said}", file=sys.stderr)
         self.cfg, self.out, self.asked, self.checkpoint = cfg, out, asked, checkpoint
         machine.setup(cfg, jobs)
         self.scenario = scenario_of(cfg.scenario)
         self.test_scenario = scenario_of(self.derived.test_scenario)
         self.expert_cls = EXPERTS[cfg.expert.name]
+        if cfg.record.enabled and cfg.record.path:  # where the archive goes, before any work
+            writable(cfg.record.path, "record.path")
 
     # -------------------------------------------------------------------------- envs
     def env(
@@ -92,11 +100,7 @@ class Run:
 
     # ---------------------------------------------------------------------- policies
     def gnn(self) -> AggregationGNN:
-        p = self.cfg.policy
-        if p.name != "gnn":
-            raise BadInput(
-                f"policy={p.name} has nothing to train: use policy=gnn, or flockrl-eval policy={p.name} to evaluate it"
-            )
+        p = self.cfg.policy  # a GNN: AppConfig.validate refuses anything else to train
         gnn = AggregationGNN(K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift, input_norm=p.input_norm)
         return gnn.to(self.cfg.device)
 
@@ -125,6 +129,7 @@ class Run:
         the live ``view``) or an archive."""
         c = self.cfg.collector
         if c.name == "offline":
+            archive_files(self.cfg.archive, "archive")  # named as the command line names it
             return OfflineCollector(
                 self.cfg.archive,
                 aggregation=policy.aggregation,

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import sys
 
 from flockrl.app import rundir
@@ -31,7 +30,7 @@ def main(run: Run) -> dict:
         held = rundir.outputs(out)  # before this run's manifest: an interrupted flight's files
         if start(out, run.config_dict(), app="fly", result=rundir.FLIGHT):
             print(f"flockrl: {out} holds this flight ({rundir.FLIGHT}): nothing to do")
-            return json.loads((out / rundir.FLIGHT).read_text())
+            return rundir.read_results(out, rundir.FLIGHT)
         name, policy = controller(run)
         if name != "gnn":
             raise BadInput(f"policy={name} is an expert: flockrl-fly flies a trained GNN (policy=gnn checkpoint=PATH)")
@@ -75,6 +74,7 @@ def main(run: Run) -> dict:
         except Stop as stopped:
             print(f"flockrl: stopped by {stopped.args[0]}; run the same command again to fly again", file=sys.stderr)
             raise SystemExit(128 + stopped.signum) from None
+        rundir.seal_results(out, rundir.FLIGHT, "run the same command again to fly again")
     _print(summary)
     return summary
 

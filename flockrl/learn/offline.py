@@ -10,9 +10,10 @@ from collections.abc import Iterator
 
 from tensordict import TensorDictBase
 
+from flockrl import rules
 from flockrl.archive import iter_episodes
 from flockrl.archive.reader import archive_files
-from flockrl.errors import BadInput, require
+from flockrl.errors import BadInput, check
 from flockrl.keys import HISTORY, Aggregation
 
 
@@ -21,11 +22,24 @@ class OfflineCollector:
     iteration; each must carry the history of ``aggregation.K`` slots and ``label_key``."""
 
     def __init__(self, path: str, *, aggregation: Aggregation, label_key, epochs: int = 1, sources=None):
-        require(epochs >= 1, "collector.epochs", epochs, "an integer >= 1 (passes over the archive)")
+        sources_rule = rules.Rule(
+            lambda v: isinstance(v, str) or rules.KEYS.ok(v), "a collection name or a list of them"
+        )
+        check(
+            "",
+            [
+                (rules.PATH, "path", path),
+                (rules.instance(Aggregation, "a flockrl.keys.Aggregation"), "aggregation", aggregation),
+                (rules.KEY, "label_key", label_key),
+                (rules.counted("passes over the archive"), "epochs", epochs),  # the rule of collector.epochs
+                (sources_rule.or_none("all"), "sources", sources),
+            ],
+        )
         archive_files(path)  # fails now, not at the first round, if there is nothing there
         self.path, self.aggregation, self.label_key = path, aggregation, label_key
         self.epochs, self.sources = epochs, sources
         self.episodes = 0  # episodes given so far
+        self._agents = None  # the archive's flock size
         self.total_episodes = None  # not known before the archive is read
         self._iterator: Iterator[TensorDictBase] | None = None
 
@@ -58,6 +72,14 @@ class OfflineCollector:
                 f"archive={self.path!r} holds labels {held}, not {self.label_key[-1]!r}: choose the expert the "
                 f"archive was recorded with (expert=global_expert for 'expert_action', expert=local_expert for "
                 f"'local_expert_action')"
+            )
+        agents = episode[HISTORY].shape[-3]
+        if self._agents is None:
+            self._agents = agents
+        elif agents != self._agents:  # the replay buffer holds steps of one flock size
+            raise BadInput(
+                f"archive={self.path!r} holds episodes of {self._agents} and of {agents} agents: the replay buffer "
+                "holds steps of one flock size; give an archive of one (collector.sources, or one run's archive)"
             )
         held_k = episode[HISTORY].shape[-2]
         if held_k != self.aggregation.K:

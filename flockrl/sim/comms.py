@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from flockrl.errors import check, integer, number
+from flockrl.errors import check, integer, number, require
 from flockrl.options import FAILURES, MESSAGE_DTYPES
 
 #: Bytes per float of a packet's payload.
@@ -31,6 +31,7 @@ class CommsConfig:
         check(
             "comms",
             [
+                (isinstance(self.name, str) and bool(self.name), "name", self.name, "a name, e.g. 'lossy'"),
                 (number(self.loss, 0.0, 1.0), "loss", self.loss, "a probability in [0, 1]"),
                 (integer(self.burst_length, 1), "burst_length", self.burst_length, "an integer >= 1 (steps)"),
                 (integer(self.delay, 0), "delay", self.delay, "an integer >= 0 (steps)"),
@@ -40,6 +41,51 @@ class CommsConfig:
                 (self.message_dtype in MESSAGE_DTYPES, "message_dtype", self.message_dtype, f"one of {MESSAGE_DTYPES}"),
             ],
         )
+
+    def fits(self, n_agents: int, max_steps: int, where: str = "scenario") -> None:
+        """The radio can show something in episodes of ``max_steps`` steps of ``n_agents`` agents
+        (``where``: how they are named): a packet that travels the whole episode never arrives,
+        agents that fail after it never fail, and a flock has only so many agents to fail."""
+        require(
+            self.delay < max_steps,
+            "comms.delay",
+            self.delay,
+            f"fewer steps than the episodes of {where}.max_steps={max_steps} (a packet that travels "
+            "the whole episode never arrives: every agent would fly alone)",
+        )
+        require(
+            self.failed_agents <= n_agents,
+            "comms.failed_agents",
+            self.failed_agents,
+            f"at most the flock's {where}.n_agents={n_agents}",
+        )
+        if self.failed_agents:
+            require(
+                self.fail_step < max_steps,
+                "comms.fail_step",
+                self.fail_step,
+                f"a step within the episodes of {where}.max_steps={max_steps}",
+            )
+        everyone = self.failed_agents == n_agents and self.fail_step == 0
+        require(
+            not (everyone and self.failure == "crash"),
+            "comms.failed_agents",
+            self.failed_agents,
+            f"fewer than the flock's {where}.n_agents={n_agents}, or a later comms.fail_step, with "
+            "comms.failure=crash (no agent would ever obey a command: every controller would cost the same)",
+        )
+
+    def silence(self, n_agents: int) -> str | None:
+        """Why no packet ever arrives on this radio, where none does: the flock without its radio,
+        which a user may mean (a baseline), so the app says it in one line rather than refusing."""
+        if self.loss == 1:
+            return "comms.loss=1: every packet is lost, so every agent flies alone (the flock without its radio)"
+        if self.failed_agents == n_agents and self.fail_step == 0:
+            return (
+                f"comms.failed_agents={n_agents} at comms.fail_step=0: every agent is silent from the start, so "
+                "every agent flies alone (the flock without its radio)"
+            )
+        return None
 
     @property
     def faulty(self) -> bool:
