@@ -123,7 +123,9 @@ def record_child(mode: str, batch_path: str, out: str, K: int) -> None:
 
 
 RECORDED_KEYS = [
-    *[("agents", k) for k in ("position", "velocity", "action", "expert_action", "history")],
+    *[("privileged", k) for k in ("position", "velocity", "expert_action")],
+    ("agents", "action"),
+    ("agents", "history"),
     "step_count",
     *[("next", k) for k in ("done", "terminated", "truncated", "dt")],
     ("next", "agents", "reward"),

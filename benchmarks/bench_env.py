@@ -52,8 +52,8 @@ def time_numpy(env: FlockingEnv, steps: int) -> float:
     td = env.reset()
     flocks = [
         (
-            td["agents", "position"][b].numpy().astype(np.float32),
-            td["agents", "velocity"][b].numpy().astype(np.float32),
+            td["privileged", "position"][b].numpy().astype(np.float32),
+            td["privileged", "velocity"][b].numpy().astype(np.float32),
             np.zeros((env.n_agents, K, 6), np.float32),
             np.zeros((env.n_agents, 2), np.float32),
         )

@@ -29,3 +29,5 @@ FAILURES = ("silent", "crash")
 LOGGERS = ("none", "csv", "tensorboard", "wandb", "mlflow")
 #: What the archive records (flockrl.archive): the training data and the Foxglove view, or the training data.
 RECORD_TOPICS = ("all", "training")
+#: What FlockingEnv shows the agents of their features and history (flockrl.sim.env): the raw sums, or symlog.
+OBSERVATION_NORMS = ("none", "symlog")

@@ -6,9 +6,10 @@ Two vehicles (``vehicle=``):
   set-points (phi = u_y / g, theta = -u_x / g), reached through a first-order lag of time
   constant ``attitude_tau``; the achieved acceleration is (-g theta, g phi); observations arrive
   one step late.
-Both: features and commands are scaled by l = 6 around the policy (u = l * pi(x / l)), commands
-are clipped to [-3, 3] m/s^2, agents start on a grid 4.8 m apart with velocities U(-3, 3) m/s,
-and R = 9 m.
+Both: dt is drawn from the noise key each flock carries (so a step is a pure function of the
+state); features and commands are scaled by l = 6 around the policy (u = l * pi(x / l)),
+commands are clipped to [-3, 3] m/s^2, agents start on a grid 4.8 m apart with velocities
+U(-3, 3) m/s, and R = 9 m.
 """
 
 from __future__ import annotations
@@ -79,8 +80,10 @@ class QuadrotorLite(Scenario):
             state["attitude"] = torch.zeros(n_flocks, c.n_agents, 2, device=device)  # (roll, pitch), hovering
         return state
 
-    def draw_dt(self, n_flocks, generator, device):
-        dt = self.config.dt + self.config.dt_std * torch.randn(n_flocks, generator=generator, device=device)
+    random_steps = True
+
+    def draw_dt(self, n_flocks, noise, device):
+        dt = self.config.dt + self.config.dt_std * noise.normal()
         return dt.clamp(min=1e-3)
 
     def move(self, state, command, dt):

@@ -38,7 +38,7 @@ class AngleFeatures(Transform):
 
 
 def make_env(num_envs: int = 8, seed: int = 0, steps: int = STEPS):
-    """``num_envs`` pendulums (one batch dimension, as DAggerCollector wants), episodes of ``steps`` steps."""
+    """``num_envs`` pendulums (a SerialEnv: each holds its own rng), episodes of ``steps`` steps."""
     env = SerialEnv(num_envs, lambda: TransformedEnv(PendulumEnv(), AngleFeatures()))
     env = TransformedEnv(env, StepCounter(max_steps=steps))
     env.set_seed(seed)

@@ -46,10 +46,10 @@ from flockrl.sim.neighbours import pairs_within
 from tests.cli import BIN, run
 
 RECORDED = [
-    ("agents", "position"),
-    ("agents", "velocity"),
+    ("privileged", "position"),
+    ("privileged", "velocity"),
     ("agents", "action"),
-    ("agents", "expert_action"),
+    ("privileged", "expert_action"),
     ("agents", "history"),
     ("next", "agents", "reward"),
     ("next", "done"),
@@ -133,7 +133,7 @@ def test_dagger_rounds_round_trip_bit_exact(tmp_path):
     td = read_archive(path)
     ref = torch.cat(batches)
     assert td.batch_size == (6, 10)
-    for key in [*RECORDED, "beta", ("agents", "leader")]:
+    for key in [*RECORDED, "beta", ("privileged", "leader")]:
         assert td[key].dtype == ref[key].dtype and torch.equal(td[key], ref[key]), key
     assert td["episode"][:, 0, 0].tolist() == list(range(6))
     assert torch.equal(td["agents", "history"][..., 0, :], ref["agents", "observation"])
@@ -191,7 +191,7 @@ def test_a_generic_reader_decodes_every_message_from_the_file_alone(archive):
     assert sum(summary.statistics.channel_message_counts.values()) == sum(decoded.values())
     assert type(first_step).DESCRIPTOR.full_name == "flockrl.TrainingStep"
     np.testing.assert_array_equal(
-        np.asarray(first_step.position), batches[0][0, 0]["agents", "position"].numpy().ravel()
+        np.asarray(first_step.position), batches[0][0, 0]["privileged", "position"].numpy().ravel()
     )
     np.testing.assert_array_equal(np.asarray(first_step.history), batches[0][0, 0]["agents", "history"].numpy().ravel())
     assert (first_step.n_agents, first_step.K, first_step.step) == (10, 2, 0)
@@ -213,8 +213,8 @@ def test_links_and_velocities_in_the_scene(archive):
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         _, _, _, scene = next(reader.iter_decoded_messages([schemas.SCENE_TOPIC]))
-    position = batches[0][0, 0]["agents", "position"]
-    velocity = batches[0][0, 0]["agents", "velocity"]
+    position = batches[0][0, 0]["privileged", "position"]
+    velocity = batches[0][0, 0]["privileged", "velocity"]
     tips, pairs, graph = scene_lines(scene)
     assert torch.equal(tips[:, 0], position)
     torch.testing.assert_close(tips[:, 1], position + foxglove.VELOCITY_LINE_SECONDS * velocity)
@@ -232,7 +232,7 @@ def test_a_large_flock_shows_every_agent_and_the_lines_of_a_subset(tmp_path):
     path = tmp_path / "large.mcap"
     with ArchiveWriter(path, view_hz=0) as writer:
         batch = recorder(writer, env)(env.rollout(2, GlobalExpert()))
-    position, velocity = batch[0, 1]["agents", "position"], batch[0, 1]["agents", "velocity"]
+    position, velocity = batch[0, 1]["privileged", "position"], batch[0, 1]["privileged", "velocity"]
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         decoded = list(reader.iter_decoded_messages([schemas.AGENTS_TOPIC, schemas.SCENE_TOPIC]))
@@ -245,7 +245,7 @@ def test_a_large_flock_shows_every_agent_and_the_lines_of_a_subset(tmp_path):
     every_link = set(zip(i.tolist(), j.tolist()))
     assert pairs == {(a, b) for a, b in every_link if a % 3 == 0 or b % 3 == 0} and 0 < len(pairs) < len(every_link)
     td = read_archive(path)
-    assert torch.equal(td["agents", "velocity"][0, 1], velocity)
+    assert torch.equal(td["privileged", "velocity"][0, 1], velocity)
 
 
 def test_pymcap_cli_doctor_finds_no_errors(archive):
@@ -561,11 +561,11 @@ def test_filters_folders_and_replay_buffers(archive, tmp_path):
     with pytest.raises(BadInput, match="of 2 kinds.*scenario='leaders'.*e.g. with scenario="):
         read_archive(folder)  # leaders carry an extra agent key
     buffer = ReplayBuffer(storage=LazyTensorStorage(1000))
-    keys = [("agents", "history"), ("agents", "expert_action")]
+    keys = [("agents", "history"), ("privileged", "expert_action")]
     assert load_into_buffer(path, buffer, keys=keys, episodes=range(3)) == 24 and len(buffer) == 24
     assert set(buffer.sample(4).keys(True, True)) == set(keys)
-    with pytest.raises(BadInput, match="have no \\[\\('agents', 'local_expert_action'\\)\\]"):
-        read_archive(path, keys=[("agents", "local_expert_action")])
+    with pytest.raises(BadInput, match="have no \\[\\('privileged', 'local_expert_action'\\)\\]"):
+        read_archive(path, keys=[("privileged", "local_expert_action")])
     with pytest.raises(BadInput, match="time_range"):
         read_archive(path, time_range=(5, 1))
 

@@ -118,7 +118,7 @@ def test_the_console_script_exits_2_with_one_line(override, line, tmp_path):
 def test_coincident_agents_at_reset_are_named_not_passed_on_as_nan():
     env = FlockingEnv(n_agents=6, num_envs=2, max_steps=5, seed=0)
     td = env.reset()
-    td["agents", "position"][1, 4] = td["agents", "position"][1, 2]
+    td["privileged", "position"][1, 4] = td["privileged", "position"][1, 2]
     with pytest.raises(BadInput, match=r"agents 2 and 4 of flock 1 are at the same position .* at reset"):
         env.reset(td, set_state=True)
 
@@ -126,8 +126,8 @@ def test_coincident_agents_at_reset_are_named_not_passed_on_as_nan():
 def test_an_overflowing_state_names_the_settings_to_lower():
     env = FlockingEnv(n_agents=6, num_envs=1, max_steps=5, seed=0, dt=10.0, u_max=1e6)
     td = env.reset()
-    td["agents", "velocity"] = torch.full_like(td["agents", "velocity"], 1e37)
-    td["agents", "velocity"][0, 0] = -1e37
+    td["privileged", "velocity"] = torch.full_like(td["privileged", "velocity"], 1e37)
+    td["privileged", "velocity"][0, 0] = -1e37
     td = env.reset(td, set_state=True)
     td["agents", "action"] = torch.zeros(1, 6, 2)
     expected = r"at step 1, the flocks' state overflowed float32; lower scenario.dt=10.0, scenario.u_max=1000000.0"

@@ -131,9 +131,9 @@ def test_the_fast_rollout_applies_to_bare_flocking_envs_only():
     with pytest.raises(BadInput, match="not a bare FlockingEnv"):
         DAggerCollector(wrapped, expert, gnn, episode_length=5, action_key=ACTION, fast_path=True)
     assert next(DAggerCollector(wrapped, expert, gnn, episode_length=5, action_key=ACTION)).shape == (2, 5)
-    reads_positions = TensorDictModule(nn.Linear(2, 2), in_keys=[("agents", "position")], out_keys=[ACTION])
+    reads_positions = TensorDictModule(nn.Linear(2, 2), in_keys=[("privileged", "position")], out_keys=[ACTION])
     assert DAggerCollector(env, expert, reads_positions, episode_length=5, action_key=ACTION).fast
-    reads_state = TensorDictModule(nn.Linear(2, 2), in_keys=[("state", "agents", "position")], out_keys=[ACTION])
+    reads_state = TensorDictModule(nn.Linear(2, 2), in_keys=[("state", "privileged", "position")], out_keys=[ACTION])
     with pytest.raises(BadInput, match="does not hand it"):
         DAggerCollector(env, expert, reads_state, episode_length=5, action_key=ACTION, fast_path=True)
 

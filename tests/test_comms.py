@@ -23,7 +23,8 @@ def rollout(comms, steps=25, **kw):
 
 
 def trajectory(roll):
-    keys = [("agents", k) for k in ("position", "velocity", "observation", "history", "local_expert_action")]
+    keys = [("privileged", k) for k in ("position", "velocity", "local_expert_action")]
+    keys += [("agents", "observation"), ("agents", "history")]
     return torch.cat([roll[:, :1].select(*keys), roll["next"].select(*keys)], dim=1)
 
 
@@ -40,10 +41,8 @@ def trajectory(roll):
 def test_zero_faults_are_bit_identical_to_the_ideal_channel(comms):
     _, ideal = rollout(None)
     _, same = rollout(comms)
-    keys = [
-        ("agents", k)
-        for k in ("position", "velocity", "observation", "history", "expert_action", "local_expert_action", "reward")
-    ]
+    keys = [("agents", k) for k in ("observation", "history", "reward")]
+    keys += [("privileged", k) for k in ("position", "velocity", "expert_action", "local_expert_action")]
     for key in keys:
         assert torch.equal(same[("next", *key)], ideal[("next", *key)]), key
 
@@ -101,7 +100,7 @@ def test_hash_is_uniform():
 def test_delay_is_exact(delay):
     env, roll = rollout(CommsConfig(delay=delay), steps=12)
     states = trajectory(roll)[0]
-    r, v, x = states["agents", "position"], states["agents", "velocity"], states["agents", "observation"]
+    r, v, x = states["privileged", "position"], states["privileged", "velocity"], states["agents", "observation"]
     for n in range(12):
         m = max(0, n - delay)  # agents act on what their neighbours sent `delay` steps ago
         dense = DensePairs(r[n], 1.0, senders=r[m])
@@ -120,25 +119,25 @@ def test_silent_agents_are_never_heard_but_keep_flying():
     assert fails.sum() == 2 * 3
     states = trajectory(roll)
     for b in range(2):
-        r = states[b]["agents", "position"]
+        r = states[b]["privileged", "position"]
         x = states[b]["agents", "observation"]
         silent = fails[b].nonzero().flatten()
         for n in (5, 10):
             # Removing the silent agents from the flock gives the others' features exactly.
             keep = ~fails[b]
-            x_without = features(r[n][keep], states[b]["agents", "velocity"][n][keep], 1.0)
+            x_without = features(r[n][keep], states[b]["privileged", "velocity"][n][keep], 1.0)
             torch.testing.assert_close(x[n][keep], x_without, rtol=1e-4, atol=1e-3)
         # They still act on their own controller: their commands move them.
         a = roll[b]["agents", "action"][6:, silent]
-        assert a.abs().sum() > 0 and torch.equal(a, roll[b]["agents", "local_expert_action"][6:, silent])
-        dv = roll[b]["next", "agents", "velocity"][6:, silent] - roll[b]["agents", "velocity"][6:, silent]
+        assert a.abs().sum() > 0 and torch.equal(a, roll[b]["privileged", "local_expert_action"][6:, silent])
+        dv = roll[b]["next", "privileged", "velocity"][6:, silent] - roll[b]["privileged", "velocity"][6:, silent]
         assert dv.abs().sum() > 0
 
 
 def test_crashed_agents_stop_obeying_and_transmitting():
     env, roll = rollout(CommsConfig(failed_agents=2, failure="crash", fail_step=3), steps=12, n_agents=20)
     fails = roll[:, 0]["state", "agents", "fails"]
-    v, v_next = roll["agents", "velocity"], roll["next", "agents", "velocity"]
+    v, v_next = roll["privileged", "velocity"], roll["next", "privileged", "velocity"]
     crashed = fails[:, None, :, None].expand_as(v)
     assert torch.equal(v_next[:, 3:][crashed[:, 3:]], v[:, 3:][crashed[:, 3:]])  # they coast
     assert not torch.equal(v_next[:, :3][crashed[:, :3]], v[:, :3][crashed[:, :3]])  # obeyed before
@@ -153,8 +152,8 @@ def test_history_equals_decentralized_agents_over_a_faulty_channel(backend):
     key = int(roll[0, 0]["state", "comms_key"])
     fails = roll[0, 0]["state", "agents", "fails"].tolist()
     reference, _ = run_decentralized(
-        states["agents", "position"].double(),
-        states["agents", "velocity"].double(),
+        states["privileged", "position"].double(),
+        states["privileged", "velocity"].double(),
         1.0,
         Aggregation(K=3),
         channel=env.channel,
@@ -164,16 +163,16 @@ def test_history_equals_decentralized_agents_over_a_faulty_channel(backend):
     got = states["agents", "history"].double()
     torch.testing.assert_close(got, reference, rtol=1e-4, atol=1e-4 * float(reference.abs().max()))
     # The local expert hears the same packets: it is the fixed linear map of the features.
-    x, u = states["agents", "observation"], states["agents", "local_expert_action"]
+    x, u = states["agents", "observation"], states["privileged", "local_expert_action"]
     torch.testing.assert_close(u, (-x[..., 0:2] + 2 * x[..., 2:4] - 2 * x[..., 4:6]).clamp(-100, 100))
 
 
 def test_global_expert_stays_clairvoyant():
     env, roll = rollout(CommsConfig(loss=0.5, delay=3, failed_agents=4), steps=6, num_envs=1)
     ideal = FlockingEnv(num_envs=1, n_agents=24, aggregation=Aggregation(K=3), max_steps=100, seed=4)
-    td = roll[:, -1]["next"].select(("agents", "position"), ("agents", "velocity")).clone()
-    expected = ideal.reset(td, set_state=True)["agents", "expert_action"]
-    torch.testing.assert_close(roll[:, -1]["next", "agents", "expert_action"], expected)
+    td = roll[:, -1]["next"].select(("privileged", "position"), ("privileged", "velocity")).clone()
+    expected = ideal.reset(td, set_state=True)["privileged", "expert_action"]
+    torch.testing.assert_close(roll[:, -1]["next", "privileged", "expert_action"], expected)
 
 
 def test_bytes_per_packet():

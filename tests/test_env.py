@@ -16,7 +16,7 @@ from flockrl.sim.neighbours import DensePairs
 
 def trajectory(roll):
     """The states x_0 .. x_T of a rollout ``[B, T]`` as ``[B, T + 1]``."""
-    keys = [("agents", k) for k in ("position", "velocity", "observation", "history")]
+    keys = [("privileged", "position"), ("privileged", "velocity"), ("agents", "observation"), ("agents", "history")]
     return torch.cat([roll[:, :1].select(*keys), roll["next"].select(*keys)], dim=1)
 
 
@@ -39,7 +39,7 @@ def test_history_is_causal_recursion():
     env = small_env(num_envs=1, n_agents=15, aggregation=Aggregation(K=4), v_init=4.0)
     roll = env.rollout(6, GlobalExpert(), break_when_any_done=False)
     states = trajectory(roll)[0]  # x_0 .. x_6
-    pos, x, hist = states["agents", "position"], states["agents", "observation"], states["agents", "history"]
+    pos, x, hist = states["privileged", "position"], states["agents", "observation"], states["agents", "history"]
     shifts = []
     for p in pos:
         adj = (DensePairs(p, 1.0).sq_dist < 1.0).float()
@@ -60,7 +60,7 @@ def test_history_equals_decentralized_agents(shift, backend):
     env = small_env(num_envs=1, n_agents=20, aggregation=Aggregation(4, shift), neighbours=backend, v_init=4.0)
     roll = env.rollout(25, LocalExpert(), break_when_any_done=False)
     states = trajectory(roll)[0]
-    pos, vel = states["agents", "position"], states["agents", "velocity"]
+    pos, vel = states["privileged", "position"], states["privileged", "velocity"]
     adjacency = [(DensePairs(p, 1.0).sq_dist < 1.0) for p in pos]
     changes = sum(int((a != b).sum()) for a, b in zip(adjacency, adjacency[1:]))
     assert changes > 0, "the graph must change during the rollout for this test to mean something"
@@ -72,7 +72,7 @@ def test_history_equals_decentralized_agents(shift, backend):
 def test_reward_is_minus_variance_and_done_at_max_steps():
     env = small_env(max_steps=7)
     roll = env.rollout(7, GlobalExpert(), break_when_any_done=False)
-    vel = roll["next", "agents", "velocity"]
+    vel = roll["next", "privileged", "velocity"]
     torch.testing.assert_close(roll["next", "agents", "reward"][..., 0, 0], -velocity_variance(vel))
     assert roll["next", "done"][:, :-1].sum() == 0 and roll["next", "truncated"][:, -1].all()
     assert not roll["next", "terminated"].any()
@@ -85,13 +85,13 @@ def test_dynamics_follow_the_command():
     u = torch.randn(2, 12, 2, generator=torch.Generator().manual_seed(0))
     td["agents", "action"] = u
     out = env.step(td)["next"]
-    r, v = td["agents", "position"], td["agents", "velocity"]
-    torch.testing.assert_close(out["agents", "position"], r + 0.05 * v + 0.5 * 0.05**2 * u)
-    torch.testing.assert_close(out["agents", "velocity"], v + 0.05 * u)
+    r, v = td["privileged", "position"], td["privileged", "velocity"]
+    torch.testing.assert_close(out["privileged", "position"], r + 0.05 * v + 0.5 * 0.05**2 * u)
+    torch.testing.assert_close(out["privileged", "velocity"], v + 0.05 * u)
     # Commands saturate at u_max per axis.
     td["agents", "action"] = torch.full((2, 12, 2), 1e4)
     out = env.step(td)["next"]
-    torch.testing.assert_close(out["agents", "velocity"], v + 0.05 * 100.0)
+    torch.testing.assert_close(out["privileged", "velocity"], v + 0.05 * 100.0)
 
 
 def test_same_seed_same_rollout_bit_for_bit():
@@ -101,7 +101,7 @@ def test_same_seed_same_rollout_bit_for_bit():
         rolls.append(env.rollout(40, GlobalExpert(), break_when_any_done=False))
     assert (rolls[0] == rolls[1]).all()
     other = small_env(seed=124).rollout(5, GlobalExpert())
-    assert not torch.equal(other["agents", "position"], rolls[0][:, :5]["agents", "position"])
+    assert not torch.equal(other["privileged", "position"], rolls[0][:, :5]["privileged", "position"])
     # set_seed on a live env replays too.
     env = small_env(seed=5)
     env.set_seed(123)
@@ -118,7 +118,7 @@ def test_partial_reset_touches_only_the_reset_flocks():
     for b in (1, 2):
         assert (after[b] == before[b]).all()
     for b in (0, 3):
-        assert not torch.equal(after[b]["agents", "position"], before[b]["agents", "position"])
+        assert not torch.equal(after[b]["privileged", "position"], before[b]["privileged", "position"])
         assert int(after[b]["step_count"]) == 0
         assert (after[b]["agents", "history"][:, 1:] == 0).all()
 
@@ -126,10 +126,10 @@ def test_partial_reset_touches_only_the_reset_flocks():
 def test_reset_to_a_given_state():
     env = small_env()
     start = env.reset()
-    pos, vel = start["agents", "position"] + 1.0, start["agents", "velocity"] * 0.5
-    given = TensorDict({"agents": TensorDict({"position": pos, "velocity": vel}, [2, 12])}, [2])
+    pos, vel = start["privileged", "position"] + 1.0, start["privileged", "velocity"] * 0.5
+    given = TensorDict({"privileged": TensorDict({"position": pos, "velocity": vel}, [2, 12])}, [2])
     td = env.reset(given, set_state=True)
-    torch.testing.assert_close(td["agents", "position"], pos)
+    torch.testing.assert_close(td["privileged", "position"], pos)
     x0, x = start["agents", "observation"], td["agents", "observation"]
     torch.testing.assert_close(x[..., 2:], x0[..., 2:], rtol=1e-4, atol=1e-3)  # translation-invariant
     torch.testing.assert_close(x[..., :2], 0.5 * x0[..., :2])
@@ -142,7 +142,7 @@ def test_rollout_and_collector_with_experts():
     collector.shutdown()
     assert len(batches) == 2 and batches[0].shape == (2, 20)
     b = batches[0]
-    torch.testing.assert_close(b["agents", "action"], b["agents", "local_expert_action"])
+    torch.testing.assert_close(b["agents", "action"], b["privileged", "local_expert_action"])
     assert b["next", "done"].sum() == 2 * 2  # two episodes of 10 steps per flock
 
 
@@ -219,9 +219,12 @@ def test_compiled_step_matches_eager(rho):
     )
     a = eager.rollout(30, GlobalExpert())
     b = compiled.rollout(30, GlobalExpert())
-    for key in ["position", "velocity", "history", "expert_action", "local_expert_action"]:
-        scale = float(a["next", "agents", key].abs().max())
-        torch.testing.assert_close(b["next", "agents", key], a["next", "agents", key], rtol=1e-4, atol=1e-5 * scale)
+    for key in [("privileged", "position"), ("privileged", "velocity"), ("agents", "history")] + [
+        ("privileged", "expert_action"),
+        ("privileged", "local_expert_action"),
+    ]:
+        scale = float(a[("next", *key)].abs().max())
+        torch.testing.assert_close(b[("next", *key)], a[("next", *key)], rtol=1e-4, atol=1e-5 * scale)
 
 
 def test_transforms_rewrite_observations_without_touching_the_dynamics():
@@ -247,7 +250,7 @@ def test_transforms_rewrite_observations_without_touching_the_dynamics():
     got = env.rollout(20, GlobalExpert(), break_when_any_done=False)
     want = base().rollout(20, GlobalExpert(), break_when_any_done=False)
     for key in ("position", "velocity", "expert_action"):
-        assert torch.equal(got["next", "agents", key], want["next", "agents", key]), key
+        assert torch.equal(got["next", "privileged", key], want["next", "privileged", key]), key
     torch.testing.assert_close(got["next", "agents", "history"] * 3.0 + 5.0, want["next", "agents", "history"])
     assert ("agents", "observation") not in got.keys(True)
     rewards = want["next", "agents", "reward"].sum(1)

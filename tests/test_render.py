@@ -75,7 +75,7 @@ def test_render_episode_takes_a_tensordict(archive, tmp_path):
     with pytest.raises(BadInput, match="out='.*c.png' is not allowed"):
         render_episode(episode, tmp_path / "c.png")
     with pytest.raises(BadInput, match="the episode has no"):
-        render_episode(episode.exclude(("agents", "velocity")), tmp_path / "c.gif")
+        render_episode(episode.exclude(("privileged", "velocity")), tmp_path / "c.gif")
     if animation.writers.is_available("ffmpeg"):
         assert render_episode(episode, tmp_path / "a.mp4") == STEPS and (tmp_path / "a.mp4").stat().st_size > 0
     else:

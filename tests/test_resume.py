@@ -217,8 +217,9 @@ def learner(capacity: int = 25) -> ImitationLearner:
 
 def round_steps(k: int, n: int = 10) -> TensorDict:
     history = torch.arange(n * 3 * 2 * 6, dtype=torch.float32).reshape(n, 3, 2, 6) + 1000 * k
-    agents = TensorDict({"history": history, "expert_action": history[..., 0, :2].clone()}, [n, 3])
-    return TensorDict({"agents": agents}, [n])
+    agents = TensorDict({"history": history}, [n, 3])
+    privileged = TensorDict({"expert_action": history[..., 0, :2].clone()}, [n, 3])
+    return TensorDict({"agents": agents, "privileged": privileged}, [n])
 
 
 def test_the_buffer_comes_back_slot_for_slot_from_its_replay_files(tmp_path):
@@ -357,3 +358,41 @@ def test_a_run_of_the_previous_checkpoint_format_continues_exactly(tmp_path):
     )
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert metrics(uninterrupted) == metrics(continued)
+
+
+#: A run the flockrl before the privileged group wrote (54bf7a1: checkpoint format 4, every key
+#: under "agents"), 4 episodes of the small setting, with its archive (record.topics=training).
+FORMAT_4_RUN = Path(__file__).parent / "data" / "format4_run"
+
+
+def test_a_run_and_an_archive_written_before_the_privileged_group_continue_read_and_train(tmp_path):
+    continued = tmp_path / "continued"
+    shutil.copytree(FORMAT_4_RUN, continued)
+    assert torch.load(continued / checkpoint.NAME, weights_only=True)["flockrl_checkpoint"] == 4
+    args = [*SMALL[:-1], "record.topics=training", "trainer.episodes=6"]
+    proc = run("flockrl-train", *args, f"hydra.run.dir={continued}")
+    assert "continuing" in proc.stdout and "from episode 4 of 6" in proc.stdout
+    uninterrupted = tmp_path / "uninterrupted"
+    run("flockrl-train", *args, f"hydra.run.dir={uninterrupted}")
+    wa, wb = (
+        torch.load(d / checkpoint.NAME, weights_only=True)["policy"]["state_dict"] for d in (uninterrupted, continued)
+    )
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert metrics(uninterrupted) == metrics(continued)
+    # Its archive reads in today's layout, bit for bit what today's flockrl records of the same rounds ...
+    old = list(iter_episodes(FORMAT_4_RUN / "archive.mcap", source="dagger"))
+    new = list(iter_episodes(uninterrupted / "archive.mcap", source="dagger"))[: len(old)]
+    assert len(old) == 4 and ("privileged", "expert_action") in old[0].keys(True)
+    for a, b in zip(old, new):
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        assert all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
+    # ... and trains a policy offline.
+    offline = tmp_path / "offline"
+    run(
+        "flockrl-train",
+        *[arg for arg in SMALL if not arg.startswith("collector.")],
+        "collector=offline",
+        f"archive={FORMAT_4_RUN / 'archive.mcap'}",
+        f"hydra.run.dir={offline}",
+    )
+    assert json.loads((offline / "results.json").read_text())["controllers"]["gnn"]["cost_mean"] > 0

@@ -11,6 +11,7 @@ from flockrl.learn.experts import GlobalExpert, LocalExpert
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.flocking import features
+from flockrl.sim.noise import FlockNoise
 from flockrl.sim.scenario import available_scenarios, make_scenario
 
 BUILT_IN = ["random_flock", "leaders", "grid_radial", "quadrotor_lite"]
@@ -39,22 +40,22 @@ def test_scenario_defaults():
 def test_leaders_keep_their_velocity_whatever_they_are_told():
     env = FlockingEnv("leaders", num_envs=3, n_agents=40, n_leaders=2, max_steps=50, seed=1)
     roll = env.rollout(50)  # random commands up to +-u_max
-    leader = roll[:, 0]["agents", "leader"]
+    leader = roll[:, 0]["privileged", "leader"]
     assert leader.sum() == 3 * 2
-    v0 = roll[:, :1]["agents", "velocity"]
-    v = roll["next", "agents", "velocity"]
+    v0 = roll[:, :1]["privileged", "velocity"]
+    v = roll["next", "privileged", "velocity"]
     lead = leader[:, None, :, None].expand_as(v)
     assert torch.equal(v[lead], v0.expand_as(v)[lead])
     assert not torch.allclose(v[~lead], v0.expand_as(v)[~lead])
     # One shared (v, v) per flock.
-    lv = roll[:, 0]["agents", "velocity"][leader].view(3, 2, 2)
+    lv = roll[:, 0]["privileged", "velocity"][leader].view(3, 2, 2)
     assert torch.equal(lv[..., 0], lv[..., 1]) and torch.equal(lv[:, 0], lv[:, 1])
 
 
 def test_grid_start_is_a_grid_moving_toward_its_centroid():
     env = FlockingEnv("grid_radial", num_envs=2, n_agents=100, seed=2)
     td = env.reset()
-    r, v = td["agents", "position"], td["agents", "velocity"]
+    r, v = td["privileged", "position"], td["privileged", "velocity"]
     xs, ys = r[0, :, 0].unique(), r[0, :, 1].unique()
     assert len(ys) == 10 and len(xs) == 10
     torch.testing.assert_close(xs.diff(), torch.full((9,), 0.8))
@@ -66,8 +67,11 @@ def test_grid_start_is_a_grid_moving_toward_its_centroid():
 
 def test_quadrotor_dt_has_the_stated_mean_and_spread():
     s = make_scenario("quadrotor_lite")
-    dt = s.draw_dt(200_000, torch.Generator().manual_seed(0), "cpu")
-    assert abs(float(dt.mean()) - 0.12) < 2e-4 and abs(float(dt.std()) - 0.018) < 2e-4
+    flocks = FlockNoise(torch.arange(200_000), torch.zeros(200_000, dtype=torch.int64))  # over flocks
+    steps = FlockNoise(torch.full((200_000,), 12345), torch.arange(200_000))  # over one flock's steps
+    for noise in (flocks, steps):
+        dt = s.draw_dt(200_000, noise, "cpu")
+        assert abs(float(dt.mean()) - 0.12) < 2e-4 and abs(float(dt.std()) - 0.018) < 2e-4
     env = FlockingEnv("quadrotor_lite", num_envs=4, n_agents=16, max_steps=30, seed=0)
     steps = env.rollout(30, GlobalExpert())["next", "dt"]
     assert steps.std() > 0.005 and abs(float(steps.mean()) - 0.12) < 0.01
@@ -80,11 +84,11 @@ def test_quadrotor_attitude_lag(vehicle):
     )
     td = env.reset()
     command = torch.tensor([0.2, -0.1])  # policy units: l * command = (1.2, -0.6) m/s^2, inside the clip
-    velocities = [td["agents", "velocity"][0, 0]]
+    velocities = [td["privileged", "velocity"][0, 0]]
     for _ in range(8):
         td["agents", "action"] = command.expand(1, 9, 2).clone()
         td = env.step(td)["next"]
-        velocities.append(td["agents", "velocity"][0, 0])
+        velocities.append(td["privileged", "velocity"][0, 0])
     acceleration = torch.stack(velocities).diff(dim=0) / 0.12
     target = 6.0 * command
     if vehicle == "point_mass":
@@ -101,11 +105,11 @@ def test_quadrotor_observations_arrive_a_step_late(vehicle, delay):
     env = FlockingEnv("quadrotor_lite", vehicle=vehicle, num_envs=1, n_agents=9, max_steps=40, seed=3, dt_std=0.0)
     td = env.reset()
     spread = torch.linspace(-0.4, 0.4, 9)[None, :, None].expand(1, 9, 2)  # agents drift apart
-    states, observations = [td["agents"].select("position", "velocity").clone()], []
+    states, observations = [td["privileged"].select("position", "velocity").clone()], []
     for _ in range(6):
         td["agents", "action"] = spread.clone()
         td = env.step(td)["next"]
-        states.append(td["agents"].select("position", "velocity").clone())
+        states.append(td["privileged"].select("position", "velocity").clone())
         observations.append(td["agents", "observation"])
     for n in range(2, 7):
         seen = states[n - delay]

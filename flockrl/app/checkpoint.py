@@ -29,11 +29,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from flockrl.errors import BadInput
+from flockrl.keys import GROUP, PRIVILEGED, upgraded
 from flockrl.learn.policy import AggregationGNN
 
-FORMAT = 4
+FORMAT = 5
 #: Formats whose policy this flockrl reads (format 2 checkpoints evaluate, but do not resume).
-READABLE = (2, 3, 4)
+READABLE = (2, 3, 4, 5)
 #: The architecture keys a checkpoint fixes, as the policy config names them, with the value an
 #: architecture that does not mention one has.
 ARCH_KEYS = {"K": None, "shift": None, "hidden": None, "activation": None, "input_norm": "none"}
@@ -82,8 +83,13 @@ def _plain(steps: TensorDictBase) -> dict:
 
 
 def _steps(data: dict, count: int) -> TensorDict:
-    steps = TensorDict.from_dict(data["steps"], batch_size=[count])
-    for key, size in sorted(data["batch_sizes"].items(), key=lambda item: item[0].count("/")):
+    """Steps as :func:`_plain` wrote them (an older flockrl's label under ``"agents"``: moved to
+    where it lives now, ``"privileged"``)."""
+    steps = TensorDict.from_dict(upgraded(data["steps"]), batch_size=[count])
+    sizes = dict(data["batch_sizes"])
+    if PRIVILEGED in steps.keys() and PRIVILEGED not in sizes and GROUP in sizes:  # the group it came from
+        sizes[PRIVILEGED] = sizes[GROUP]
+    for key, size in sorted(sizes.items(), key=lambda item: item[0].count("/")):
         steps.get(tuple(key.split("/"))).batch_size = torch.Size(size)
     return steps
 

@@ -20,6 +20,7 @@ import torch
 from flockrl.app import checkpoint, rundir
 from flockrl.app.config import differences, listing
 from flockrl.errors import BadInput
+from flockrl.keys import upgraded
 
 #: Config keys (and groups of keys) a continued training run may change: from the resumed
 #: episode on, they take their new values. Every other key must be the run's.
@@ -149,11 +150,15 @@ def _resumable(given, data: dict, option: str) -> dict:
         )
     if data["flockrl_checkpoint"] == 3 and "source" not in data["collector"]:
         data["collector"] = _collector_state_of_format_3(data["collector"])
+    if data["flockrl_checkpoint"] < 5 and "source" in data["collector"]:  # before the privileged group
+        source = data["collector"]["source"]
+        for local in source.get("workers", [source]):
+            local["rollout"]["carrier"] = upgraded(local["rollout"]["carrier"])
     return data
 
 
-#: Checkpoint formats a run continues from (format 3: its collector's state is converted).
-RESUMABLE = (3, checkpoint.FORMAT)
+#: Checkpoint formats a run continues from (formats 3 and 4: their collector's state is converted).
+RESUMABLE = (3, 4, checkpoint.FORMAT)
 
 
 def _collector_state_of_format_3(state: dict) -> dict:

@@ -1,6 +1,10 @@
 """One archived episode, decoded: the training topic's steps (:class:`Step`, raw bytes kept) into
-a TensorDict ``[T]`` laid out like a TorchRL collector's batch (:func:`episode_tensordict`), only
-the fields asked for. :mod:`flockrl.archive.reader` gathers the steps of each episode.
+a TensorDict ``[T]`` laid out like a TorchRL collector's batch of today's FlockingEnv
+(:func:`episode_tensordict`: the action and history under ``"agents"``, positions, velocities,
+the label and extra agent state under ``"privileged"``), only the fields asked for. The wire
+format names no TensorDict key, so an archive an older flockrl wrote (whose batches had all of
+it under ``"agents"``) reads in today's layout too. :mod:`flockrl.archive.reader` gathers the
+steps of each episode.
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from flockrl.keys import ACTION, GROUP, HISTORY, N_FEATURES, POSITION, REWARD, VELOCITY
+from flockrl.keys import ACTION, GROUP, HISTORY, N_FEATURES, POSITION, PRIVILEGED, REWARD, VELOCITY
 
 TENSOR_FIELDS = ("position", "velocity", "action", "label", "history", "reward", "extra")
 _FIELD_OF_KEY = {POSITION: "position", VELOCITY: "velocity", ACTION: "action", HISTORY: "history"}
@@ -27,7 +31,7 @@ def fields_for(keys) -> set[str] | None:
         key = (key,) if isinstance(key, str) else tuple(key)
         if key in _FIELD_OF_KEY:
             fields.add(_FIELD_OF_KEY[key])
-        elif len(key) == 2 and key[0] == GROUP:  # the label or extra agent state: named by the episode record
+        elif len(key) == 2 and key[0] in (GROUP, PRIVILEGED):  # the label or extra agent state: named by the record
             fields |= {"label", "extra"}
     return fields
 
@@ -103,11 +107,12 @@ def episode_tensordict(record: dict, steps: list, fields: set[str] | None = None
     wanted = TENSOR_FIELDS if fields is None else fields
     shapes = {"position": (N, 2), "velocity": (N, 2), "action": (N, 2), "history": (N, K, N_FEATURES)}
     agents = {name: _floats(steps, name, shape) for name, shape in shapes.items() if name in wanted}
+    privileged = {name: agents.pop(name) for name in ("position", "velocity") if name in agents}
     if "label" in wanted:
-        agents[record["label"]] = _floats(steps, "label", (N, 2))
+        privileged[record["label"]] = _floats(steps, "label", (N, 2))
     if "extra" in wanted:
         for name, dtype in record["extra"].items():
-            agents[name] = _extra(steps, name, dtype, N)
+            privileged[name] = _extra(steps, name, dtype, N)
     nxt = {
         "done": _flags(steps, "done"),
         "terminated": _flags(steps, "terminated"),
@@ -118,7 +123,8 @@ def episode_tensordict(record: dict, steps: list, fields: set[str] | None = None
         nxt["agents"] = TensorDict({"reward": _floats(steps, "reward", (N, 1))}, batch_size=[T, N])
     return TensorDict(
         {
-            "agents": TensorDict(agents, batch_size=[T, N]),
+            GROUP: TensorDict(agents, batch_size=[T, N]),
+            PRIVILEGED: TensorDict(privileged, batch_size=[T, N]),
             "step_count": torch.tensor([s.step for s in steps], dtype=torch.int64).reshape(-1, 1),
             "episode": torch.full((T, 1), record["episode"], dtype=torch.int64),
             "beta": torch.tensor([s.beta for s in steps], dtype=torch.float32).reshape(-1, 1),

@@ -7,10 +7,10 @@ were read intact (bit for bit what was collected); the damaged ones are named, w
 is read file by file: a file that cannot be read is reported and the others are read.
 
 An episode comes back as a TensorDict ``[T]`` laid out like a TorchRL collector's batch:
-``("agents", "position" | "velocity" | "action" | <label> | "history" | <extra state>)``,
-``"step_count"``, ``"episode"``, ``"beta"``, ``"expert_acted"`` and, under ``"next"``,
-``("agents", "reward")``, ``"done"``, ``"terminated"``, ``"truncated"`` and ``"dt"``. The
-observation is the history's slot 0.
+``("agents", "action" | "history")``, ``("privileged", "position" | "velocity" | <label> |
+<extra state>)``, ``"step_count"``, ``"episode"``, ``"beta"``, ``"expert_acted"`` and, under
+``"next"``, ``("agents", "reward")``, ``"done"``, ``"terminated"``, ``"truncated"`` and ``"dt"``.
+The observation is the history's slot 0. Archives an older flockrl wrote read the same way.
 """
 
 from __future__ import annotations

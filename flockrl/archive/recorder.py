@@ -29,6 +29,7 @@ from flockrl.keys import (
     HISTORY,
     N_FEATURES,
     POSITION,
+    PRIVILEGED,
     REWARD,
     STEP_COUNT,
     VELOCITY,
@@ -69,7 +70,7 @@ class Recorder:
         scenario: the collection's scenario (name, N, R, dt, extra agent state).
         source: what collected it, e.g. ``"dagger"`` or ``"eval/gnn"``.
         policy: which controller(s) acted, e.g. ``"mixture"`` or ``"local_expert"``.
-        label_key: the agent key of the imitation label, e.g. ``("agents", "expert_action")``.
+        label_key: the key of the imitation label, e.g. ``("privileged", "expert_action")``.
         aggregation: the history's K and shift operator (stored with each episode; the batch's
             history must have K slots).
         episode_steps: the episode length (the timeline's window per episode).
@@ -181,7 +182,7 @@ class Recorder:
             beta=beta,
             expert_acted=expert_acted,
             tensors=tensors,
-            extra={name: batch["agents", name].cpu().numpy() for name in self.scenario.extra_state},
+            extra={name: batch[PRIVILEGED, name].cpu().numpy() for name in self.scenario.extra_state},
         )
 
     # ---------------------------------------------------------------------- recording

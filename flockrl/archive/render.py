@@ -3,10 +3,11 @@
 :func:`render_episode` draws an episode TensorDict ``[T]`` as the reader (or a collector) gives
 it, so an evaluation can call it too; ``flockrl-archive render`` draws one episode of an archive.
 It stays readable and affordable at 10,000 agents: the marker size shrinks with N, at most
-:data:`MAX_ARROWS` velocity arrows are drawn (every k-th agent), the communication links only
-up to :data:`MAX_LINKS_AGENTS` agents, and the view is a window of fixed size that follows the
-flock's centre. GIF frames are kept as 8-bit palette images (a quarter of the RGB memory); an
-MP4 streams to ffmpeg.
+500 velocity arrows are drawn (every k-th agent), the communication links only up to
+:data:`MAX_LINKS_AGENTS` agents, and the view is a window of fixed size that follows the
+flock's centre (the figure is :class:`flockrl.sim.view.FlockView`, which ``FlockingEnv.render``
+draws too). GIF frames are kept as 8-bit palette images (a quarter of the RGB memory); an MP4
+streams to ffmpeg.
 """
 
 from __future__ import annotations
@@ -16,9 +17,6 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib import animation
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import LineCollection
-from matplotlib.figure import Figure
 from PIL import Image
 from tensordict import TensorDictBase
 
@@ -26,16 +24,14 @@ from flockrl.archive.foxglove import communication_links
 from flockrl.errors import BadInput, require
 from flockrl.keys import DT, POSITION, STEP_COUNT, VELOCITY
 from flockrl.sim.flocking import velocity_variance
+from flockrl.sim.view import ARROW_SHARE, FlockView, window
 
 #: What :func:`render_episode` reads of an episode.
 RENDER_KEYS = [POSITION, VELOCITY, STEP_COUNT, ("next", DT)]
-MAX_ARROWS = 500
 #: Above this many agents the links would cover the view: they are left out (``links=True`` forces them).
 MAX_LINKS_AGENTS = 1000
 #: The default frame count: ``every`` is chosen so that an episode gives at most this many frames.
 DEFAULT_FRAMES = 100
-#: Arrows are velocity times a fixed time: the one that makes the median first speed this share of the view.
-ARROW_SHARE = 0.04
 FORMATS = (".gif", ".mp4")
 
 
@@ -87,53 +83,25 @@ def render_episode(
     velocity = velocity.numpy()
 
     centre = position.mean(1)  # [T, 2]: the view follows it
-    half = max(float(np.abs(position[frames] - centre[frames, None]).max()) * 1.05, 1.0)
-    fig = Figure(figsize=(size, size), dpi=dpi)
-    canvas = FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.12, 0.09, 0.84, 0.84))
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    width_points = 0.84 * size * 72
-    marker = float(np.clip((0.5 * width_points / math.sqrt(N)) ** 2, 0.3, 30.0))  # area in points^2
-    draw_links = radius is not None and (links if links is not None else N <= MAX_LINKS_AGENTS)
-    graph = LineCollection([], colors="0.75", linewidths=0.5, zorder=1)
-    ax.add_collection(graph)
-    flock = ax.scatter(position[0, :, 0], position[0, :, 1], s=marker, c="tab:blue", linewidths=0, zorder=2)
-    arrowed = np.arange(0, N, math.ceil(N / MAX_ARROWS))
+    half = window(position[frames], centre[frames])
     speed = np.sqrt((velocity[0] ** 2).sum(-1))
     arrow_seconds = ARROW_SHARE * 2 * half / max(float(np.median(speed)), 1e-6)
-    arrows = ax.quiver(
-        position[0, arrowed, 0],
-        position[0, arrowed, 1],
-        velocity[0, arrowed, 0],
-        velocity[0, arrowed, 1],
-        angles="xy",
-        scale_units="xy",
-        scale=1 / arrow_seconds,
-        width=0.003,
-        color="tab:red",
-        zorder=3,
-    )
+    view = FlockView(N, half, arrow_seconds, size=size, dpi=dpi)
+    draw_links = radius is not None and (links if links is not None else N <= MAX_LINKS_AGENTS)
     pairs = communication_links(position[frames], radius) if draw_links else None
     heading = (title + "  ") if title else ""
 
     def draw(t: int) -> None:
-        r = position[t]
-        flock.set_offsets(r)
-        arrows.set_offsets(r[arrowed])
-        arrows.set_UVC(velocity[t, arrowed, 0], velocity[t, arrowed, 1])
-        if pairs is not None:
-            graph.set_segments(r[next(pairs)])
-        ax.set_xlim(centre[t, 0] - half, centre[t, 0] + half)
-        ax.set_ylim(centre[t, 1] - half, centre[t, 1] + half)
-        ax.set_title(
-            f"{heading}step {steps[t]}   t = {seconds[t]:.2f} s   velocity variance {variance[t]:.3g}", fontsize=9
+        view.draw(
+            position[t],
+            velocity[t],
+            f"{heading}step {steps[t]}   t = {seconds[t]:.2f} s   velocity variance {variance[t]:.3g}",
+            next(pairs) if pairs is not None else None,
         )
 
     if out.suffix == ".mp4":
         writer = animation.FFMpegWriter(fps=fps)
-        with writer.saving(fig, str(out), dpi):
+        with writer.saving(view.fig, str(out), dpi):
             for t in frames:
                 draw(t)
                 writer.grab_frame()
@@ -141,9 +109,7 @@ def render_episode(
     images = []
     for t in frames:
         draw(t)
-        canvas.draw()
-        rgb = np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[..., :3])
-        images.append(Image.fromarray(rgb).quantize(colors=64))
+        images.append(Image.fromarray(view.image()).quantize(colors=64))
     out.parent.mkdir(parents=True, exist_ok=True)
     images[0].save(out, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
     return len(images)

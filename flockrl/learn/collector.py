@@ -2,10 +2,12 @@
 (:class:`~torchrl.collectors.BaseCollector`) driving the expert/learner mixture, in this process
 or on worker processes or Ray actors, and checkpointable exactly in every case.
 
-Each iteration yields one ordinary TorchRL batch ``[B, T]``: the mixture's action, whether the
-expert acted, beta and (with ``label_key``) the expert's action at every step, beside everything
-the env gives. :class:`LocalDAgger` is the collection itself, in one process: the mixture on one
-env, through :class:`~flockrl.learn.rollout.FlockRollout` for a bare FlockingEnv and
+Each iteration yields one ordinary TorchRL batch ``[*batch, T]`` (``[B, T]`` for a FlockingEnv,
+``[W, B, T]`` for a SerialEnv or ParallelEnv of W batched envs, as TorchRL's collectors stack
+them): the mixture's action, whether the expert acted, beta and (with ``label_key``) the
+expert's action at every step, beside everything the env gives. :class:`LocalDAgger` is the
+collection itself, in one process: the mixture on one env, through
+:class:`~flockrl.learn.rollout.FlockRollout` for a bare FlockingEnv and
 :class:`~flockrl.learn.env_rollout.EnvRollout` for any other env (the same batches).
 """
 
@@ -53,8 +55,8 @@ class LocalDAgger:
         stride: int = 1,
         offset: int = 0,
     ):
-        if len(env.batch_size) != 1:
-            raise BadInput(f"DAggerCollector needs an env with one batch dimension, got batch_size={env.batch_size}")
+        if len(env.batch_size) == 0:
+            raise BadInput("DAggerCollector needs a batched env (batch_size=[B], [W, B], ...), got batch_size=[]")
         self.env, self.steps = env, steps
         action_key = env.action_key if action_key is None else action_key
         spec = env.full_action_spec[action_key]
@@ -64,7 +66,7 @@ class LocalDAgger:
             raise BadInput(f"bound_learner_action=True needs a Bounded action spec; {action_key!r} has {spec}")
         bounds = (spec.space.low, spec.space.high) if bound_learner_action else None
         self.mixture = MixturePolicy(
-            expert, learner, torch.ones(env.batch_size[0]), action_key, label_key, seed=seed,
+            expert, learner, torch.ones(env.batch_size), action_key, label_key, len(env.batch_size), seed=seed,
             schedule=schedule, action_bounds=bounds, stride=stride, offset=offset,
         )  # fmt: skip
         try:  # both policies act once on the env's spec before anything is collected (as TorchRL's Collector does)
@@ -95,23 +97,30 @@ class LocalDAgger:
         return self.env.set_seed(seed, static_seed=static_seed)
 
     def state_dict(self) -> dict:
-        """The mixture's state (coin flips' stream, betas in flight, schedule position) and the
-        rollout's (carrier, trajectory counter, the env's random streams and module state)."""
-        state = {"mixture": self.mixture.get_extra_state(), "rollout": self.rollout.state_dict()}
+        """The mixture's state (coin flips' stream, betas in flight, schedule position), the
+        rollout's (carrier, trajectory counter, the env's random streams and module state) and
+        torch's global stream of this process (which envs like VMAS draw from)."""
+        state = {
+            "mixture": self.mixture.get_extra_state(),
+            "rollout": self.rollout.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+        }
         return tree_map(lambda x: x.clone() if isinstance(x, torch.Tensor) else x, state)  # a snapshot, not views
 
     def load_state_dict(self, state: dict) -> None:
         self.mixture.set_extra_state(state["mixture"])
         self.rollout.load_state_dict(state["rollout"])
+        if "torch_rng" in state:  # states saved before it was kept lack it
+            torch.set_rng_state(state["torch_rng"])
 
     def close(self) -> None:
         self.env.close()
 
 
 class DAggerCollector(BaseCollector):
-    """A DAgger data source, as a TorchRL collector: each iteration, one batch ``[B, T]``.
+    """A DAgger data source, as a TorchRL collector: each iteration, one batch ``[*batch, T]``.
 
-    Each batch holds ``episode_length`` (T) steps of each of the env's B copies, with the
+    Each batch holds ``episode_length`` (T) steps of each of the env's copies (any batch shape), with the
     mixture's ``action_key``, ``"expert_acted"``, ``"beta"`` and, with ``label_key``, the expert's
     action at every step. beta follows ``schedule`` per episode begun, in env order; with envs
     whose episodes last T steps, each row is one whole episode. **Episodes that end early**: an
@@ -136,8 +145,9 @@ class DAggerCollector(BaseCollector):
 
     :meth:`state_dict` and :meth:`load_state_dict` carry what an exact resume needs, on every
     backend: the episode count and, per collection, the schedule's position and betas in flight,
-    the coin flips' stream, the rollout's carrier and trajectory counter, and every random
-    stream and the module state of the env.
+    the coin flips' stream, the rollout's carrier and trajectory counter, every random stream
+    and the module state of the env (a transformed, serial or parallel env's workers' too) and
+    torch's global stream.
     """
 
     def __init__(
@@ -181,7 +191,7 @@ class DAggerCollector(BaseCollector):
             self.mixture = None  # each worker holds its own
         else:
             self.source = local(env, seed=seed)
-            self.num_envs = env.batch_size[0]
+            self.num_envs = env.batch_size.numel()
             self.mixture = self.source.mixture
         self.frames_per_batch = self.requested_frames_per_batch = self.num_workers * self.num_envs * episode_length
         self.total_frames = -1  # bounded by episodes, not frames
@@ -210,6 +220,7 @@ class DAggerCollector(BaseCollector):
         return batch if self.postproc is None else self.postproc(batch)
 
     def _count_episodes(self, trajectories: torch.Tensor) -> None:
+        trajectories = trajectories.reshape(-1, trajectories.shape[-1])  # [envs, T], any batch shape
         previous = torch.cat([self._trajectories.unsqueeze(-1), trajectories[:, :-1]], -1)
         self._episodes += int((trajectories != previous).sum())
         self._trajectories = trajectories[:, -1].clone()

@@ -13,7 +13,7 @@ from tensordict import TensorDictBase
 from flockrl.archive import iter_episodes
 from flockrl.archive.reader import archive_files
 from flockrl.errors import BadInput, require
-from flockrl.keys import HISTORY, Aggregation
+from flockrl.keys import HISTORY, PRIVILEGED, Aggregation
 
 
 class OfflineCollector:
@@ -53,7 +53,7 @@ class OfflineCollector:
     def _check(self, episode: TensorDictBase) -> None:
         """An archived episode must carry the history and the label the learner is set up for."""
         if self.label_key not in episode.keys(True):
-            held = [k for k in episode["agents"].keys() if k.endswith("expert_action")]
+            held = [k for k in episode[PRIVILEGED].keys() if k.endswith("expert_action")]
             raise BadInput(
                 f"archive={self.path!r} holds labels {held}, not {self.label_key[-1]!r}: choose the expert the "
                 f"archive was recorded with (expert=global_expert for 'expert_action', expert=local_expert for "

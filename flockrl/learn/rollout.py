@@ -6,9 +6,12 @@ Through TorchRL's per-step plumbing every step assembles TensorDicts (the env's 
 flock of 100 agents that costs several times the math. :class:`FlockRollout` steps a bare
 :class:`~flockrl.sim.env.FlockingEnv` through its pure step,
 :meth:`~flockrl.sim.env.FlockingEnv.transition` (compiled with the env), handing the policy a small
-TensorDict of the keys it reads; after the last step each entry is stacked once into
-``[B, T + 1]`` (the observations after step t are both the ``"next"`` of step t and the root of
-step t + 1: one tensor, two views) and :meth:`FlockingEnv._output` assembles the batch.
+TensorDict of the keys it reads (what the env carries, as copies: a policy that writes into its
+input changes no flock); after the last step each entry is stacked once into ``[B, T + 1]`` (the
+observations after step t are both the ``"next"`` of step t and the root of step t + 1: one
+tensor, two views; the raw history is one stack for the agents and the carried state) and
+:meth:`FlockingEnv._output` assembles the batch. The next batch starts from a copy of the last
+step: whatever is done to a batch, in place or not, leaves the flocks' trajectories as they are.
 
 The batch is what TorchRL's Collector yields for the same env and policy, bit for bit: the same
 keys and layout, trajectory ids under ``("collector", "traj_ids")``, the random streams drawn in
@@ -28,29 +31,42 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from flockrl.errors import BadInput
-from flockrl.keys import DT, GROUP, STATE, STEP_COUNT, TRAJ_IDS
+from flockrl.keys import AGENT_OBSERVATIONS, DT, GROUP, PRIVILEGED, STATE, STEP_COUNT, TRAJ_IDS
 from flockrl.learn.mixture import MixturePolicy
-from flockrl.sim.env import OBSERVED, FlockingEnv
+from flockrl.sim.env import EXPERT_ENTRIES, FlockingEnv
 
 #: What a policy may read, as a function of the step's (carried, observed, flock, dt, trajectories).
 Source = Callable[[dict, dict, dict, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def _source(key, env: FlockingEnv) -> Source | None:
-    """Where the rollout finds the entry ``key`` of the tensordict a policy sees (None: nowhere)."""
+    """Where the rollout finds the entry ``key`` of the tensordict a policy sees (None: nowhere).
+    What the env carries is handed out as a copy: a policy that writes into its input in place
+    changes nothing of the flocks."""
     if key == TRAJ_IDS:
         return lambda carried, observed, flock, dt, trajectories: trajectories
     if key == STEP_COUNT:
-        return lambda carried, observed, flock, dt, trajectories: flock["step"]
+        return lambda carried, observed, flock, dt, trajectories: flock["step"].clone()
     if key == DT:
         return lambda carried, observed, flock, dt, trajectories: dt
-    if isinstance(key, tuple) and len(key) == 2 and key[0] == GROUP:
-        name = key[1]
-        if name in ("position", "velocity", *env.scenario.extra_state):
-            return lambda carried, observed, flock, dt, trajectories: carried[name]
-        if name in OBSERVED:
-            return lambda carried, observed, flock, dt, trajectories: observed[name]
+    if not (isinstance(key, tuple) and len(key) == 2):
+        return None
+    group, name = key
+    if group == GROUP and name in AGENT_OBSERVATIONS:
+        if name in _carried_observations(env):
+            return lambda carried, observed, flock, dt, trajectories: observed[name].clone()
+        return lambda carried, observed, flock, dt, trajectories: observed[name]
+    if group == PRIVILEGED and name in ("position", "velocity", *env.scenario.extra_state):
+        return lambda carried, observed, flock, dt, trajectories: carried[name].clone()
+    if group == PRIVILEGED and name in EXPERT_ENTRIES:
+        return lambda carried, observed, flock, dt, trajectories: observed[name]
     return None
+
+
+def _carried_observations(env: FlockingEnv) -> tuple[str, ...]:
+    """The observations that are the tensors the env carries (the raw history, unless it is shown
+    through ``observation_norm``): the rollout stacks them once, for the state and the agents."""
+    return ("history",) if env.observation_norm == "none" else ()
 
 
 def _policy_reads(policy) -> list:
@@ -71,6 +87,7 @@ class FlockRollout:
         self.env, self.policy = env, policy
         self.inputs = [(key, _source(key, env)) for key in _policy_reads(policy)]
         self.out_keys = list(policy.out_keys)
+        self.action_at = self.out_keys.index(env.action_key)
         self.next_trajectory = 0
         self.carrier = self._reset()
 
@@ -87,6 +104,8 @@ class FlockRollout:
         action = env.action_key
         if action in _policy_reads(policy):
             return f"the policy reads the action {action}, which it writes"
+        if action not in policy.out_keys:
+            return f"the policy does not write the env's action {action}"
         return None
 
     def _reset(self) -> TensorDictBase:
@@ -118,7 +137,10 @@ class FlockRollout:
         state = self.carrier[STATE]
         carried = {key: state[GROUP, key] for key in state[GROUP].keys()}
         flock = {key: state[key] for key in state.keys() if key != GROUP}
-        observed = {name: self.carrier[GROUP, name] for name in OBSERVED if name not in ("position", "velocity")}
+        observed = {name: self.carrier[GROUP, name] for name in AGENT_OBSERVATIONS}
+        observed |= {name: self.carrier[PRIVILEGED, name] for name in EXPERT_ENTRIES}
+        for name in _carried_observations(env):  # equal by construction: one tensor, stacked once
+            observed[name] = carried[name]
         dt, truncated = self.carrier[DT], self.carrier["truncated"]
         trajectories = self.carrier[TRAJ_IDS]
         B = trajectories.shape[0]
@@ -137,14 +159,14 @@ class FlockRollout:
             # Every step of a batch has the first step's shapes, dtypes and devices: once that one
             # has passed (and compiled) the guards, the rest skips dynamo's guard evaluation.
             with torch.compiler.set_stance("default", skip_guard_eval_unsafe=t > 0):
-                carried, observed, flock, dt, truncated = env.transition(carried, flock, acted[-1][0])
+                carried, observed, flock, dt, truncated = env.transition(carried, flock, acted[-1][self.action_at])
             frames.append((carried, observed, flock, dt, truncated))
 
         stack = _Stacker()
         carried, flock = (stack.entries([frame[i] for frame in frames]) for i in (0, 2))
         observed = stack.entries([{k: v for k, v in frame[1].items() if k != "reward"} for frame in frames])
         dt, truncated = (stack([frame[i] for frame in frames]) for i in (3, 4))
-        trajectory = env._output(carried, observed, flock, dt, truncated)  # [B, T + 1]
+        trajectory = env._output(carried, observed, flock, dt, truncated, fresh=False)  # [B, T + 1]
         batch, after = trajectory[:, :T], trajectory[:, 1:]
         after.set((GROUP, "reward"), stack([frame[1]["reward"] for frame in frames[1:]]))
         for k, key in enumerate(self.out_keys):

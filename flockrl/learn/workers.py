@@ -33,7 +33,7 @@ def _serve(make_local: Callable, env_fn: Callable, worker: int, seed: int, pipe)
         signal.signal(stop, signal.SIG_IGN)  # ends the round, saves the workers' state, then closes them
     try:
         local = make_local(env_fn(worker), seed=seed, offset=worker)
-        pipe.send(("ready", {"num_envs": local.env.batch_size[0], "fast": local.fast}))
+        pipe.send(("ready", {"num_envs": local.env.batch_size.numel(), "fast": local.fast}))
     except Exception:  # noqa: BLE001 - the main process raises it, with the worker's traceback
         pipe.send(("error", traceback.format_exc()))
         return
@@ -108,7 +108,7 @@ class _RayWorker:
         self.local = make_local(env_fn(worker), seed=seed, offset=worker)
 
     def describe(self) -> dict:
-        return {"num_envs": self.local.env.batch_size[0], "fast": self.local.fast}
+        return {"num_envs": self.local.env.batch_size.numel(), "fast": self.local.fast}
 
     def run(self, command: str, argument=None):
         return _answer(self.local, command, argument)

@@ -22,14 +22,31 @@ from flockrl.sim.scenario import Scenario
 NEIGHBOUR_SKIN = 0.25
 
 
+def symlog(x: Tensor) -> Tensor:
+    """sign(x) log(1 + |x|): within +-88.8 for any finite float32."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
 class FlockDynamics:
     """The step of ``scenario``'s flocks for a controller observing ``aggregation``, with pairs
     found by ``backend`` ("dense" or "cell_list"), the radio ``channel`` (None: ideal) and the
-    scenario's observation delay."""
+    scenario's observation delay. ``action_scale`` (None: the paper's units) is the command, in
+    the policy's units, that an action of 1 asks for; the experts' actions are given in the same
+    units. ``observation_norm="symlog"`` shows the agents their features and history through
+    :func:`symlog` (the history the env carries stays the raw recursion)."""
 
-    def __init__(self, scenario: Scenario, aggregation: Aggregation, backend: str, channel: Channel | None):
+    def __init__(
+        self,
+        scenario: Scenario,
+        aggregation: Aggregation,
+        backend: str,
+        channel: Channel | None,
+        action_scale: float | None = None,
+        observation_norm: str = "none",
+    ):
         cfg = scenario.config
         self.scenario, self.aggregation, self.backend, self.channel = scenario, aggregation, backend, channel
+        self.action_scale, self.observation_norm = action_scale, observation_norm
         self.n_agents = cfg.n_agents
         self.radius = cfg.radius
         self.rho = cfg.radius if cfg.rho is None else cfg.rho
@@ -86,13 +103,22 @@ class FlockDynamics:
         if K > 1:
             shifted = aggregate(terms.received, terms.degree, self.aggregation.shift)
             slots.append(shifted.unflatten(-1, (K - 1, N_FEATURES)))
+        local_action = terms.local_action
+        if self.action_scale is not None:  # the experts speak the policy's (scaled) units
+            global_action, local_action = global_action / self.action_scale, local_action / self.action_scale
         observed = {
             "observation": terms.features,
             "history": torch.cat(slots, -2),
             "expert_action": global_action,
-            "local_expert_action": terms.local_action,
+            "local_expert_action": local_action,
         }
         return observed, updates
+
+    def present(self, observed: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The observations as the agents are shown them (``observation_norm``)."""
+        if self.observation_norm == "symlog":
+            return {**observed, "observation": symlog(observed["observation"]), "history": symlog(observed["history"])}
+        return observed
 
     def transition(
         self, state: dict[str, Tensor], action: Tensor, dt: Tensor, key: Tensor | None, step: Tensor
@@ -100,11 +126,13 @@ class FlockDynamics:
         """One step as a pure function of tensors (compiled on request).
 
         ``state`` holds the carried per-agent entries, ``step`` ``[B]`` counts the steps before
-        this one. Returns the new carried entries, the new observations (sharing tensors with
-        them) and whether the action and the new state are finite.
+        this one. Returns the new carried entries, the new observations (the history, unless
+        shown through ``observation_norm``, is the carried tensor: the env copies what it hands
+        out) and whether the action and the new state are finite.
         """
         s = self.scenario
-        command = (action * s.command_scale).clamp(-s.config.u_max, s.config.u_max)
+        scale = s.command_scale if self.action_scale is None else self.action_scale * s.command_scale
+        command = (action * scale).clamp(-s.config.u_max, s.config.u_max)
         radio_obeys = None if self.channel is None else self.channel.obeys(state["fails"], step)
         for obeys in (s.obeys_commands(state), radio_obeys):
             if obeys is not None:  # leaders, crashed agents: their commands do nothing
@@ -114,6 +142,7 @@ class FlockDynamics:
         observed, updates = self.observe(carried, step + 1, key)
         carried |= updates
         carried["history"] = observed["history"]
+        observed = self.present(observed)
         cost = velocity_variance(carried["velocity"])
         observed["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
         finite = torch.isfinite(action).all() & torch.isfinite(cost).all()

@@ -2,11 +2,14 @@
 
 The env is stateless in TorchRL's sense (like ``torchrl.envs.PendulumEnv`` or the Brax envs):
 what it carries from step to step lives under ``"state"``, declared in ``state_spec``, and
-``_step`` reads it back from the input tensordict. The observations are separate entries under
-the agent group ``"agents"`` (batch ``[B, N]``): the state as the agents see it (position,
-velocity, any scenario state), the features x_i, the causal aggregation history z_i
-(``[B, N, K, 6]``, slot 0 = x_i) and both experts' actions. Transforms may rewrite or drop
-observations freely; the dynamics only ever read ``"state"`` and the action.
+``_step`` reads it back from the input tensordict; a step is a pure function of that state and
+the action (random step lengths come from a key the state carries, :mod:`flockrl.sim.noise`).
+What an agent may observe is under the agent group ``"agents"`` (batch ``[B, N]``): the features
+x_i and the causal aggregation history z_i (``[B, N, K, 6]``, slot 0 = x_i), beside its action
+and reward. What no agent observes is under ``"privileged"`` (batch ``[B, N]``): the global
+positions and velocities, any scenario state and both experts' actions. Every observation is a
+tensor of its own, shared with nothing the env carries: transforms may rewrite them in place or
+drop them, and the flock's trajectory stays bit for bit what it was.
 docs/design.md gives the whole TensorDict contract.
 """
 
@@ -15,20 +18,22 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from flockrl.errors import BadInput, require
-from flockrl.keys import GROUP, N_FEATURES, Aggregation
+from flockrl.keys import AGENT_OBSERVATIONS, GROUP, N_FEATURES, PRIVILEGED, Aggregation
+from flockrl.options import OBSERVATION_NORMS
 from flockrl.sim.channel import Channel
 from flockrl.sim.comms import CommsConfig
 from flockrl.sim.diagnose import check_finite, check_observed, check_step
 from flockrl.sim.dynamics import FlockDynamics
 from flockrl.sim.neighbours import resolve_backend
+from flockrl.sim.noise import FlockNoise
 from flockrl.sim.scenario import Scenario, make_scenario
+from flockrl.sim.specs import make_specs
 
-#: What the agents observe of the state, besides the scenario's own state.
-OBSERVED = ("position", "velocity", "observation", "history", "expert_action", "local_expert_action")
+#: The experts' actions, computed at every state (privileged: no agent observes them).
+EXPERT_ENTRIES = ("expert_action", "local_expert_action")
 
 
 class FlockingEnv(EnvBase):
@@ -46,6 +51,15 @@ class FlockingEnv(EnvBase):
             (``benchmarks/bench_env.py`` measures both). The cell list does not compile.
         comms: the radio between neighbours (:class:`~flockrl.sim.comms.CommsConfig`: loss, delay,
             failures); None is the ideal channel.
+        action_scale: None (the paper's semantics, the default): the action is the command in
+            the policy's units, bounded by ``u_max / l``. A number s: the action spec is [-1, 1]
+            and an action a asks for the command s a (then scaled by l and saturated at u_max as
+            always); the experts' actions come in the same units (they exceed 1 where s is less
+            than ``u_max / l``). ``scenario.action_limit`` maps [-1, 1] onto the whole range.
+        observation_norm: ``"none"`` (the paper's features, the default) or ``"symlog"``: the
+            agents are shown sign(x) log(1 + |x|) of their features and history, bounded by
+            +-89 (the sums of d / s^2 reach 1e8 when agents nearly meet); the history the env
+            carries stays the raw recursion.
         device: where the flocks live. seed: the env's own random stream.
         **scenario_params: with a scenario name, its parameters (``n_agents``, ``radius``,
             ``rho``, ``dt``, ``u_max``, ``max_steps``, ``v_init``, ...; None keeps a default).
@@ -61,6 +75,8 @@ class FlockingEnv(EnvBase):
         aggregation: Aggregation | None = None,
         neighbours: str = "auto",
         comms: CommsConfig | None = None,
+        action_scale: float | None = None,
+        observation_norm: str = "none",
         device: str | torch.device = "cpu",
         seed: int | None = None,
         **scenario_params,
@@ -72,6 +88,15 @@ class FlockingEnv(EnvBase):
         require(isinstance(num_envs, int) and num_envs >= 1, "num_envs", num_envs, "an integer >= 1")
         aggregation = Aggregation() if aggregation is None else aggregation
         require(isinstance(aggregation, Aggregation), "aggregation", aggregation, "a flockrl.keys.Aggregation")
+        require(
+            action_scale is None or (isinstance(action_scale, (int, float)) and 0 < action_scale < float("inf")),
+            "action_scale",
+            action_scale,
+            "None (the paper's units) or a number > 0 (the command an action of 1 asks for)",
+        )
+        require(
+            observation_norm in OBSERVATION_NORMS, "observation_norm", observation_norm, f"one of {OBSERVATION_NORMS}"
+        )
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self.scenario = scenario
         cfg = scenario.config
@@ -82,7 +107,11 @@ class FlockingEnv(EnvBase):
         self.max_steps = cfg.max_steps
         self.backend = resolve_backend(neighbours, cfg.n_agents)
         self.channel = None if comms is None else Channel(comms)
-        self.dynamics = FlockDynamics(scenario, aggregation, self.backend, self.channel)
+        self.action_scale = None if action_scale is None else float(action_scale)
+        self.observation_norm = observation_norm
+        self.dynamics = FlockDynamics(
+            scenario, aggregation, self.backend, self.channel, self.action_scale, observation_norm
+        )
         self.observation_delay = self.dynamics.observation_delay
         self._compiled_transition, self._compile_after = None, 0
         self.transitions = 0  # steps made so far (compile's warm-up counts them)
@@ -90,6 +119,7 @@ class FlockingEnv(EnvBase):
         self.comms_rng = torch.Generator(device=self.device)  # keeps the channel off the env's stream
         self._set_seed(int(torch.randint(0, 2**62, ())) if seed is None else seed)
         self._make_specs()
+        self._shown = None  # the last output of reset() or step(), for render()
 
     # ---------------------------------------------------------------------- compiling
     def compile(self, *, warmup: int | None = None, **kwargs) -> FlockingEnv:
@@ -133,69 +163,26 @@ class FlockingEnv(EnvBase):
         """The one agent group, as TorchRL's multi-agent tools read it."""
         return {GROUP: [f"agent_{i}" for i in range(self.n_agents)]}
 
+    @property
+    def agent_observation_keys(self) -> list[tuple[str, str]]:
+        """What an agent may observe: every observation under ``"agents"`` (what the GNN reads)."""
+        return [(GROUP, name) for name in AGENT_OBSERVATIONS]
+
+    @property
+    def privileged_keys(self) -> list[tuple[str, str]]:
+        """What no agent observes: global positions and velocities, scenario state, the experts."""
+        return [(PRIVILEGED, name) for name in self.observation_spec[PRIVILEGED].keys()]
+
     # ----------------------------------------------------------------------------- specs
     @property
     def packet_size(self) -> int:
         """What an agent broadcasts per step: position, velocity and K - 1 slots of features."""
         return 4 + (self.aggregation.K - 1) * N_FEATURES
 
-    def _carried(self) -> tuple[dict, dict]:
-        """The carried state's entries, per agent and per flock: ``name -> (trailing shape, dtype)``."""
-        K = self.aggregation.K
-        agent = {
-            "position": ((2,), torch.float32),
-            "velocity": ((2,), torch.float32),
-            "history": ((K, N_FEATURES), torch.float32),
-            **self.scenario.extra_state,
-        }
-        flock = {"step": ((1,), torch.int64)}
-        if self.observation_delay is not None:
-            agent["past_states"] = ((self.observation_delay.length, 4), torch.float32)
-        if self.channel is not None:
-            channel_agent, channel_flock = self.channel.state_spec(self.packet_size)
-            agent |= channel_agent
-            flock |= channel_flock
-        return agent, flock
-
     def _make_specs(self) -> None:
-        B, N, K = self.batch_size[0], self.n_agents, self.aggregation.K
-        dev = self.device
-
-        def spec(shape, dtype):
-            if dtype == torch.bool:
-                return Categorical(2, shape, dtype=torch.bool, device=dev)
-            return Unbounded(shape, dtype=dtype, device=dev)
-
-        agent, flock = self._carried()
-        state = Composite(
-            agents=Composite({k: spec((B, N, *tail), dt) for k, (tail, dt) in agent.items()}, shape=(B, N)),
-            **{k: spec((B, *tail), dt) for k, (tail, dt) in flock.items()},
-            shape=(B,),
-        )
-        observed = {
-            "position": spec((B, N, 2), torch.float32),
-            "velocity": spec((B, N, 2), torch.float32),
-            "observation": spec((B, N, N_FEATURES), torch.float32),
-            "history": spec((B, N, K, N_FEATURES), torch.float32),
-            "expert_action": spec((B, N, 2), torch.float32),
-            "local_expert_action": spec((B, N, 2), torch.float32),
-            **{k: spec((B, N, *tail), dt) for k, (tail, dt) in self.scenario.extra_state.items()},
-        }
-        self.observation_spec = Composite(
-            agents=Composite(observed, shape=(B, N)),
-            step_count=spec((B, 1), torch.int64),
-            dt=spec((B, 1), torch.float32),
-            state=state.clone(),
-            shape=(B,),
-        )
-        self.state_spec = Composite(state=state, shape=(B,))
-        limit = self.scenario.action_limit
-        self.action_spec = Composite(
-            agents=Composite(action=Bounded(-limit, limit, (B, N, 2), device=dev), shape=(B, N)), shape=(B,)
-        )
-        self.reward_spec = Composite(agents=Composite(reward=spec((B, N, 1), torch.float32), shape=(B, N)), shape=(B,))
-        done = Categorical(2, (B, 1), dtype=torch.bool, device=dev)
-        self.full_done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(), shape=(B,))
+        specs = make_specs(self)
+        self.observation_spec, self.state_spec = specs["observation"], specs["state"]
+        self.action_spec, self.reward_spec, self.full_done_spec = specs["action"], specs["reward"], specs["done"]
 
     # ------------------------------------------------------------------------- stepping
     def _state_of(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -212,7 +199,8 @@ class FlockingEnv(EnvBase):
         agents = state["agents"]
         carried = {key: agents[key] for key in agents.keys()}
         flock = {key: state[key] for key in state.keys() if key != GROUP}
-        return self._output(*self.transition(carried, flock, tensordict["agents", "action"]))
+        self._shown = self._output(*self.transition(carried, flock, tensordict["agents", "action"]))
+        return self._shown
 
     def transition(
         self, carried: dict[str, Tensor], flock: dict[str, Tensor], action: Tensor
@@ -220,14 +208,16 @@ class FlockingEnv(EnvBase):
         """One step on plain tensors: what :meth:`step` does, without the TensorDicts.
 
         ``carried`` and ``flock`` are the carried state's per-agent and per-flock entries (as
-        under ``("state", "agents")`` and ``"state"``), ``action`` ``[B, N, 2]``. Draws dt from
-        the env's stream, checks that the action and the new state are finite, and returns the
-        new carried entries, the observations (with ``"reward"``), the new per-flock entries,
-        dt and truncated (``[B, 1]``): what :meth:`_output` assembles.
+        under ``("state", "agents")`` and ``"state"``), ``action`` ``[B, N, 2]``. A pure
+        function of them: dt comes from the scenario, random ones from the flock's noise key.
+        Checks that the action and the new state are finite, and returns the new carried
+        entries, the observations (with ``"reward"``; the history may be the carried tensor),
+        the new per-flock entries, dt and truncated (``[B, 1]``): what :meth:`_output` assembles.
         """
-        dt = self.scenario.draw_dt(self.batch_size[0], self.rng, self.device)
-        key = flock["comms_key"].squeeze(-1) if self.channel is not None else None
         step = flock["step"]
+        noise = FlockNoise(flock["noise_key"].squeeze(-1), step.squeeze(-1)) if self.scenario.random_steps else None
+        dt = self.scenario.draw_dt(self.batch_size[0], noise, self.device)
+        key = flock["comms_key"].squeeze(-1) if self.channel is not None else None
         with torch.no_grad():  # one grad mode: a compiled step would recompile on the other
             carried, observed, finite = self._transition_step(carried, action, dt, key, step.squeeze(-1))
         if not finite:
@@ -236,21 +226,39 @@ class FlockingEnv(EnvBase):
         step = step + 1
         return carried, observed, {**flock, "step": step}, dt.unsqueeze(-1), step >= self.max_steps
 
-    def _output(self, carried: dict, observed: dict, flock: dict, dt: Tensor, truncated: Tensor) -> TensorDict:
+    def _output(
+        self, carried: dict, observed: dict, flock: dict, dt: Tensor, truncated: Tensor, fresh: bool = True
+    ) -> TensorDict:
         """The tensordict of one step or reset (or of a stack of them, ``truncated`` ``[*batch, 1]``):
-        observations, carried state, done flags; the observations the state carries are its tensors."""
+        observations, privileged entries, carried state, done flags. ``fresh``: every observation
+        that is a tensor the state carries (position, velocity, the history) is a copy, so that
+        nothing done to an observation reaches the dynamics; a rollout that stacks steps itself
+        and never hands these tensors to anyone's transform may share them (``fresh=False``)."""
         batch = truncated.shape[:-1]
-        observed = observed | {name: carried[name] for name in ("position", "velocity", *self.scenario.extra_state)}
+        seen = {name: observed[name] for name in (*AGENT_OBSERVATIONS, "reward") if name in observed}
+        privileged = {name: observed[name] for name in EXPERT_ENTRIES}
+        privileged |= {name: carried[name] for name in ("position", "velocity", *self.scenario.extra_state)}
+        step_count = flock["step"]
+        if fresh:
+            carried_ids = {id(value) for value in (*carried.values(), *flock.values())}
+
+            def own(value: Tensor) -> Tensor:
+                return value.clone() if id(value) in carried_ids else value
+
+            seen = {name: own(value) for name, value in seen.items()}
+            privileged = {name: own(value) for name, value in privileged.items()}
+            step_count = own(step_count)
         agents_shape, device = (*batch, self.n_agents), self.device
         return TensorDict(
             {
-                GROUP: TensorDict(observed, batch_size=agents_shape, device=device),
+                GROUP: TensorDict(seen, batch_size=agents_shape, device=device),
+                PRIVILEGED: TensorDict(privileged, batch_size=agents_shape, device=device),
                 "state": TensorDict(
                     {GROUP: TensorDict(carried, batch_size=agents_shape, device=device), **flock},
                     batch_size=batch,
                     device=device,
                 ),
-                "step_count": flock["step"],
+                "step_count": step_count,
                 "dt": dt,
                 "done": truncated,
                 "terminated": torch.zeros_like(truncated),
@@ -267,8 +275,9 @@ class FlockingEnv(EnvBase):
         flocks = None if reset is None or reset.all() else reset.reshape(B).nonzero().squeeze(-1)
         n_new = B if flocks is None else flocks.numel()
 
-        if set_state:
-            given = tensordict[GROUP] if flocks is None else tensordict[GROUP][flocks]
+        if set_state:  # from the given privileged entries (an older flockrl's: under "agents")
+            group = PRIVILEGED if PRIVILEGED in tensordict.keys() else GROUP
+            given = tensordict[group] if flocks is None else tensordict[group][flocks]
             carried = {k: given[k] for k in ("position", "velocity", *self.scenario.extra_state)}
         else:
             carried = self.scenario.initial_state(n_new, self.rng, self.device)
@@ -284,6 +293,8 @@ class FlockingEnv(EnvBase):
             carried["past_states"] = self.observation_delay.start(torch.cat([position, velocity], -1))
         step = torch.zeros(n_new, 1, dtype=torch.int64, device=self.device)
         flock, key = {"step": step}, None
+        if self.scenario.random_steps:  # the flock's own noise key: its steps' randomness, carried
+            flock["noise_key"] = torch.randint(0, 2**32, (n_new, 1), generator=self.rng, device=self.device)
         if self.channel is not None:
             scale = self.scenario.command_scale
             seen = carried["past_states"][..., 0, :] if self.observation_delay is not None else None
@@ -297,10 +308,12 @@ class FlockingEnv(EnvBase):
         check_observed(self.scenario, observed, position, "at reset")
         carried |= updates
         carried["history"] = observed["history"]
+        observed = self.dynamics.present(observed)
         new = self._output(
             carried, observed, flock, position.new_zeros(n_new, 1), torch.zeros_like(step, dtype=torch.bool)
         )
         if flocks is None:
+            self._shown = new
             return new
         # Partial reset: TorchRL keeps the entries of the flocks that were not reset.
         out = new.new_zeros(self.batch_size)
@@ -311,3 +324,23 @@ class FlockingEnv(EnvBase):
         if seed is not None:
             self.rng.manual_seed(int(seed))
             self.comms_rng.manual_seed(int(seed) ^ 0x5EED)
+
+    # ---------------------------------------------------------------------------- render
+    def render(self, tensordict: TensorDictBase | None = None, mode: str = "rgb_array", flock: int = 0, **view):
+        """One flock drawn as an image (``mode="rgb_array"``: ``[H, W, 3]`` uint8), as TorchRL's
+        ``PixelRenderTransform`` (``pass_tensordict=True``) and ``VideoRecorder`` take it: the
+        state of ``tensordict`` (any batch shape; its privileged positions and velocities, else
+        its carried state) or else the last state ``reset()`` or ``step()`` returned. ``flock``
+        picks one of the flattened batch; ``view`` sets the figure (``size`` in inches, ``dpi``)."""
+        if mode != "rgb_array":
+            raise BadInput(f"render(mode={mode!r}) is not allowed: FlockingEnv renders mode='rgb_array' only")
+        td = tensordict if tensordict is not None else self._shown
+        if td is None:
+            raise BadInput("render() has nothing to draw yet: reset the env first, or pass a tensordict")
+        from flockrl.sim.view import flock_image  # matplotlib loads only to draw
+
+        group = (PRIVILEGED,) if (PRIVILEGED, "position") in td.keys(True) else ("state", GROUP)
+        position = td.get((*group, "position")).reshape(-1, self.n_agents, 2)[flock]
+        velocity = td.get((*group, "velocity")).reshape(-1, self.n_agents, 2)[flock]
+        title = f"step {int(td.get('step_count').reshape(-1)[flock])}" if "step_count" in td.keys() else ""
+        return flock_image(position, velocity, radius=self.radius, title=title, **view)

@@ -6,7 +6,7 @@ A scenario decides, and only decides:
   the episode length, which every scenario has (:class:`ScenarioConfig`), plus its own;
 * the initial state (:meth:`Scenario.initial_state`);
 * which agents obey commands (:meth:`Scenario.obeys_commands`; leaders, for instance, do not);
-* the dynamics variant: how dt is drawn (:meth:`Scenario.draw_dt`), how commands are scaled
+* the dynamics variant: how dt is drawn (:meth:`Scenario.draw_dt`, from the state's own noise), how commands are scaled
   (:attr:`Scenario.command_scale`, the l of ``u = l * pi(x / l)``) and clipped (``u_max``), the
   vehicle's response (:meth:`Scenario.move`, a point mass by default) and how many steps late
   observations arrive (:attr:`Scenario.observation_delay`).
@@ -29,6 +29,7 @@ from torch import Tensor
 
 from flockrl.errors import BadInput, PluginError, integer, number, require
 from flockrl.sim.flocking import point_mass_step
+from flockrl.sim.noise import FlockNoise
 from flockrl.sim.plugins import available_scenarios, load_plugin, scenario_entry_points
 
 __all__ = [
@@ -95,6 +96,8 @@ class Scenario:
     #: Per-agent state the scenario carries besides position and velocity: name -> (trailing
     #: shape, dtype). It lives under ("agents", name) in the env's tensordicts.
     extra_state: dict[str, tuple[tuple[int, ...], torch.dtype]] = {}
+    #: Whether :meth:`draw_dt` draws random step lengths (the env then carries a noise key per flock).
+    random_steps: bool = False
 
     @property
     def action_limit(self) -> float:
@@ -112,8 +115,13 @@ class Scenario:
         """``position`` and ``velocity`` ``[n_flocks, N, 2]`` plus any :attr:`extra_state`."""
         raise NotImplementedError
 
-    def draw_dt(self, n_flocks: int, generator: torch.Generator, device: torch.device) -> Tensor:
-        """The length of the coming step for each flock, ``[n_flocks]``."""
+    def draw_dt(self, n_flocks: int, noise: FlockNoise | None, device: torch.device) -> Tensor:
+        """The length of the coming step for each flock, ``[n_flocks]``.
+
+        A scenario whose steps are random sets :attr:`random_steps` and draws them from ``noise``
+        (:class:`~flockrl.sim.noise.FlockNoise`: counter-based, from the key each flock carries
+        and the step), so the step stays a pure function of the state; otherwise ``noise`` is None.
+        """
         return torch.full((n_flocks,), self.config.dt, device=device)
 
     def obeys_commands(self, state: Any) -> Tensor | None:
