@@ -31,3 +31,7 @@ LOGGERS = ("none", "csv", "tensorboard", "wandb", "mlflow")
 RECORD_TOPICS = ("all", "training")
 #: What FlockingEnv shows the agents of their features and history (flockrl.sim.env): the raw sums, or symlog.
 OBSERVATION_NORMS = ("none", "symlog")
+#: What each agent of a flock is rewarded (flockrl.sim.env): the flock's reward, or its own share of it.
+REWARDS = ("flock", "agent")
+#: How flockrl-train learns (flockrl.app.training): imitation (DAgger), or PPO with a centralised or per-agent critic.
+ALGORITHMS = ("dagger", "mappo", "ippo")

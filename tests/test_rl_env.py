@@ -12,6 +12,7 @@ from torchrl.envs.utils import check_env_specs
 
 from flockrl.keys import EXPERT_ACTION, HISTORY, Aggregation
 from flockrl.learn.collector import DAggerCollector
+from flockrl.learn.evaluate import measure
 from flockrl.learn.experts import GlobalExpert, LocalExpert
 from flockrl.learn.mixture import BetaSchedule
 from flockrl.learn.policy import AggregationGNN
@@ -144,6 +145,13 @@ def test_the_reward_is_per_agent_the_flocks_and_sums_to_minus_the_cost():
     v = td["next", "privileged", "velocity"]
     variance = ((v - v.mean(-2, keepdim=True)) ** 2).sum(-1).mean(-1)
     torch.testing.assert_close(-reward[..., 0, 0], variance)
+    shares = FlockingEnv(num_envs=3, n_agents=10, max_steps=8, seed=1, reward="agent").rollout(8, LocalExpert())
+    assert torch.equal(shares["next", "privileged", "velocity"], v)  # the same flight, other rewards
+    own = -((v - v.mean(-2, keepdim=True)) ** 2).sum(-1, keepdim=True)
+    torch.testing.assert_close(shares["next", "agents", "reward"], own)  # each agent its own share ...
+    torch.testing.assert_close(shares["next", "agents", "reward"].mean(-2), reward[..., 0, :])  # ... the flock's mean
+    with pytest.raises(ValueError, match="reward='flock'"):
+        measure(FlockingEnv(num_envs=1, n_agents=5, max_steps=2, reward="agent"), LocalExpert(), 2, 0, ())
 
 
 @pytest.mark.parametrize("vehicle", ["quadrotor", "point_mass"])

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 from torch import Tensor
 
+from flockrl.errors import BadInput
 from flockrl.keys import Aggregation
 from flockrl.learn.env_rollout import EnvRollout
 from flockrl.learn.rollout import FlockRollout
@@ -67,7 +68,12 @@ def chunk_steps(n_flocks: int, n_agents: int, K: int, steps: int) -> int:
 def measure(
     env: FlockingEnv, policy, steps: int, seed: int, snapshot_steps=(0, 300), postproc=None
 ) -> ControllerResult:
-    """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed``."""
+    """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed`` (an env whose
+    reward is the flock's: the cost is read from it)."""
+    if getattr(env, "reward_mode", "flock") != "flock":
+        raise BadInput(
+            f"measure() reads the cost from the flock's reward: give an env of reward='flock', not {env.reward_mode!r}"
+        )
     env.set_seed(seed)
     start = time.perf_counter()
     B = env.batch_size[0]

@@ -33,7 +33,9 @@ class FlockDynamics:
     scenario's observation delay. ``action_scale`` (None: the paper's units) is the command, in
     the policy's units, that an action of 1 asks for; the experts' actions are given in the same
     units. ``observation_norm="symlog"`` shows the agents their features and history through
-    :func:`symlog` (the history the env carries stays the raw recursion)."""
+    :func:`symlog` (the history the env carries stays the raw recursion). ``reward``: ``"flock"``
+    gives every agent minus the flock's velocity variance, ``"agent"`` minus its own share of it,
+    ``||v_i - mean v||^2``."""
 
     def __init__(
         self,
@@ -43,10 +45,11 @@ class FlockDynamics:
         channel: Channel | None,
         action_scale: float | None = None,
         observation_norm: str = "none",
+        reward: str = "flock",
     ):
         cfg = scenario.config
         self.scenario, self.aggregation, self.backend, self.channel = scenario, aggregation, backend, channel
-        self.action_scale, self.observation_norm = action_scale, observation_norm
+        self.action_scale, self.observation_norm, self.reward = action_scale, observation_norm, reward
         self.n_agents = cfg.n_agents
         self.radius = cfg.radius
         self.rho = cfg.radius if cfg.rho is None else cfg.rho
@@ -144,7 +147,11 @@ class FlockDynamics:
         carried["history"] = observed["history"]
         observed = self.present(observed)
         cost = velocity_variance(carried["velocity"])
-        observed["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
+        if self.reward == "agent":  # each agent's share: ||v_i - mean v||^2, whose mean over agents is the cost
+            velocity = carried["velocity"]
+            observed["reward"] = -(velocity - velocity.mean(-2, keepdim=True)).square().sum(-1, keepdim=True)
+        else:
+            observed["reward"] = (-cost).reshape(-1, 1, 1).expand(-1, self.n_agents, 1)
         finite = torch.isfinite(action).all() & torch.isfinite(cost).all()
         for name in ("position", "velocity"):
             finite = finite & torch.isfinite(moved[name]).all()

@@ -22,7 +22,7 @@ from torchrl.envs import EnvBase
 
 from flockrl.errors import BadInput, require
 from flockrl.keys import AGENT_OBSERVATIONS, GROUP, N_FEATURES, PRIVILEGED, Aggregation
-from flockrl.options import OBSERVATION_NORMS
+from flockrl.options import OBSERVATION_NORMS, REWARDS
 from flockrl.sim.channel import Channel
 from flockrl.sim.comms import CommsConfig
 from flockrl.sim.diagnose import check_finite, check_observed, check_step
@@ -60,6 +60,11 @@ class FlockingEnv(EnvBase):
             agents are shown sign(x) log(1 + |x|) of their features and history, bounded by
             +-89 (the sums of d / s^2 reach 1e8 when agents nearly meet); the history the env
             carries stays the raw recursion.
+        reward: ``"flock"`` (the default): every agent's reward is the flock's, minus its velocity
+            variance c = (1/N) sum_i ||v_i - mean v||^2 (the paper's cost, step by step: a flock's
+            return is minus its episode cost). ``"agent"``: agent i's is minus its own share,
+            ||v_i - mean v||^2, so the flock's reward is the agents' mean (a credit each agent's
+            own action moves; what the per-agent critics of IPPO learn from).
         device: where the flocks live. seed: the env's own random stream.
         **scenario_params: with a scenario name, its parameters (``n_agents``, ``radius``,
             ``rho``, ``dt``, ``u_max``, ``max_steps``, ``v_init``, ...; None keeps a default).
@@ -77,6 +82,7 @@ class FlockingEnv(EnvBase):
         comms: CommsConfig | None = None,
         action_scale: float | None = None,
         observation_norm: str = "none",
+        reward: str = "flock",
         device: str | torch.device = "cpu",
         seed: int | None = None,
         **scenario_params,
@@ -97,6 +103,7 @@ class FlockingEnv(EnvBase):
         require(
             observation_norm in OBSERVATION_NORMS, "observation_norm", observation_norm, f"one of {OBSERVATION_NORMS}"
         )
+        require(reward in REWARDS, "reward", reward, f"one of {REWARDS}")
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self.scenario = scenario
         cfg = scenario.config
@@ -108,9 +115,9 @@ class FlockingEnv(EnvBase):
         self.backend = resolve_backend(neighbours, cfg.n_agents)
         self.channel = None if comms is None else Channel(comms)
         self.action_scale = None if action_scale is None else float(action_scale)
-        self.observation_norm = observation_norm
+        self.observation_norm, self.reward_mode = observation_norm, reward
         self.dynamics = FlockDynamics(
-            scenario, aggregation, self.backend, self.channel, self.action_scale, observation_norm
+            scenario, aggregation, self.backend, self.channel, self.action_scale, observation_norm, reward
         )
         self.observation_delay = self.dynamics.observation_delay
         self._compiled_transition, self._compile_after = None, 0
