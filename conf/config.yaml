@@ -5,6 +5,7 @@ defaults:
   - AppConfig
   - scenario: random_flock
   - policy: gnn
+  - algorithm: dagger
   - expert: global_expert
   - comms: ideal
   - collector: dagger

@@ -10,7 +10,8 @@ hydra:
   help:
     header: |-
       flockrl-train: trains a decentralized flocking controller (the aggregation GNN) by DAgger, or
-      from an archive (collector=offline), then evaluates it against the experts.
+      from an archive (collector=offline), or by PPO (algorithm=ippo or algorithm=mappo), then
+      evaluates it against the experts.
 
       Usage: flockrl-train [group=option ...] [key=value ...]    one run, under outputs/runs/
              flockrl-train -m key=a,b [...]                      a sweep, under outputs/multirun/

@@ -35,3 +35,5 @@ OBSERVATION_NORMS = ("none", "symlog")
 REWARDS = ("flock", "agent")
 #: How flockrl-train learns (flockrl.app.training): imitation (DAgger), or PPO with a centralised or per-agent critic.
 ALGORITHMS = ("dagger", "mappo", "ippo")
+#: What a PPO critic reads (flockrl.learn.ppo): the agent's own history, or with its privileged place in the flock.
+CRITICS = ("local", "global")

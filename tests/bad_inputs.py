@@ -122,6 +122,27 @@ OPTIONS = [
     Option("collector.backend", ["ray", "threads", "''", "1"], ["direct"]),
     Option("collector.num_workers", COUNTS, ["1", "4"]),
     Option("collector.name", ["offline", "foo"], ["dagger"]),
+    # algorithm=ippo|mappo (PPO)
+    Option("algorithm.critic", ["oracle", "''", "1"], ["local", "global"], extra=["algorithm=mappo"]),
+    Option("algorithm.reward", ["team", "''"], ["agent", "flock"], extra=["algorithm=ippo"]),
+    Option(
+        "algorithm.centralised",
+        ["abc", "2", "true"],
+        ["false"],
+        extra=["algorithm=ippo"],
+    ),
+    Option("algorithm.gamma", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0", "0.99"], extra=["algorithm=ippo"]),
+    Option("algorithm.lmbda", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0.95"], extra=["algorithm=ippo"]),
+    Option("algorithm.clip_epsilon", ["0", "-1", "1.5", *NON_FINITE, "abc"], ["0.1"], extra=["algorithm=ippo"]),
+    Option("algorithm.epochs", COUNTS, ["1", "3"], extra=["algorithm=ippo"]),
+    Option("algorithm.minibatch_frames", COUNTS, ["1", "400"], extra=["algorithm=mappo"]),
+    Option("algorithm.lr", ["0", "-1", "2", *NON_FINITE, "abc"], ["1e-3"], extra=["algorithm=ippo"]),
+    Option("algorithm.action_unit", POSITIVE, ["1", "10"], extra=["algorithm=ippo"]),
+    Option("algorithm.init_sigma", POSITIVE, ["0.5"], extra=["algorithm=ippo"]),
+    Option("algorithm.critic_hidden", ["[]", "[0]", "abc"], ["[8]"], extra=["algorithm=ippo"]),
+    Option("algorithm.critic_activation", ["sigmoid", "''"], ["relu"], extra=["algorithm=ippo"]),
+    Option("algorithm.name", ["dagger", "foo"], ["ippo"], extra=["algorithm=ippo"]),
+    Option("collector.backend", ["process"], [], extra=["algorithm=ippo"]),
     # collector=offline: from the archive of a tiny recorded run ({archive})
     Option("collector.epochs", COUNTS, ["1", "2"], extra=["collector=offline", "archive={archive}"]),
     Option(
@@ -184,6 +205,7 @@ OPTIONS = [
     _scenario("quadrotor_lite", "v_init", SPEEDS, ["0", "3"]),
     # groups, unknown keys and options of the other app
     Option("policy", ["foo"], ["gnn"]),
+    Option("algorithm", ["foo", "sac"], ["dagger", "ippo", "mappo"]),
     Option("scenario", ["foo"], ["random_flock", "leaders", "grid_radial", "quadrotor_lite"], names=("scenario/foo",)),
     Option("comms", ["foo"], ["ideal", "lossy", "bursty", "delayed"]),
     Option("record", ["foo"], ["all", "sweep", "off"]),
@@ -196,6 +218,7 @@ OPTIONS = [
     Option("trainer.foo", ["1"], []),
     Option("trainer.lr", ["0.01"], [], app="flockrl-eval", extra=["policy=local_expert"]),
     Option("collector", ["offline"], [], app="flockrl-eval", extra=["policy=local_expert"]),
+    Option("algorithm", ["ippo"], [], app="flockrl-eval", extra=["policy=local_expert"]),
     Option("policy", ["gnn"], [], app="flockrl-eval", names=("checkpoint",)),
     Option("checkpoint", ["/tmp/flockrl-no-such.pt", "''"], [], app="flockrl-eval"),
     Option("policy", [], ["local_expert", "global_expert"], app="flockrl-eval"),

@@ -36,10 +36,10 @@ from flockrl.errors import BadInput
 ConfigStore.__deepcopy__ = lambda self, memo: self
 
 #: Options only the other app reads: set for this one, they would be silently ignored.
-OTHER_APP = {"train": ("checkpoint",), "evaluate": ("trainer", "collector", "archive")}
+OTHER_APP = {"train": ("checkpoint",), "evaluate": ("trainer", "collector", "archive", "algorithm")}
 APP_NAMES = {"train": "flockrl-train", "evaluate": "flockrl-eval"}
 #: The groups whose option names itself (``name``): it must be the option chosen.
-NAMED_GROUPS = ("scenario", "policy", "expert", "comms", "collector", "record", "logger")
+NAMED_GROUPS = ("scenario", "policy", "algorithm", "expert", "comms", "collector", "record", "logger")
 
 
 def check_command_line(cfg: DictConfig, task: str, overrides: list[str], choices: dict) -> None:

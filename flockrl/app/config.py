@@ -27,6 +27,7 @@ from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from flockrl.app.algorithm_groups import DAggerAlgorithmConfig, PPOConfig
 from flockrl.app.groups import (
     MAX_SEED,
     DAggerConfig,
@@ -42,6 +43,7 @@ from flockrl.app.groups import (
     WandbConfig,
 )
 from flockrl.errors import BadInput, check, integer, require
+from flockrl.options import ALGORITHMS
 from flockrl.sim.comms import CommsConfig
 
 
@@ -66,6 +68,7 @@ ADDED_OPTIONS = {
     "trainer.lr_final": 0.0,
     "eval.validation_episodes": 0,
     "eval.validation_seed": 777,
+    "algorithm.name": "dagger",
 }
 
 
@@ -113,6 +116,7 @@ class AppConfig:
 
     scenario: Any = MISSING  # what is simulated: a scenario plugin's config
     policy: Any = MISSING  # train: the learner; eval: the controller under test
+    algorithm: Any = MISSING  # flockrl-train: how the policy learns: dagger (imitation), mappo or ippo (PPO)
     expert: ExpertConfig = MISSING  # the expert DAgger imitates (acts with probability beta, labels every step)
     comms: CommsConfig = MISSING  # the radio between neighbours
     collector: Any = MISSING  # where training data comes from
@@ -167,6 +171,14 @@ class AppConfig:
                 f"a step within the episodes of scenario.max_steps={self.scenario.max_steps}",
             )
         c, t = self.collector, self.trainer
+        require(self.algorithm.name in ALGORITHMS, "algorithm.name", self.algorithm.name, f"one of {ALGORITHMS}")
+        if self.algorithm.name != "dagger":
+            if isinstance(c, OfflineConfig) or c.backend != "direct":
+                what = "collector=offline" if isinstance(c, OfflineConfig) else f"collector.backend={c.backend}"
+                raise BadInput(
+                    f"algorithm={self.algorithm.name} learns on its own flocks in this process: {what} is DAgger's; "
+                    "use collector=dagger with collector.backend=direct (collector.num_envs flocks per round)"
+                )
         if isinstance(c, OfflineConfig):
             if self.archive is None:
                 raise BadInput(
@@ -235,6 +247,8 @@ class Derived:
 #: Every option file's schema, stored by class: ``- /<ClassName>@_here_`` in its defaults.
 SCHEMAS = (
     GNNConfig,
+    DAggerAlgorithmConfig,
+    PPOConfig,
     ExpertConfig,
     CommsConfig,
     DAggerConfig,

@@ -22,7 +22,7 @@ from flockrl.errors import BadInput
 from flockrl.learn.experts import EXPERTS
 
 #: What an evaluation's results do not depend on: a finished one with other values of these is done.
-IGNORES = ("trainer", "collector", "archive", "record", "logger", "env", "device", "threads")
+IGNORES = ("trainer", "collector", "algorithm", "archive", "record", "logger", "env", "device", "threads")
 
 
 def configure(cfg: DictConfig, config_name: str, overrides: list[str], asked_policy: frozenset[str]):

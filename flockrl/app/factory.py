@@ -68,9 +68,11 @@ class Run:
         seed: int | None = None,
         test: bool = False,
         flock_steps: int | None = None,
+        reward: str = "flock",
     ) -> FlockingEnv:
         """A FlockingEnv of the (test) scenario for a controller observing ``aggregation``;
-        ``flock_steps``: what it will run, compiled (``env.compile``) only where that pays."""
+        ``flock_steps``: what it will run, compiled (``env.compile``) only where that pays;
+        ``reward``: the flock's for every agent, or each agent's own share (PPO's ``algorithm.reward``)."""
         env = FlockingEnv(
             self.test_scenario if test else self.scenario,
             num_envs=num_envs,
@@ -80,6 +82,7 @@ class Run:
             comms=self.comms,
             device=self.cfg.device,
             seed=self.cfg.seed if seed is None else seed,
+            reward=reward,
         )
         return env.eager() if flock_steps is not None and flock_steps < COMPILE_PAYS_AFTER else env
 
@@ -117,6 +120,47 @@ class Run:
             ),
             hook=threads.apply,  # the machine's load may change while it updates
         )
+
+    def ppo(self):
+        """algorithm=mappo|ippo: the PPO learner (flockrl.learn.ppo) around a new GNN of ``policy=gnn``'s
+        architecture writing the actor's mean, with the critic ``algorithm.critic`` names."""
+        from flockrl.learn.ppo import LOC, PPOLearner, make_critic
+
+        p, a = self.cfg.policy, self.cfg.algorithm
+        if p.name != "gnn":
+            raise BadInput(f"policy={p.name} has nothing to train: use policy=gnn")
+        gnn = AggregationGNN(
+            K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift, input_norm=p.input_norm, out_key=LOC
+        ).to(self.cfg.device)
+        critic = make_critic(
+            p.K, self.scenario.config.n_agents, a.critic, a.centralised, list(a.critic_hidden), a.critic_activation
+        ).to(self.cfg.device)
+        return PPOLearner(
+            gnn,
+            critic,
+            action_unit=a.action_unit,
+            init_sigma=a.init_sigma,
+            gamma=a.gamma,
+            lmbda=a.lmbda,
+            clip_epsilon=a.clip_epsilon,
+            entropy_coeff=a.entropy_coeff,
+            epochs=a.epochs,
+            minibatch_frames=a.minibatch_frames,
+            lr=a.lr,
+            max_grad_norm=a.max_grad_norm,
+            seed=self.cfg.seed,
+        )
+
+    def policy_collector(self, learner):
+        """algorithm=mappo|ippo: ``collector.num_envs`` flocks of whole episodes per round, sampled
+        from the learner's actor, each agent rewarded as ``algorithm.reward`` says."""
+        from flockrl.learn.onpolicy import PolicyCollector
+
+        c, steps, episodes = self.cfg.collector, self.scenario.config.max_steps, self.cfg.trainer.episodes
+        env = self.env(
+            c.num_envs, learner.gnn.aggregation, flock_steps=episodes * steps, reward=self.cfg.algorithm.reward
+        )
+        return PolicyCollector(env, learner.actor, steps=steps, total_episodes=episodes)
 
     def collector(self, policy: AggregationGNN, archive) -> DAggerCollector | OfflineCollector:
         """Where the training data comes from: DAgger rounds (recorded into ``archive``) or an archive."""

@@ -94,13 +94,15 @@ def from_checkpoint(composed: dict, trained: dict, asked_keys: set[str]) -> dict
 
 def training(config: dict, checkpoint: str | None = None) -> dict:
     """The training protocol of a run's resolved ``config``: what ``results.json`` records under
-    ``training`` (the scenario trained on, its radio and expert, its episodes and its own test)."""
+    ``training`` (the scenario trained on, its radio and expert, how it learned (``algorithm``: dagger, mappo or
+    ippo), its episodes and its own test)."""
     e = config.get("eval", {})
     return {
         "checkpoint": checkpoint,
         "scenario": config.get("scenario"),
         "comms": config.get("comms"),
         "expert": (config.get("expert") or {}).get("name"),
+        "algorithm": (config.get("algorithm") or {}).get("name", "dagger"),
         "episodes": (config.get("trainer") or {}).get("episodes"),
         "test": {k: e.get(k) for k in ("episodes", "seed", "steps", "scenario")},
     }

@@ -192,7 +192,8 @@ def last_checkpoint(out: Path) -> str:
 class TrainingState:
     """A training run's state, as its checkpoints hold it: the ``policy``, ``learner``,
     ``collector`` and ``replay`` log of the run in ``out`` with the resolved ``config``, its
-    clock (the elapsed time survives a resume) and torch's global random stream."""
+    clock (the elapsed time survives a resume) and torch's global random stream. ``policy=None``:
+    the learner holds it (PPO: the actor, and the checkpoint's policy its ``controller()``)."""
 
     def __init__(self, out: Path, config: dict, policy, learner, collector, replay: checkpoint.ReplayLog):
         self.out, self.config = out, config
@@ -210,7 +211,8 @@ class TrainingState:
         kind, now = data["config"]["collector"]["name"], self.config["collector"]["name"]
         if kind != now:
             raise BadInput(f"the checkpoint {source} continues a collector={kind} run, not collector={now}")
-        self.policy.load_state_dict(checkpoint.policy_from(data, source).state_dict())
+        if self.policy is not None:  # else the learner's own state holds the policy (PPO's actor)
+            self.policy.load_state_dict(checkpoint.policy_from(data, source).state_dict())
         self.learner.load_state_dict(data["learner"])
         self.collector.load_state_dict(data["collector"])
         self.replay.load(data["replay"], source, lambda steps: self.learner.add(steps, observe=False))  # seen before
@@ -219,8 +221,9 @@ class TrainingState:
 
     def save(self) -> None:
         """Commit the checkpoint of the run at the collector's episode (see flockrl.app.checkpoint)."""
+        policy = self.learner.controller() if self.policy is None else self.policy
         data = {
-            "policy": {"arch": self.policy.config(), "state_dict": self.policy.state_dict()},
+            "policy": {"arch": policy.config(), "state_dict": policy.state_dict()},
             "config": self.config,
             "episode": self.collector.episodes,
             "learner": self.learner.state_dict(),

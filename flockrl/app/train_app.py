@@ -39,6 +39,10 @@ def main(run: Run) -> dict:
             print(f"flockrl: {out} holds this run complete ({start.episode} episodes, {rundir.RESULTS}): nothing to do")
             return json.loads((out / rundir.RESULTS).read_text())
         try:
+            if run.cfg.algorithm.name != "dagger":
+                from flockrl.app import rl_app
+
+                return rl_app.train(run, start, stop)
             return train(run, start, stop)
         except Stop as stopped:
             where = resume.last_checkpoint(out)

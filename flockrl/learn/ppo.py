@@ -36,12 +36,12 @@ from torchrl.objectives import ClipPPOLoss, ValueEstimators
 from flockrl.errors import require
 from flockrl.keys import ACTION, GROUP, HISTORY, N_FEATURES, POSITION, REWARD, VELOCITY
 from flockrl.learn.policy import ACTIVATION_CLASSES, AggregationGNN
+from flockrl.options import CRITICS
 
 LOC, SCALE = (GROUP, "loc"), (GROUP, "scale")
 LOG_PROB = (GROUP, "action_log_prob")
 VALUE = (GROUP, "state_value")
 CRITIC_INPUT = (GROUP, "critic_input")
-CRITICS = ("local", "global")
 
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
@@ -192,7 +192,7 @@ class PPOLearner:
                 self.optimizer.step()
                 self.optimizer.zero_grad()
                 figures = {k: float(v.detach().mean()) for k, v in losses.items() if v.is_floating_point()}
-                figures |= {"loss": float(total), "grad_norm": float(grad_norm)}
+                figures |= {"loss": float(total.detach()), "grad_norm": float(grad_norm)}
                 for key, value in figures.items():
                     sums[key] = sums.get(key, 0.0) + value
                 steps += 1

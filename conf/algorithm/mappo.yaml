@@ -1,0 +1,24 @@
+# MAPPO: clipped PPO (TorchRL's ClipPPOLoss, GAE) with the aggregation GNN as the actor (what the GNN
+# observes, nothing privileged) and a critic that sees more: per agent, its history and its place in
+# the flock (position and velocity less the flock's means: privileged), each agent rewarded with minus
+# its own share of the velocity variance. centralised=true reward=flock: one MultiAgentMLP(centralised=
+# True) over every agent at once, on the flock's reward (mappo_ippo's MAPPO). collector.num_envs flocks per round.
+defaults:
+  - /PPOConfig@_here_
+  - _self_
+name: mappo
+critic: global
+centralised: false
+reward: agent
+gamma: 0.9
+lmbda: 0.9
+clip_epsilon: 0.2
+entropy_coeff: 0.0
+epochs: 2
+minibatch_frames: 400
+lr: 3e-4
+max_grad_norm: 40.0
+action_unit: 10.0
+init_sigma: 3.0
+critic_hidden: [64, 64]
+critic_activation: tanh

@@ -1,0 +1,94 @@
+"""The schemas of the ``algorithm`` config group: how flockrl-train learns. ``algorithm=dagger``
+(the default, the paper's: imitation of the expert, :class:`DAggerAlgorithmConfig`) or PPO,
+``algorithm=mappo`` or ``algorithm=ippo`` (:class:`PPOConfig`, flockrl.learn.ppo). Types and
+meanings here, values in ``conf/algorithm/*.yaml``; each checks its own fields against
+:mod:`flockrl.options`. Torch-free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from omegaconf import MISSING
+
+from flockrl.errors import check, integer, number
+from flockrl.options import ACTIVATIONS, CRITICS, REWARDS
+
+
+@dataclass
+class DAggerAlgorithmConfig:
+    """algorithm=dagger: DAgger, the paper's: the GNN imitates the expert's action (trainer.* is its
+    learner, collector=dagger or offline its data)."""
+
+    name: str = MISSING
+
+
+@dataclass
+class PPOConfig:
+    """algorithm=mappo|ippo: clipped PPO from TorchRL's parts (ClipPPOLoss, GAE, MultiAgentMLP), the
+    aggregation GNN as the actor, on collector.num_envs flocks per round (trainer.episodes,
+    eval_every, checkpoint_every and seconds as for DAgger; trainer.lr and the replay buffer are
+    DAgger's)."""
+
+    name: str = MISSING
+    critic: str = (
+        MISSING  # local: the agent's own history (IPPO); global: with its privileged place in the flock (MAPPO)
+    )
+    centralised: bool = MISSING  # critic=global: one MultiAgentMLP(centralised=True) over every agent (reward=flock)
+    reward: str = MISSING  # agent: each agent minus its own share of the velocity variance; flock: the flock's
+    gamma: float = MISSING  # discount
+    lmbda: float = MISSING  # GAE's lambda
+    clip_epsilon: float = MISSING
+    entropy_coeff: float = MISSING
+    epochs: int = MISSING  # passes over each round's batch
+    minibatch_frames: int = MISSING  # flock-steps (every agent of a flock at one step) per Adam step
+    lr: float = MISSING  # Adam's step size (actor and critic)
+    max_grad_norm: float = MISSING
+    action_unit: float = MISSING  # the command (policy units) that a GNN output of 1 stands for
+    init_sigma: float = MISSING  # the actor's initial spread (policy units, per axis)
+    critic_hidden: list[int] = MISSING  # the critic's hidden widths
+    critic_activation: str = MISSING
+
+    def __post_init__(self):
+        widths = list(self.critic_hidden)
+        check(
+            "algorithm",
+            [
+                (self.critic in CRITICS, "critic", self.critic, f"one of {CRITICS}"),
+                (isinstance(self.centralised, bool), "centralised", self.centralised, "true or false"),
+                (self.reward in REWARDS, "reward", self.reward, f"one of {REWARDS}"),
+                (number(self.gamma, 0.0, 1.0), "gamma", self.gamma, "a discount in [0, 1]"),
+                (number(self.lmbda, 0.0, 1.0), "lmbda", self.lmbda, "a number in [0, 1]"),
+                (
+                    number(self.clip_epsilon, 0.0, 1.0, above=True),
+                    "clip_epsilon",
+                    self.clip_epsilon,
+                    "a number in (0, 1]",
+                ),
+                (number(self.entropy_coeff, 0.0, 1e3), "entropy_coeff", self.entropy_coeff, "a number in [0, 1000]"),
+                (integer(self.epochs, 1, 10_000), "epochs", self.epochs, "an integer in [1, 10000]"),
+                (integer(self.minibatch_frames, 1), "minibatch_frames", self.minibatch_frames, "an integer >= 1"),
+                (number(self.lr, 0.0, 1.0, above=True), "lr", self.lr, "Adam's step size, a number in (0, 1]"),
+                (number(self.max_grad_norm, 0.0, 1e9, above=True), "max_grad_norm", self.max_grad_norm, "a number > 0"),
+                (
+                    number(self.action_unit, 0.0, 1e6, above=True),
+                    "action_unit",
+                    self.action_unit,
+                    "a number in (0, 1e6]",
+                ),
+                (number(self.init_sigma, 0.0, 1e6, above=True), "init_sigma", self.init_sigma, "a number in (0, 1e6]"),
+                (all(integer(h, 1, 65536) for h in widths) and widths, "critic_hidden", widths, "widths in [1, 65536]"),
+                (
+                    self.critic_activation in ACTIVATIONS,
+                    "critic_activation",
+                    self.critic_activation,
+                    f"one of {ACTIVATIONS}",
+                ),
+                (
+                    not self.centralised or (self.critic == "global" and self.reward == "flock"),
+                    "centralised",
+                    self.centralised,
+                    "false, or true with critic=global and reward=flock (one value per flock: the flock's reward)",
+                ),
+            ],
+        )
