@@ -37,3 +37,13 @@ REWARDS = ("flock", "agent")
 ALGORITHMS = ("dagger", "mappo", "ippo")
 #: What a PPO critic reads (flockrl.learn.ppo): the agent's own history, or with its privileged place in the flock.
 CRITICS = ("local", "global")
+#: How neighbours' messages travel (flockrl.sim.comms, flockrl.flight): their floats' type on the wire.
+MESSAGE_DTYPES = ("float32", "float16")
+#: What flockrl-export writes (flockrl.flight.export): an ONNX model, or one dependency-free C file.
+EXPORT_FORMATS = ("onnx", "c")
+#: How a flight keeps time (flockrl.flight.world): every period waits for every robot, or a wall clock.
+FLIGHT_MODES = ("lockstep", "realtime")
+#: How zenoh sessions join the swarm (flockrl.flight.transport).
+ZENOH_MODES = ("client", "peer", "router")
+#: Where a run is watched live (flockrl.flight.live): nowhere, or foxglove-sdk's WebSocket server.
+VIEWERS = ("none", "foxglove")

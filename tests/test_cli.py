@@ -8,7 +8,7 @@ import textwrap
 
 import pytest
 
-from flockrl.app.cli import _reads_config_only
+from flockrl.app.command_line import reads_config_only
 from tests.cli import run
 
 TINY = [
@@ -98,7 +98,7 @@ def test_help_names_the_app_and_describes_every_option_with_its_value():
     ],
 )
 def test_which_commands_only_read_the_config(argv, config_only):
-    assert _reads_config_only(argv) is config_only
+    assert reads_config_only(argv) is config_only
 
 
 def test_reading_the_config_imports_no_torch(tmp_path):

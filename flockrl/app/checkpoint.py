@@ -216,6 +216,20 @@ def policy_from(data: dict, path) -> AggregationGNN:
     return policy
 
 
+def policy_and_scenario(path: str | Path, scenario: str | None = None, **params):
+    """The trained policy of the checkpoint at ``path`` and the scenario it was trained on (or
+    ``scenario``, by name, with its own defaults), ``params`` changed (``n_agents=10``)."""
+    from flockrl.sim.scenario import make_scenario
+
+    data = load(path)
+    trained = dict((data.get("config") or {}).get("scenario") or {})
+    name = scenario or trained.get("name")
+    if name is None:
+        raise BadInput(f"checkpoint={str(path)!r} records no scenario: give the scenario to fly it in")
+    base = {k: v for k, v in trained.items() if k != "name"} if name == trained.get("name") else {}
+    return policy_from(data, path), make_scenario(name, **(base | params))
+
+
 def _asked(policy_cfg, key: str):
     value = getattr(policy_cfg, key)
     return list(value) if key == "hidden" else value

@@ -1,11 +1,14 @@
-"""The console scripts ``flockrl-train`` and ``flockrl-eval``: Hydra reads the config, the command
-line is checked, a :class:`~flockrl.app.factory.Run` is made from it, and the app runs.
+"""The console scripts ``flockrl-train``, ``flockrl-eval``, ``flockrl-export`` and ``flockrl-fly``:
+Hydra reads the config, the command line is checked, a :class:`~flockrl.app.factory.Run` is
+made from it, and the app runs.
 
     flockrl-train                                # the paper's method at its defaults
     flockrl-train experiment=reference           # the original code's protocol
     flockrl-train -m policy.K=1,2,3,4            # one run per K under outputs/multirun/
     flockrl-eval checkpoint=outputs/runs/.../checkpoint.pt scenario=leaders scenario.v_init=2
     flockrl-eval policy=local_expert scenario.radius=2
+    flockrl-export checkpoint=outputs/runs/... export.format=c  # the per-agent controller, ONNX or C
+    flockrl-fly checkpoint=outputs/runs/... fly.robots=10       # one process per robot over zenoh
 
 Bad input ends an app with a one-line ``flockrl: error: ...`` (or Hydra's message, for a wrong
 type or key) and exit status 2; so does an option of the other app, or one no app has
@@ -16,17 +19,17 @@ of them, taking the scenario plugins' config schemas from their cache (flockrl.a
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 from pathlib import Path
 
 import hydra
-from hydra._internal.utils import get_args_parser
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app.config import unknown_keys
+from flockrl.app.command_line import APPS, check_command_line, reads_config_only
 from flockrl.app.store import register_configs
 from flockrl.errors import BadInput
 
@@ -34,39 +37,6 @@ from flockrl.errors import BadInput
 # node stored there, for each config group it lists (about 85 copies for one --help). The deep
 # copy of a singleton is the singleton itself (what Hydra's upstream fix amounts to).
 ConfigStore.__deepcopy__ = lambda self, memo: self
-
-#: Options only the other app reads: set for this one, they would be silently ignored.
-OTHER_APP = {"train": ("checkpoint",), "evaluate": ("trainer", "collector", "archive", "algorithm")}
-APP_NAMES = {"train": "flockrl-train", "evaluate": "flockrl-eval"}
-#: The groups whose option names itself (``name``): it must be the option chosen.
-NAMED_GROUPS = ("scenario", "policy", "algorithm", "expert", "comms", "collector", "record", "logger")
-
-
-def check_command_line(cfg: DictConfig, task: str, overrides: list[str], choices: dict) -> None:
-    """Refuse keys no schema has, options of the other app and a group's ``name`` other than its option's."""
-    unknown = unknown_keys(cfg)
-    if unknown:
-        key = unknown[0]
-        raise BadInput(
-            f"{key}={OmegaConf.select(cfg, key)!r} is not allowed: there is no option {key} (flockrl-train --help "
-            "lists them)"
-        )
-    for override in overrides:
-        key, _, value = override.partition("=")
-        node = OmegaConf.select(cfg, key, default=None, throw_on_missing=False)
-        if isinstance(node, bool) and value.lower() not in ("true", "false"):  # OmegaConf reads 2 as true
-            raise BadInput(f"{override} is not allowed: expected {key}=true or {key}=false")
-        group = key.split(".", 1)[0].split("@", 1)[0]
-        if group in OTHER_APP[task] and value != "null":
-            other = APP_NAMES["train" if task == "evaluate" else "evaluate"]
-            raise BadInput(f"{override} is not allowed: {key} is an option of {other}, which {APP_NAMES[task]} ignores")
-    for group in NAMED_GROUPS:
-        name, chosen = OmegaConf.select(cfg, f"{group}.name"), choices.get(group)
-        if chosen is not None and name != chosen:
-            raise BadInput(
-                f"{group}.name={name!r} is not allowed: expected the name of the chosen {group} option, {chosen!r} "
-                f"(choose another with {group}=NAME)"
-            )
 
 
 def make_run(cfg: DictConfig, task: str):
@@ -83,25 +53,19 @@ def make_run(cfg: DictConfig, task: str):
     if jobs is not None and jobs < 1:  # joblib's -1: as many jobs as cores
         jobs = os.cpu_count()
     checkpoint = None
-    if task == "evaluate" and cfg.checkpoint is not None and cfg.policy.name == "gnn":
+    if task != "train" and cfg.checkpoint is not None and cfg.policy.name == "gnn":
         cfg, checkpoint = eval_app.configure(cfg, hydra_cfg.job.config_name, overrides, asked)
     return Run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), asked, jobs, checkpoint)
 
 
-def _app(task: str, config_name: str) -> None:
+def _app(task: str) -> None:
     started = []
 
     def main(cfg: DictConfig):
         started.append(task)
         try:
             run = make_run(cfg, task)
-            if task == "train":
-                from flockrl.app import train_app
-
-                return train_app.main(run)
-            from flockrl.app import eval_app
-
-            return eval_app.main(run)
+            return importlib.import_module(f"flockrl.app.{APPS[task][0]}").main(run)
         except BadInput as err:
             print(f"flockrl: error: {err}", file=sys.stderr)
             sys.exit(2)
@@ -117,9 +81,9 @@ def _app(task: str, config_name: str) -> None:
             sys.exit(2)
 
     main.__name__ = task
-    register_configs(cached=_reads_config_only(sys.argv[1:]))
+    register_configs(cached=reads_config_only(sys.argv[1:]))
     try:
-        hydra.main(config_path="pkg://flockrl_conf", config_name=config_name, version_base="1.3")(main)()
+        hydra.main(config_path="pkg://flockrl_conf", config_name=APPS[task][1], version_base="1.3")(main)()
     except SystemExit as stop:
         # Hydra reports a config it cannot compose (a wrong type or key, a bad override) and exits
         # with 1 before any job starts: that is bad input too.
@@ -131,27 +95,21 @@ def _app(task: str, config_name: str) -> None:
         sys.exit(1)
 
 
-def _reads_config_only(argv: list[str]) -> bool:
-    """Whether Hydra only reads the config for these arguments (--help, --hydra-help, --cfg,
-    --info, --shell-completion), as Hydra's own argument parser reads them."""
-
-    def refuse(message: str):
-        raise ValueError(message)
-
-    parser = get_args_parser()
-    parser.error = refuse  # bad arguments: Hydra says so itself, after a full registration
-    try:
-        args, _ = parser.parse_known_args(argv)
-    except ValueError:
-        return False
-    return bool(args.help or args.hydra_help or args.cfg or args.info or args.shell_completion)
-
-
 def flockrl_train() -> None:
     """Console script ``flockrl-train``: DAgger (or offline) training, then the final test."""
-    _app("train", "train")
+    _app("train")
 
 
 def flockrl_eval() -> None:
     """Console script ``flockrl-eval``: a checkpoint or an expert against the baselines."""
-    _app("evaluate", "eval")
+    _app("evaluate")
+
+
+def flockrl_export() -> None:
+    """Console script ``flockrl-export``: a checkpoint's per-agent controller as ONNX or C."""
+    _app("export")
+
+
+def flockrl_fly() -> None:
+    """Console script ``flockrl-fly``: a checkpoint's controller flown by robot processes."""
+    _app("fly")

@@ -13,11 +13,17 @@ from flockrl.app.config import AppConfig
 from flockrl.errors import BadInput, require
 
 
-def setup(cfg: AppConfig, jobs: int | None) -> None:
-    """Check that the machine can run ``cfg``, then set torch's threads and seed."""
+def check(cfg: AppConfig) -> None:
+    """That the machine can run ``cfg``: its device, and the packages its options need."""
     check_device(cfg.device)
     if getattr(cfg.collector, "backend", None) == "ray" and importlib.util.find_spec("ray") is None:
         raise BadInput("collector.backend='ray' needs Ray, which is not installed: pip install 'flockrl[ray]'")
+    if cfg.viewer.name == "foxglove" and importlib.util.find_spec("foxglove") is None:
+        raise BadInput("viewer=foxglove needs foxglove-sdk, which is not installed: pip install 'flockrl[fly]'")
+
+
+def setup(cfg: AppConfig, jobs: int | None) -> None:
+    """Torch's threads (``threads``, or cores / ``jobs`` beside other jobs, or the policy) and seed."""
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     count = cfg.threads
     if count is None and jobs:  # jobs run side by side under a parallel launcher: share the cores

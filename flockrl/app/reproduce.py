@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from flockrl.app.cli import OTHER_APP
+from flockrl.app.command_line import OTHER_APP
 from flockrl.app.report import report
 
 ROOT = Path("outputs/experiments")

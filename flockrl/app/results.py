@@ -11,6 +11,7 @@ controller under test on them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -24,11 +25,11 @@ from flockrl.learn.experts import EXPERTS, Expert
 from flockrl.sim.comms import bytes_per_packet
 
 
-def score(run, name: str, policy, archive=None) -> dict:
+def score(run, name: str, policy, archive=None, view=None) -> dict:
     """The final test of ``run`` (a :class:`~flockrl.app.factory.Run`): ``policy`` (called
     ``name``) and the baselines on the same test flocks; results.json and plots written, the
     table printed. With an ``archive``, every test episode of every controller is recorded
-    (source ``eval/<name>``)."""
+    (source ``eval/<name>``); with a live ``view``, shown."""
     from flockrl.archive import Recorder
 
     e = run.cfg.eval
@@ -39,7 +40,9 @@ def score(run, name: str, policy, archive=None) -> dict:
     steps = run.test_scenario.config.max_steps
     snapshot_steps = tuple(sorted({min(n, steps) for n in e.snapshot_steps}))  # beyond the end: the last step
 
-    def recorder(controller: str) -> Recorder:
+    def recorder(controller: str) -> Recorder | None:
+        if archive is None:
+            return None
         return Recorder(
             archive,
             run.test_scenario,
@@ -59,7 +62,7 @@ def score(run, name: str, policy, archive=None) -> dict:
         steps,
         e.seed,
         snapshot_steps,
-        recorder if archive is not None else None,
+        lambda controller: chained(recorder(controller), view),
         hook=threads.apply,  # the cores the machine has free now, where the policy is on
     )
     for controller, result in outcome.items():
@@ -67,7 +70,7 @@ def score(run, name: str, policy, archive=None) -> dict:
     made = summary(
         outcome,
         policy={"name": name, **policy.aggregation.as_dict()},
-        packet=bytes_per_packet(policy.aggregation.K),
+        packet=bytes_per_packet(policy.aggregation.K, run.cfg.comms.message_dtype),
         validation=_validation(run, name, policy) if e.validation_episodes else None,
         **protocol_of(run),
     )
@@ -185,3 +188,11 @@ def print_table(summary: dict) -> None:
                 f"validation: {name} {r['cost_mean']:.2f} ± {r['cost_std']:.2f} on {validation['episodes']} flocks "
                 f"(eval.validation_seed={validation['seed']})"
             )
+
+
+def chained(*steps):
+    """One collector ``postproc`` of several (None where there is none): each sees the batch in turn."""
+    steps = [step for step in steps if step is not None]
+    if len(steps) < 2:
+        return steps[0] if steps else None
+    return functools.reduce(lambda first, then: lambda batch: then(first(batch)), steps)

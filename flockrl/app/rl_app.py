@@ -12,7 +12,7 @@ spread, the training cost, timings, the quick evaluation's cost), ``checkpoint.p
 deterministic controller as the policy, so flockrl-eval flies it as any GNN; the actor, critic,
 Adam and every random stream as the training state: a stopped run continues bit for bit) and
 ``results.json``. The archive records the final test's episodes (the training's are not
-recorded: they carry no expert label to learn from).
+recorded: they carry no expert label to learn from), and ``viewer=foxglove`` shows it live.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
         rundir.continue_metrics(out, start.episode)
     # The final test's episodes are numbered after the training's, as in a DAgger run's archive.
     archive_context = run.archive(aggregation, first_episode=t.episodes, continuing=start.here)
-    with archive_context as archive, run.tracking() as tracker:
+    with archive_context as archive, run.tracking() as tracker, run.viewer() as view:
         collector = run.policy_collector(learner)
         replay = checkpoint.ReplayLog(out, t.buffer_capacity)  # stays empty: PPO keeps no replay buffer
         state = resume.TrainingState(out, run.config_dict(), None, learner, collector, replay)
@@ -97,7 +97,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
             raise Stop(stop.received)
         train_seconds = state.elapsed
         print(f"trained in {train_seconds:.1f} s; checkpoint: {out / checkpoint.NAME}")
-        summary = results_.score(run, "gnn", learner.controller(), archive)
+        summary = results_.score(run, "gnn", learner.controller(), archive, view)
         loggers.log_evaluation(tracker, summary, step=collector.episodes)
     summary["train_seconds"] = train_seconds
     results_.write(out, summary)

@@ -166,6 +166,15 @@ class ArchiveWriter:
             channels[topic] = self._mcap.register_channel(topic, encoding, sid)
         return channels
 
+    def add_json_topics(self, topics, schema: dict) -> None:
+        """Topics of JSON messages under the JSON ``schema`` (a dict with a ``title``), beyond the
+        archive's own: what a collection adds of its own (a flight's per-robot timing, say)."""
+        sid = self._mcap.register_schema(schema["title"], SchemaEncoding.JSONSchema, schemas.json_schema(schema))
+        for topic in topics:
+            if topic in self._channels:
+                raise BadInput(f"topic {topic!r} is in the archive already")
+            self._channels[topic] = self._mcap.register_channel(topic, MessageEncoding.JSON, sid)
+
     # ----------------------------------------------------------- used by the recorders
     def new_episode(self, steps: int, tick_ns: int, source: str) -> Episode:
         """The next episode's number and its window on the timeline (``steps + 1`` ticks)."""

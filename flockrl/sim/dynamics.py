@@ -12,6 +12,7 @@ from torch import Tensor
 from flockrl.keys import N_FEATURES, Aggregation
 from flockrl.sim.cell_list import NeighbourList
 from flockrl.sim.channel import Channel
+from flockrl.sim.comms import FLOAT16_MAX
 from flockrl.sim.delay import DelayLine
 from flockrl.sim.flocking import aggregate, flock_terms, global_expert_action, velocity_variance
 from flockrl.sim.neighbours import find_pairs
@@ -29,13 +30,14 @@ def symlog(x: Tensor) -> Tensor:
 
 class FlockDynamics:
     """The step of ``scenario``'s flocks for a controller observing ``aggregation``, with pairs
-    found by ``backend`` ("dense" or "cell_list"), the radio ``channel`` (None: ideal) and the
-    scenario's observation delay. ``action_scale`` (None: the paper's units) is the command, in
-    the policy's units, that an action of 1 asks for; the experts' actions are given in the same
-    units. ``observation_norm="symlog"`` shows the agents their features and history through
-    :func:`symlog` (the history the env carries stays the raw recursion). ``reward``: ``"flock"``
-    gives every agent minus the flock's velocity variance, ``"agent"`` minus its own share of it,
-    ``||v_i - mean v||^2``."""
+    found by ``backend`` ("dense" or "cell_list"), the radio ``channel`` (None: ideal), messages
+    whose floats travel as ``message_dtype`` (float16: rounded to it, saturated at its largest
+    finite value) and the scenario's observation delay. ``action_scale`` (None: the paper's units)
+    is the command, in the policy's units, that an action of 1 asks for; the experts' actions are
+    given in the same units. ``observation_norm="symlog"`` shows the agents their features and
+    history through :func:`symlog` (the history the env carries stays the raw recursion).
+    ``reward``: ``"flock"`` gives every agent minus the flock's velocity variance, ``"agent"``
+    minus its own share of it, ``||v_i - mean v||^2``."""
 
     def __init__(
         self,
@@ -46,10 +48,12 @@ class FlockDynamics:
         action_scale: float | None = None,
         observation_norm: str = "none",
         reward: str = "flock",
+        message_dtype: str = "float32",
     ):
         cfg = scenario.config
         self.scenario, self.aggregation, self.backend, self.channel = scenario, aggregation, backend, channel
         self.action_scale, self.observation_norm, self.reward = action_scale, observation_norm, reward
+        self.half_messages = message_dtype == "float16"
         self.n_agents = cfg.n_agents
         self.radius = cfg.radius
         self.rho = cfg.radius if cfg.rho is None else cfg.rho
@@ -75,6 +79,8 @@ class FlockDynamics:
             position, velocity = seen[..., 0:2], seen[..., 2:4]
         position, velocity = position / scale, velocity / scale
         messages = state["history"][..., : K - 1, :].flatten(-2) if K > 1 else None
+        if messages is not None and self.half_messages:  # what a neighbour receives of a float16 message
+            messages = messages.clamp(-FLOAT16_MAX, FLOAT16_MAX).to(torch.float16).to(messages.dtype)
         pairs = find_pairs(position, cutoff, self.backend, self.neighbours)
         if self.channel is None:
             terms = flock_terms(pairs, velocity, radius, rho, u_max, messages)
