@@ -114,11 +114,11 @@ class FlockingEnv(EnvBase):
         self.max_steps = cfg.max_steps
         self.backend = resolve_backend(neighbours, cfg.n_agents)
         self.channel = Channel(comms) if comms is not None and comms.faulty else None  # else: the ideal one
-        message_dtype = "float32" if comms is None else comms.message_dtype
         self.action_scale = None if action_scale is None else float(action_scale)
         self.observation_norm, self.reward_mode = observation_norm, reward
+        dtype = "float32" if comms is None else comms.message_dtype
         self.dynamics = FlockDynamics(
-            scenario, aggregation, self.backend, self.channel, self.action_scale, observation_norm, reward, message_dtype
+            scenario, aggregation, self.backend, self.channel, self.action_scale, observation_norm, reward, dtype
         )
         self.observation_delay = self.dynamics.observation_delay
         self._compiled_transition, self._compile_after = None, 0
