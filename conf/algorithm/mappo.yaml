@@ -14,8 +14,8 @@ gamma: 0.9
 lmbda: 0.9
 clip_epsilon: 0.2
 entropy_coeff: 0.0
-epochs: 2
-minibatch_frames: 400
+epochs: 4
+minibatch_frames: 100
 lr: 3e-4
 max_grad_norm: 40.0
 action_unit: 10.0
