@@ -31,3 +31,18 @@ def test_training_seeds_are_aggregated(tmp_path):
     assert rows[1] == "| 4 | 16 ± 2 [3] | 5 ± 0 [1] | 50 |"
     csv = (tmp_path / "report.csv").read_text().splitlines()
     assert csv[0] == "policy.K,gnn cost,global_expert cost,train s" and len(csv) == 3
+
+
+def test_a_group_left_at_its_default_option_is_named_by_that_option(tmp_path):
+    """A job that chose ``algorithm=mappo`` beside one left at the default: the row says ippo, not the group's dict."""
+    from flockrl.app.report import load_jobs, swept
+
+    for job, (override, name) in enumerate([(["algorithm=mappo"], "mappo"), ([], "ippo")]):
+        d = tmp_path / str(job)
+        (d / ".hydra").mkdir(parents=True)
+        (d / ".hydra" / "overrides.yaml").write_text(json.dumps(override))
+        (d / ".hydra" / "config.yaml").write_text(json.dumps({"algorithm": {"name": name, "epochs": 4}}))
+        (d / "results.json").write_text("{}")
+    jobs = load_jobs(tmp_path)
+    assert swept(jobs) == ["algorithm"]
+    assert sorted(j["params"]["algorithm"] for j in jobs) == ["ippo", "mappo"]

@@ -71,6 +71,8 @@ def _resolved(job_dir: Path, key: str):
         if not isinstance(node, dict) or part not in node:
             return _MISSING
         node = node[part]
+    if isinstance(node, dict) and "name" in node:  # a group left at its default option (algorithm=mappo beside it)
+        return node["name"]
     return node
 
 
