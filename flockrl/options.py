@@ -29,6 +29,14 @@ FAILURES = ("silent", "crash")
 LOGGERS = ("none", "csv", "tensorboard", "wandb", "mlflow")
 #: What the archive records (flockrl.archive): the training data and the Foxglove view, or the training data.
 RECORD_TOPICS = ("all", "training")
+#: What FlockingEnv shows the agents of their features and history (flockrl.sim.env): the raw sums, or symlog.
+OBSERVATION_NORMS = ("none", "symlog")
+#: What each agent of a flock is rewarded (flockrl.sim.env): the flock's reward, or its own share of it.
+REWARDS = ("flock", "agent")
+#: How flockrl-train learns (flockrl.app.training): imitation (DAgger), or PPO with a centralised or per-agent critic.
+ALGORITHMS = ("dagger", "mappo", "ippo")
+#: What a PPO critic reads (flockrl.learn.ppo): the agent's own history, or with its privileged place in the flock.
+CRITICS = ("local", "global")
 #: How neighbours' messages travel (flockrl.sim.comms, flockrl.flight): their floats' type on the wire.
 MESSAGE_DTYPES = ("float32", "float16")
 #: What flockrl-export writes (flockrl.flight.export): an ONNX model, or one dependency-free C file.

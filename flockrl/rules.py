@@ -20,7 +20,9 @@ from flockrl.options import (
     LOSSES,
     LR_SCHEDULES,
     NEIGHBOUR_BACKENDS,
+    OBSERVATION_NORMS,
     RECORD_TOPICS,
+    REWARDS,
     SHIFTS,
 )
 
@@ -86,6 +88,8 @@ HUBER_DELTA = Rule(
     f"a number in (0, {MAX_HUBER_DELTA:g}] (action units; beyond, huber is MSE / 2)",
 )
 BETA_DECAY = Rule(lambda v: number(v, 0.0, 1.0, above=True), "0 < decay <= 1")
+#: The command an action of 1 asks for (None: the paper's units, actions in m/s^2).
+ACTION_SCALE = Rule(lambda v: number(v, 0.0, above=True), "a number > 0 (the command an action of 1 asks for)")
 VIEW_HZ = Rule(lambda v: number(v, 0.0), "a rate >= 0 (0: every step)")
 #: Steps of an episode at which something is looked at (snapshots): each one at most the episode's length.
 STEP_LIST = Rule(_steps, "a list of steps >= 0")
@@ -98,6 +102,8 @@ LOSS = one_of(LOSSES)
 LR_SCHEDULE = one_of(LR_SCHEDULES)
 BACKEND = one_of(COLLECTOR_BACKENDS)
 NEIGHBOURS = one_of(NEIGHBOUR_BACKENDS)
+OBSERVATION_NORM = one_of(OBSERVATION_NORMS)
+REWARD = one_of(REWARDS)
 RECORD_TOPIC = one_of(RECORD_TOPICS)
 
 # ------------------------------------------------------------------- architecture

@@ -241,9 +241,9 @@ def read(function: str = "iter_episodes", **kwargs):
 
     args = {"path": archive()}
     if function == "iter_episodes":
-        return [e["agents", "position"] for e in a.iter_episodes(**(args | kwargs))] or [None]
+        return [e["privileged", "position"] for e in a.iter_episodes(**(args | kwargs))] or [None]
     if function == "read_archive":
-        return a.read_archive(**(args | kwargs))["agents", "position"]
+        return a.read_archive(**(args | kwargs))["privileged", "position"]
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
     buffer = kwargs.pop("buffer", ReplayBuffer(storage=LazyTensorStorage(100)))

@@ -9,6 +9,7 @@ import torch
 
 from flockrl.app import checkpoint as checkpoints
 from flockrl.flight.controller import Inputs
+from flockrl.keys import POSITION, VELOCITY
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.scenario import make_scenario
@@ -44,7 +45,7 @@ def rollout(policy: AggregationGNN, scenario: str, steps: int, seed: int = 0, **
     with torch.no_grad():
         traj = env.rollout(steps, policy, break_when_any_done=False)
     u = (traj["agents", "action"][0] * scen.command_scale).clamp(-scen.config.u_max, scen.config.u_max)
-    return traj["agents", "position"][0].numpy(), traj["agents", "velocity"][0].numpy(), u.numpy()
+    return traj[POSITION][0].numpy(), traj[VELOCITY][0].numpy(), u.numpy()
 
 
 def replay(step, positions, velocities, K: int, M: int, radius: float, messages: bool = True) -> np.ndarray:

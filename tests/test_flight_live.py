@@ -85,7 +85,9 @@ def test_large_flocks_draw_every_kth_agent_and_frames_are_rate_limited():
 def test_as_a_collector_postproc_it_shows_the_newest_step_and_passes_the_batch_on():
     batch = TensorDict(
         {
-            "agents": TensorDict({"position": torch.rand(2, 4, 5, 2), "velocity": torch.rand(2, 4, 5, 2)}, [2, 4, 5]),
+            "privileged": TensorDict(
+                {"position": torch.rand(2, 4, 5, 2), "velocity": torch.rand(2, 4, 5, 2)}, [2, 4, 5]
+            ),
             "step_count": torch.arange(4).expand(2, 4).unsqueeze(-1),
         },
         [2, 4],

@@ -17,8 +17,7 @@ A run directory's checkpoint is ``checkpoint.pt`` and the replay files it names:
 one once every replay file it names is on disk; the old one stays as ``checkpoint.prev.pt``
 with its replay files, and replay files neither needs are removed afterwards. A kill at any
 instant thus leaves the previous checkpoint or the new one, each with all its files: never a
-mixture. A checkpoint is small (the buffer's steps are written once, by the round that added
-them), so one is written after every round by default.
+mixture. A checkpoint is small (a step is written once, by its round): one follows every round.
 
 Every file is read back only once its checksums check (:func:`verified`: the zip records'
 CRC-32s torch writes, and the SHA-256 the checkpoint recorded for each replay file); a damaged
@@ -37,12 +36,12 @@ from tensordict import TensorDict, TensorDictBase
 
 from flockrl import files
 from flockrl.errors import BadInput
+from flockrl.keys import GROUP, PRIVILEGED, upgraded
 from flockrl.learn.policy import AggregationGNN
 
-#: The format this flockrl writes: 5, the first whose files carry checksums (each replay file's
-#: SHA-256, the length and SHA-256 of metrics.jsonl). Nothing else tests the number: a checkpoint
-#: without those entries (formats 3 and 4) is read unverified beyond its zip CRC-32s
-#: (:func:`replay_files`, :func:`flockrl.app.rundir.check_metrics`): renumbering changes this line only.
+#: The format this flockrl writes: 5, with checksums (each replay file's SHA-256, metrics.jsonl's
+#: length and SHA-256) and what an agent may not observe under "privileged". Formats 3 and 4 are
+#: read unverified beyond their zip CRC-32s, their agents' keys moved (``keys.legacy``).
 FORMAT = 5
 #: Formats whose policy this flockrl reads (format 2 checkpoints evaluate, but do not resume).
 READABLE = (2, 3, 4, FORMAT)
@@ -113,8 +112,13 @@ def _plain(steps: TensorDictBase) -> dict:
 
 
 def _steps(data: dict, count: int) -> TensorDict:
-    steps = TensorDict.from_dict(data["steps"], batch_size=[count])
-    for key, size in sorted(data["batch_sizes"].items(), key=lambda item: item[0].count("/")):
+    """Steps as :func:`_plain` wrote them (an older flockrl's label under ``"agents"``: moved to
+    where it lives now, ``"privileged"``)."""
+    steps = TensorDict.from_dict(upgraded(data["steps"]), batch_size=[count])
+    sizes = dict(data["batch_sizes"])
+    if PRIVILEGED in steps.keys() and PRIVILEGED not in sizes and GROUP in sizes:  # the group it came from
+        sizes[PRIVILEGED] = sizes[GROUP]
+    for key, size in sorted(sizes.items(), key=lambda item: item[0].count("/")):
         steps.get(tuple(key.split("/"))).batch_size = torch.Size(size)
     return steps
 

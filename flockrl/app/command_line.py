@@ -19,13 +19,13 @@ APPS = {
     "fly": ("fly_app", "fly"),
 }
 #: The groups whose option names itself (``name``): it must be the option chosen.
-NAMED_GROUPS = ("scenario", "policy", "expert", "comms", "collector", "record", "logger", "viewer")
+NAMED_GROUPS = ("scenario", "policy", "algorithm", "expert", "comms", "collector", "record", "logger", "viewer")
 #: Options only the other apps read: set for this one, they would be silently ignored.
 OTHER_APP = {
     "train": ("checkpoint", "export", "fly"),
-    "evaluate": ("trainer", "collector", "archive", "export", "fly"),
-    "export": ("trainer", "collector", "archive", "fly"),
-    "fly": ("trainer", "collector", "archive", "export"),
+    "evaluate": ("trainer", "collector", "algorithm", "archive", "export", "fly"),
+    "export": ("trainer", "collector", "algorithm", "archive", "fly"),
+    "fly": ("trainer", "collector", "algorithm", "archive", "export"),
 }
 APP_NAMES = {"train": "flockrl-train", "evaluate": "flockrl-eval", "export": "flockrl-export", "fly": "flockrl-fly"}
 

@@ -28,6 +28,7 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from flockrl import rules
+from flockrl.app.algorithm_groups import DAggerAlgorithmConfig, PPOConfig
 from flockrl.app.flight_config import ExportConfig, FlyConfig, ViewerConfig
 from flockrl.app.groups import (
     DAggerConfig,
@@ -42,7 +43,8 @@ from flockrl.app.groups import (
     TrainerConfig,
     WandbConfig,
 )
-from flockrl.errors import BadInput, check, integer
+from flockrl.errors import BadInput, check, integer, require
+from flockrl.options import ALGORITHMS
 from flockrl.sim.comms import CommsConfig
 
 
@@ -67,6 +69,7 @@ ADDED_OPTIONS = {
     "trainer.lr_final": 0.0,
     "eval.validation_episodes": 0,
     "eval.validation_seed": 777,
+    "algorithm.name": "dagger",
     "comms.message_dtype": "float32",
 }
 
@@ -115,6 +118,7 @@ class AppConfig:
 
     scenario: Any = MISSING  # what is simulated: a scenario plugin's config
     policy: Any = MISSING  # train: the learner; eval: the controller under test
+    algorithm: Any = MISSING  # flockrl-train: how the policy learns: dagger (imitation), mappo or ippo (PPO)
     expert: ExpertConfig = MISSING  # the expert DAgger imitates (acts with probability beta, labels every step)
     comms: CommsConfig = MISSING  # the radio between neighbours
     collector: Any = MISSING  # where training data comes from
@@ -181,6 +185,14 @@ class AppConfig:
                 f"eval.baselines=[{name}] to compare the two on the checkpoint's protocol"
             )
         c, t = self.collector, self.trainer
+        require(self.algorithm.name in ALGORITHMS, "algorithm.name", self.algorithm.name, f"one of {ALGORITHMS}")
+        if self.algorithm.name != "dagger":
+            if isinstance(c, OfflineConfig) or c.backend != "direct":
+                what = "collector=offline" if isinstance(c, OfflineConfig) else f"collector.backend={c.backend}"
+                raise BadInput(
+                    f"algorithm={self.algorithm.name} learns on its own flocks in this process: {what} is DAgger's; "
+                    "use collector=dagger with collector.backend=direct (collector.num_envs flocks per round)"
+                )
         if isinstance(c, OfflineConfig):
             if self.archive is None:
                 raise BadInput(
@@ -251,6 +263,8 @@ class Derived:
 #: Every option file's schema, stored by class: ``- /<ClassName>@_here_`` in its defaults.
 SCHEMAS = (
     GNNConfig,
+    DAggerAlgorithmConfig,
+    PPOConfig,
     ExpertConfig,
     CommsConfig,
     DAggerConfig,

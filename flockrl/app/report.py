@@ -5,19 +5,18 @@
 
 Every job directory holds ``results.json`` and Hydra's ``.hydra/overrides.yaml``. The parameters
 that differ between jobs are the sweep; the figure puts one of them on the x axis (``--x``, by
-default the swept parameter other than policy.K with the most values) and draws one line per
-controller: the learned policy once per value of the other swept parameters (GNN K = 1, 2, ...)
-and each expert once (experts do not depend on the policy's parameters; jobs that share an x
-value evaluated them on the same flocks, so their means are averaged).
+default the swept parameter other than policy.K with the most values), one line per controller:
+the learned policy per value of the other swept parameters (GNN K = 1, 2, ...), each expert once
+(jobs that share an x value evaluated the experts on the same flocks: their means are averaged).
 
 Training seeds are a sweep axis like any other (``flockrl-train -m seed=0,1,2 policy.K=3,4``):
 jobs that differ only in ``seed`` are one setting, and every cell gives the mean ± std across
 the trainings, with the spread over test flocks beside it in brackets. Runs evaluated on
 validation flocks as well (``eval.validation_episodes``) get a validation column.
 
-The table is of one protocol: its first line states it as the runs' results.json record it
-(test flocks, eval seed, episode length, scenario, N, R, radio, the episode length trained on),
-and a directory whose runs differ in anything of it but what the sweep varies is refused.
+The table is of one protocol: its first line states it as the runs' results.json record it (test
+flocks, eval seed, episode length, scenario, N, R, radio, the episode length trained on); runs
+that differ in anything of it but what the sweep varies are refused.
 """
 
 from __future__ import annotations
@@ -73,6 +72,8 @@ def _resolved(job_dir: Path, key: str):
         if not isinstance(node, dict) or part not in node:
             return _MISSING
         node = node[part]
+    if isinstance(node, dict) and "name" in node:  # a group left at its default option (algorithm=mappo beside it)
+        return node["name"]
     return node
 
 
@@ -102,10 +103,9 @@ def protocol_fields(results: dict) -> dict:
     for part in ("scenario", "comms"):
         fields |= flatten(results.get(part) or {}, f"{part}.")
     trained = (results.get("training") or {}).get("scenario") or {}
-    fields |= {f"training.scenario.{k}": v for k, v in trained.items()}
     validation = results.get("validation") or {}
     fields |= {f"validation.{k}": validation[k] for k in ("episodes", "seed", "steps") if k in validation}
-    return fields
+    return fields | {f"training.scenario.{k}": v for k, v in trained.items()}
 
 
 def check_one_protocol(jobs: list[dict], keys: list[str], root: Path) -> dict:

@@ -20,6 +20,7 @@ import torch
 from flockrl.app import checkpoint, rundir
 from flockrl.app.config import differences, listing
 from flockrl.errors import BadInput
+from flockrl.keys import upgraded
 
 #: Config keys (and groups of keys) a continued training run may change: from the resumed
 #: episode on, they take their new values. Every other key must be the run's.
@@ -165,11 +166,16 @@ def _resumable(given, data: dict, option: str) -> dict:
         )
     if data["flockrl_checkpoint"] == 3 and "source" not in data["collector"]:
         data["collector"] = _collector_state_of_format_3(data["collector"])
+    if data["flockrl_checkpoint"] < 5 and "source" in data["collector"]:  # before the privileged group
+        source = data["collector"]["source"]
+        for local in source.get("workers", [source]):
+            local["rollout"]["carrier"] = upgraded(local["rollout"]["carrier"])
     return data
 
 
 #: Checkpoint formats a run continues from (format 3: its collector's state is converted; format 4:
-#: its replay files carry no SHA-256, their CRC-32s are checked).
+#: its agents' keys are moved under "privileged", its replay files carry no SHA-256, their CRC-32s
+#: are checked).
 RESUMABLE = (3, 4, checkpoint.FORMAT)
 
 
@@ -204,7 +210,8 @@ def last_checkpoint(out: Path) -> str:
 class TrainingState:
     """A training run's state, as its checkpoints hold it: the ``policy``, ``learner``,
     ``collector`` and ``replay`` log of the run in ``out`` with the resolved ``config``, its
-    clock (the elapsed time survives a resume) and torch's global random stream."""
+    clock (the elapsed time survives a resume) and torch's global random stream. ``policy=None``:
+    the learner holds it (PPO: the actor, and the checkpoint's policy its ``controller()``)."""
 
     def __init__(self, out: Path, config: dict, policy, learner, collector, replay: checkpoint.ReplayLog):
         self.out, self.config = out, config
@@ -222,7 +229,8 @@ class TrainingState:
         kind, now = data["config"]["collector"]["name"], self.config["collector"]["name"]
         if kind != now:
             raise BadInput(f"the checkpoint {source} continues a collector={kind} run, not collector={now}")
-        self.policy.load_state_dict(checkpoint.policy_from(data, source).state_dict())
+        if self.policy is not None:  # else the learner's own state holds the policy (PPO's actor)
+            self.policy.load_state_dict(checkpoint.policy_from(data, source).state_dict())
         self.learner.load_state_dict(data["learner"])
         self.collector.load_state_dict(data["collector"])
         self.replay.load(data["replay"], source, lambda steps: self.learner.add(steps, observe=False))  # seen before
@@ -231,8 +239,9 @@ class TrainingState:
 
     def save(self) -> None:
         """Commit the checkpoint of the run at the collector's episode (see flockrl.app.checkpoint)."""
+        policy = self.learner.controller() if self.policy is None else self.policy
         data = {
-            "policy": {"arch": self.policy.config(), "state_dict": self.policy.state_dict()},
+            "policy": {"arch": policy.config(), "state_dict": policy.state_dict()},
             "config": self.config,
             "episode": self.collector.episodes,
             "learner": self.learner.state_dict(),

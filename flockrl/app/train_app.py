@@ -40,6 +40,10 @@ def main(run: Run) -> dict:
             print(f"flockrl: {out} holds this run complete ({start.episode} episodes, {rundir.RESULTS}): nothing to do")
             return rundir.read_results(out)
         try:
+            if run.cfg.algorithm.name != "dagger":
+                from flockrl.app import rl_app
+
+                return rl_app.train(run, start, stop)
             return train(run, start, stop)
         except Stop as stopped:
             where = resume.last_checkpoint(out)

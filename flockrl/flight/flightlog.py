@@ -26,7 +26,7 @@ from flockrl.archive.recorder import Recorder
 from flockrl.archive.writer import ArchiveWriter
 from flockrl.flight import wire
 from flockrl.flight.fleet import percentiles
-from flockrl.keys import EXPERT_ACTION, Aggregation
+from flockrl.keys import EXPERT_ACTION, POSITION, Aggregation
 from flockrl.sim.comms import CommsConfig
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.scenario import Scenario
@@ -75,16 +75,16 @@ class FlightRecord:
     def step(self, period: int, observed: dict, action: torch.Tensor, after: dict, dt: torch.Tensor, done: bool):
         """Period ``period``: the observations before it (``observed``: the env's agent entries), the
         applied ``action`` (policy units, ``[1, N, 2]``), and what the env returned after it."""
-        agents = {
-            k: observed[k] for k in ("position", "velocity", "history", "expert_action", *self.scenario.extra_state)
-        }
+        privileged = {k: observed[k] for k in ("position", "velocity", "expert_action", *self.scenario.extra_state)}
         flag = torch.tensor([[done]])
+        n = action.shape[1]
         batch = TensorDict(
             {
-                "agents": TensorDict({**agents, "action": action}, batch_size=[1, action.shape[1]]),
+                "agents": TensorDict({"history": observed["history"], "action": action}, batch_size=[1, n]),
+                "privileged": TensorDict(privileged, batch_size=[1, n]),
                 "step_count": torch.tensor([[period]]),
                 "next": {
-                    "agents": TensorDict({"reward": after["reward"]}, batch_size=[1, action.shape[1]]),
+                    "agents": TensorDict({"reward": after["reward"]}, batch_size=[1, n]),
                     "done": flag,
                     "terminated": torch.zeros_like(flag),
                     "truncated": flag,
@@ -169,7 +169,7 @@ def batched_flight(scenario, policy, seed: int, steps: int, message_dtype: str =
     with torch.no_grad():
         traj = env.rollout(steps, policy, break_when_any_done=False)
     cost = float(-traj["next", "agents", "reward"][0, :, 0, 0].double().sum())
-    position = traj["agents", "position"][0]
+    position = traj[POSITION][0]
     near = (torch.cdist(position, position) < scenario.config.radius).sum(-1) - 1
     return cost, position[0], int(near.max())
 

@@ -48,6 +48,7 @@ from flockrl.flight.flightlog import FlightRecord, FlightStats, batched_flight, 
 from flockrl.flight.manifest import model_path
 from flockrl.flight.manifest import read as read_manifest
 from flockrl.flight.plan import check_flight
+from flockrl.keys import POSITION
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.flocking import velocity_variance
@@ -107,10 +108,10 @@ def fly(
 
     env = FlockingEnv(scen, aggregation=policy.aggregation, seed=seed)
     td = env.reset()
-    assert torch.equal(td["agents", "position"][0], batched_start), "the flight's initial flock is the batched one's"
+    assert torch.equal(td[POSITION][0], batched_start), "the flight's initial flock is the batched one's"
     carried = {k: td["state", "agents", k] for k in td["state", "agents"].keys()}
     flock = {k: td["state", k] for k in td["state"].keys() if k != "agents"}
-    observed = {k: td["agents", k] for k in td["agents"].keys()}
+    observed = {k: td[group, k] for group in ("agents", "privileged") for k in td[group].keys()}
     seen = deque(maxlen=scen.observation_delay + 1)  # the true states the robots' sensing lags behind
 
     listen = listen or [free_endpoint()]

@@ -76,8 +76,9 @@ def _checked_steps(steps, snapshot_steps) -> tuple[int, ...]:
 
 
 def measure(env: FlockingEnv, policy, steps: int, seed: int, snapshot_steps=None, postproc=None) -> ControllerResult:
-    """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed``, with
-    the positions and velocities of episode 0 at ``snapshot_steps`` (None: the first and last)."""
+    """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed`` (an env whose
+    reward is the flock's: the cost is read from it), with the positions and velocities of episode 0
+    at ``snapshot_steps`` (None: the first and last)."""
     check(
         "",
         [
@@ -88,6 +89,10 @@ def measure(env: FlockingEnv, policy, steps: int, seed: int, snapshot_steps=None
         ],
     )
     snapshot_steps = _checked_steps(steps, snapshot_steps)
+    if env.reward_mode != "flock":
+        raise BadInput(
+            f"measure() reads the cost from the flock's reward: give an env of reward='flock', not {env.reward_mode!r}"
+        )
     env.set_seed(seed)
     start = time.perf_counter()
     B = env.batch_size[0]
