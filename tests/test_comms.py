@@ -211,3 +211,15 @@ def test_float16_messages_are_what_a_neighbour_receives():
     assert float((h32[:, 0, :, 1:] - h16[:, 0, :, 1:]).abs().max()) <= 2**-11 * float(largest)
     assert bytes_per_packet(3, "float16") == 16 + 24 and bytes_per_packet(3) == 16 + 48
 
+
+def test_a_compiled_env_rounds_float16_messages_as_the_eager_one():
+    """torch.compile fuses the step's kernels, and inductor keeps a fused kernel's intermediates in
+    float32 unless told to emulate the casts: a compiled env must round the messages all the same."""
+    comms = CommsConfig(message_dtype="float16")
+    _, eager = rollout(comms, steps=6, num_envs=2, n_agents=8)
+    compiled = FlockingEnv(comms=comms, num_envs=2, n_agents=8, max_steps=100, seed=4, v_init=3.0).compile()
+    fused = compiled.rollout(6, LocalExpert())
+    h_eager, h_fused = eager["next", "agents", "history"], fused["next", "agents", "history"]
+    _, full = rollout(CommsConfig(), steps=6, num_envs=2, n_agents=8)
+    rounding = float((full["next", "agents", "history"] - h_eager).abs().max())
+    assert rounding > 0 and float((h_fused - h_eager).abs().max()) < rounding / 100

@@ -152,6 +152,8 @@ class FlockingEnv(EnvBase):
             # One graph per (B, N, K): a sweep builds a few envs per job (training, quick and full
             # evaluation), more than dynamo's default of 8 graphs per function before it gives up.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+            if self.dynamics.half_messages:  # else inductor keeps a fused kernel's float16 rounding in float32
+                kwargs["options"] = {"emulate_precision_casts": True, **kwargs.get("options", {})}
             self._compiled_transition = torch.compile(self.dynamics.transition, dynamic=False, **kwargs)
             self._compile_after = self.transitions + (warmup or 0)
         return self
