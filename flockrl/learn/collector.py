@@ -29,7 +29,7 @@ from flockrl.errors import BadInput, check
 from flockrl.keys import TRAJ_IDS
 from flockrl.learn.env_rollout import EnvRollout
 from flockrl.learn.mixture import BetaSchedule, MixturePolicy
-from flockrl.learn.rollout import FlockRollout
+from flockrl.learn.rollout import FlockRollout, episodes_begun
 from flockrl.learn.workers import WorkerPool
 
 
@@ -239,14 +239,9 @@ class DAggerCollector(BaseCollector):
         if self.total_episodes is not None and self._episodes >= self.total_episodes:
             raise StopIteration
         batch = self.source.collect(TensorDict.from_module(self.learner) if self.remote else None)
-        self._count_episodes(batch.get(TRAJ_IDS))
+        begun, self._trajectories = episodes_begun(self._trajectories, batch.get(TRAJ_IDS))
+        self._episodes += begun
         return batch if self.postproc is None else self.postproc(batch)
-
-    def _count_episodes(self, trajectories: torch.Tensor) -> None:
-        trajectories = trajectories.reshape(-1, trajectories.shape[-1])  # [envs, T], any batch shape
-        previous = torch.cat([self._trajectories.unsqueeze(-1), trajectories[:, :-1]], -1)
-        self._episodes += int((trajectories != previous).sum())
-        self._trajectories = trajectories[:, -1].clone()
 
     def __len__(self) -> int:
         raise TypeError(

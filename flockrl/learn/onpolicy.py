@@ -26,7 +26,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from flockrl.errors import BadInput, require
 from flockrl.keys import TRAJ_IDS
 from flockrl.learn.env_rollout import EnvRollout
-from flockrl.learn.rollout import FlockRollout
+from flockrl.learn.rollout import FlockRollout, episodes_begun
 
 
 class PolicyCollector(BaseCollector):
@@ -87,10 +87,8 @@ class PolicyCollector(BaseCollector):
             raise StopIteration
         with set_exploration_type(self.exploration_type):
             batch = self.rollout.collect(self.steps)
-        trajectories = batch.get(TRAJ_IDS).reshape(-1, self.steps)
-        previous = torch.cat([self._trajectories.unsqueeze(-1), trajectories[:, :-1]], -1)
-        self._episodes += int((trajectories != previous).sum())
-        self._trajectories = trajectories[:, -1].clone()
+        begun, self._trajectories = episodes_begun(self._trajectories, batch.get(TRAJ_IDS))
+        self._episodes += begun
         return batch if self.postproc is None else self.postproc(batch)
 
     def __len__(self) -> int:

@@ -213,3 +213,12 @@ class _Stacker:
 
     def entries(self, dicts: list[dict]) -> dict[str, torch.Tensor]:
         return {key: self([d[key] for d in dicts]) for key in dicts[0]}
+
+
+def episodes_begun(last: torch.Tensor, trajectories: torch.Tensor) -> tuple[int, torch.Tensor]:
+    """The episodes a batch begins, from its trajectory ids (``[..., T]``, any batch shape: a row's id
+    that differs from the step before begins one), given each row's ``last`` id before the batch;
+    returns their number and each row's last id now (what the collectors count ``episodes`` by)."""
+    trajectories = trajectories.reshape(-1, trajectories.shape[-1])
+    previous = torch.cat([last.unsqueeze(-1), trajectories[:, :-1]], -1)
+    return int((trajectories != previous).sum()), trajectories[:, -1].clone()
