@@ -12,11 +12,13 @@ count.
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import torch
 
+from flockrl import files
 from flockrl.app import checkpoint, rundir
 from flockrl.app.config import differences, listing
 from flockrl.errors import BadInput
@@ -251,3 +253,15 @@ class TrainingState:
             "metrics": rundir.metrics_state(self.out),
         }
         checkpoint.save(self.out, data, self.replay, last_checkpoint(self.out))
+
+
+def write_row(out, metrics, row: dict) -> None:
+    """One round's line of ``metrics.jsonl``, on the OS's side before the round's checkpoint."""
+    try:
+        files.write(metrics, (json.dumps(row, allow_nan=False) + "\n").encode())
+        metrics.flush()
+    except OSError as error:
+        raise BadInput(
+            f"cannot write {out / rundir.METRICS} ({files.why(error)}): free some space; {last_checkpoint(out)}"
+            "; run the same command again to continue"
+        ) from None

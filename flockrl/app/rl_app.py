@@ -17,7 +17,6 @@ recorded: they carry no expert label to learn from), and ``viewer=foxglove`` sho
 
 from __future__ import annotations
 
-import json
 import math
 
 from tqdm.auto import tqdm
@@ -44,7 +43,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
         flock_steps=t.eval_episodes * run.scenario.config.max_steps * (t.episodes // t.eval_every + 1),
     )
     if start.here:
-        rundir.continue_metrics(out, start.episode)
+        rundir.continue_metrics(out, start.episode, start.metrics_bytes)
     # The final test's episodes are numbered after the training's, as in a DAgger run's archive.
     archive_context = run.archive(aggregation, first_episode=t.episodes, continuing=start.here)
     with archive_context as archive, run.tracking() as tracker, run.viewer() as view:
@@ -55,7 +54,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
             state.restore(start)
         bar = tqdm(total=t.episodes, initial=collector.episodes, desc=f"training ({cfg.algorithm.name})", unit="ep")
         eval_cost, saved_at = math.nan, collector.episodes
-        with open(out / rundir.METRICS, "a") as metrics:
+        with open(out / rundir.METRICS, "ab") as metrics:
             stop.deferred = True
             round_start = state.elapsed
             for batch in collector:
@@ -75,8 +74,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
                     eval_cost = row["eval_cost"] = float(quick.costs.mean())
                     row["eval_s"] = quick.seconds
                 row["elapsed_s"] = state.elapsed
-                metrics.write(json.dumps(row, allow_nan=False) + "\n")
-                metrics.flush()
+                resume.write_row(out, metrics, row)
                 loggers.log_round(tracker, row)
                 bar.update(episode - bar.n)
                 bar.set_postfix(

@@ -16,13 +16,11 @@ stops at once.
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 
 from tqdm.auto import tqdm
 
-from flockrl import files
 from flockrl.app import checkpoint, loggers, memory, results, resume, rundir
 from flockrl.app.factory import Run
 from flockrl.app.signals import Stop, StopSignals
@@ -109,7 +107,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
                     eval_cost = row["eval_cost"] = float(quick.costs.mean())
                     row["eval_s"] = quick.seconds
                 row["elapsed_s"] = state.elapsed
-                write_row(out, metrics, row)
+                resume.write_row(out, metrics, row)
                 loggers.log_round(tracker, row)
                 bar.update(episode - bar.n)
                 bar.set_postfix(beta=f"{row['beta']:.3f}", loss=f"{loss:.3g}", eval_cost=f"{eval_cost:.4g}")
@@ -132,18 +130,6 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
     summary["train_seconds"] = train_seconds
     results.write(out, summary)
     return summary
-
-
-def write_row(out, metrics, row: dict) -> None:
-    """One round's line of ``metrics.jsonl``, on the OS's side before the round's checkpoint."""
-    try:
-        files.write(metrics, (json.dumps(row, allow_nan=False) + "\n").encode())
-        metrics.flush()
-    except OSError as error:
-        raise BadInput(
-            f"cannot write {out / rundir.METRICS} ({files.why(error)}): free some space; {resume.last_checkpoint(out)}"
-            "; run the same command again to continue"
-        ) from None
 
 
 def check_finite(run: Run, steps, first: int, last: int) -> None:
