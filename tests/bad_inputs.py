@@ -178,7 +178,8 @@ OPTIONS = [
     Option("policy.shift", ["max", "''", "1"], ["mean", "sum"]),
     Option("policy.input_norm", ["batch", "''", "1"], ["none", "running", "symlog"]),
     Option("policy.name", ["global_expert", "foo"], ["gnn"]),
-    Option("expert.name", ["foo", "gnn"], ["global_expert", "local_expert"]),
+    # expert.name is the chosen group option's own (expert=local_expert chooses another): any other name is refused
+    Option("expert.name", ["foo", "gnn", "local_expert"], ["global_expert"]),
     # comms
     Option("comms.loss", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0", "0.5", "1"]),
     Option("comms.burst_length", COUNTS, ["1", "5"]),

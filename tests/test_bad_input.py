@@ -15,6 +15,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from flockrl.app import rundir
 from flockrl.app.results import strict
 from flockrl.archive import ArchiveWriter, Recorder
 from flockrl.errors import BadInput
@@ -80,7 +81,8 @@ def test_a_good_value_runs_a_tiny_job_with_strict_json_results(archive, data):
     out = scratch()
     outcome = try_value(opt, value, out, archive)
     assert outcome.code == 0, f"{opt.app} {opt.override(value)}:\n{outcome.stderr[-2000:]}"
-    json.loads((out / "results.json").read_text(), parse_constant=pytest.fail)  # no NaN, no Infinity
+    result = {"flockrl-export": "export.json", "flockrl-fly": rundir.FLIGHT}.get(opt.app, rundir.RESULTS)
+    json.loads((out / result).read_text(), parse_constant=pytest.fail)  # no NaN, no Infinity
 
 
 @pytest.mark.slow
