@@ -32,7 +32,8 @@ from flockrl.flight.controller import OnnxController
 from flockrl.flight.export import export
 from flockrl.flight.fleet import WorldLink, free_endpoint
 from flockrl.flight.flightlog import cpu_name
-from flockrl.flight.world import fly
+from flockrl.flight.plan import FlightConfig
+from flockrl.flight.world import Flight
 
 DEFAULT = Path(__file__).parents[1] / "tests" / "data" / "flight_gnn_k3.pt"
 CALLS = 20_000
@@ -184,14 +185,16 @@ def main() -> None:
     report["inference"] = inference(Path(args.checkpoint), out)
     report["robot"] = robot_start(out / "onnx")
     if not args.skip_flights:
-        lockstep = fly(*policy_and_scenario(args.checkpoint, n_agents=10), steps=200, out_dir=out / "lockstep")
+        ten = policy_and_scenario(args.checkpoint, n_agents=10)
+        lockstep = Flight(*ten, FlightConfig(steps=200), out_dir=out / "lockstep").run()
         report["lockstep"] = {k: lockstep[k] for k in KEYS}
         report["realtime"] = []
         for robots in args.robots:
             for rate in args.rate_hz:
                 flown = policy_and_scenario(args.checkpoint, n_agents=robots)
                 name = f"realtime_{robots}_{rate:g}hz"
-                flight = fly(*flown, mode="realtime", seconds=args.seconds, rate_hz=rate, out_dir=out / name)
+                config = FlightConfig(mode="realtime", seconds=args.seconds, rate_hz=rate)
+                flight = Flight(*flown, config, out_dir=out / name).run()
                 report["realtime"].append({"rate_hz": rate, **{k: flight[k] for k in KEYS}})
     report["load_after"] = os.getloadavg()
     print(json.dumps(report, indent=1))

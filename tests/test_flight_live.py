@@ -99,9 +99,10 @@ def test_as_a_collector_postproc_it_shows_the_newest_step_and_passes_the_batch_o
 
 
 def test_a_flight_shows_every_period(tmp_path):
-    from flockrl.flight.world import fly
+    from flockrl.flight.plan import FlightConfig
+    from flockrl.flight.world import Flight
     from tests.flight_support import flown
 
     with LiveView(radius=1.0, port=0, max_hz=0) as view:
-        summary = fly(*flown(n_agents=3), steps=20, out_dir=tmp_path, live=view)
+        summary = Flight(*flown(n_agents=3), FlightConfig(steps=20), out_dir=tmp_path, live=view).run()
     assert view.frames == summary["steps"] == 20

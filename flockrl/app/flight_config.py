@@ -1,7 +1,8 @@
 """The schemas of flight and watching: ``export`` (flockrl-export), ``fly`` (flockrl-fly) and the
 ``viewer`` group (a run watched live). Values in conf/config.yaml and conf/viewer/; each checks
 its fields when it is made, with the rules flockrl.flight's functions check too
-(:mod:`flockrl.flight.plan`). Torch-free.
+(:mod:`flockrl.flight.plan`, whose FlightConfig is the ``fly`` options with the library's
+defaults). Torch-free.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from dataclasses import dataclass
 from omegaconf import MISSING
 
 from flockrl.errors import check, integer, number, require
-from flockrl.flight.plan import check_export, check_flight
+from flockrl.flight.plan import FlightConfig, check_export
 
 
 @dataclass
@@ -50,57 +51,15 @@ class ExportConfig:
 
 
 @dataclass
-class FlyConfig:
+class FlyConfig(FlightConfig):
     """flockrl-fly: the controller flown as one process per robot over zenoh, a world process
-    standing in for physics and motion capture (flockrl.flight.world)."""
+    standing in for physics and motion capture (flockrl.flight.world); the flight's settings are
+    the library's :class:`~flockrl.flight.plan.FlightConfig`, which this adds the robots and the
+    live view to."""
 
-    mode: str = MISSING  # lockstep (every period waits for every robot) or realtime (a wall-clock period)
-    robots: int = MISSING  # robot processes: the flight's N
-    steps: int = MISSING  # lockstep: the flight's periods
-    seconds: float = MISSING  # realtime: the flight's wall-clock length
-    rate_hz: float = MISSING  # realtime: periods per second, each advancing the flight by the scenario's dt
-    max_age: int = MISSING  # periods after which a neighbour's message is too old to use
-    max_neighbours: int = MISSING  # the exported model's neighbour slots (M)
-    kill_at: dict[int, int] = MISSING  # robot: period, SIGKILL it then ({3: 40})
-    restart_at: dict[int, int] = MISSING  # robot: period, start it again then (after its kill_at)
-    start: list[int] | None = MISSING  # the robots this world starts; null: all (the others join from elsewhere)
-    listen: list[str] = MISSING  # zenoh endpoints the world listens on; []: a free port on 127.0.0.1
-    swarm: str | None = MISSING  # the swarm's key prefix (robots started elsewhere need it); null: a fresh one
-    live: bool = MISSING  # stream the flight live through foxglove-sdk (at viewer.host and viewer.port)
-    ready_timeout: float = MISSING  # seconds the robots have to say hello
-    lockstep_timeout: float = MISSING  # lockstep: seconds a robot may stay silent before it is dropped
+    robots: int = 10  # robot processes: the flight's N
+    live: bool = False  # stream the flight live through foxglove-sdk (at viewer.host and viewer.port)
 
     def __post_init__(self):
-        start = None if self.start is None else list(self.start)
-        check_flight(
-            self.mode,
-            self.robots,
-            self.steps,
-            self.seconds,
-            self.rate_hz,
-            self.max_age,
-            dict(self.kill_at),
-            dict(self.restart_at),
-            start,
-            prefix="fly.",
-        )
-        check_export("onnx", self.max_neighbours, prefix="fly.")
-        check(
-            "fly",
-            [
-                (
-                    all(isinstance(e, str) and "/" in e for e in self.listen),
-                    "listen",
-                    list(self.listen),
-                    "zenoh endpoints such as tcp/127.0.0.1:7447",
-                ),
-                (self.swarm is None or bool(self.swarm), "swarm", self.swarm, "a key prefix, or null"),
-                (number(self.ready_timeout, 0, above=True), "ready_timeout", self.ready_timeout, "seconds > 0"),
-                (
-                    number(self.lockstep_timeout, 0, above=True),
-                    "lockstep_timeout",
-                    self.lockstep_timeout,
-                    "seconds > 0",
-                ),
-            ],
-        )
+        super().__post_init__()
+        self.faults(self.robots)

@@ -1,6 +1,6 @@
 """flockrl-fly, top to bottom: a checkpoint's GNN (its protocol in the config, as flockrl-eval takes
 it) flown as ``fly.robots`` robot processes over zenoh, a world process standing in for the
-physics and the motion capture (:func:`flockrl.flight.world.fly`); flight.json, the flight's
+physics and the motion capture (:class:`flockrl.flight.world.Flight`); flight.json, the flight's
 archive and the robots' logs in the run directory.
 
     flockrl-fly checkpoint=RUN                                          # lockstep: 10 robots, 200 periods
@@ -23,7 +23,7 @@ from flockrl.errors import BadInput
 
 
 def main(run: Run) -> dict:
-    from flockrl.flight.world import fly  # onnx, onnxruntime, zenoh: the [fly] extra
+    from flockrl.flight.world import Flight  # onnx, onnxruntime, zenoh: the [fly] extra
 
     f, out = run.cfg.fly, run.out
     with rundir.lock(out), StopSignals():
@@ -44,33 +44,21 @@ def main(run: Run) -> dict:
         record_path = None
         if run.cfg.record.enabled:
             record_path, _ = rundir.archive_segment(out / "flight.mcap", continuing=bool(held))
-        lockstep = f.mode == "lockstep"
         try:
             with run.viewer(live=f.live) as view:
-                summary = fly(
+                flight = Flight(
                     policy,
                     scenario,
-                    mode=f.mode,
-                    steps=f.steps if lockstep else None,
-                    seconds=None if lockstep else f.seconds,
-                    rate_hz=f.rate_hz,
-                    max_age=f.max_age,
-                    kill_at=dict(f.kill_at),
-                    restart_at=dict(f.restart_at),
-                    record_path=record_path,
-                    record=run.cfg.record.enabled,
+                    f,
                     out_dir=out,
                     message_dtype=run.cfg.comms.message_dtype,
-                    max_neighbours=f.max_neighbours,
                     seed=run.cfg.eval.seed,
-                    swarm=f.swarm,
-                    listen=list(f.listen) or None,
-                    start=None if f.start is None else list(f.start),
-                    ready_timeout=f.ready_timeout,
-                    lockstep_timeout=f.lockstep_timeout,
+                    record=run.cfg.record.enabled,
+                    record_path=record_path,
                     live=view,
                     source=source,
                 )
+                summary = flight.run()
         except Stop as stopped:
             print(f"flockrl: stopped by {stopped.args[0]}; run the same command again to fly again", file=sys.stderr)
             raise SystemExit(128 + stopped.signum) from None

@@ -7,13 +7,15 @@ archives record the policy's output), the global expert's action as the label an
 env's aggregation history of the flown states. It adds one JSON topic per robot,
 ``/flockrl/flight/robot/<id>``: per period, inference and step time (us), neighbours, messages
 used (and whose) and dropped, their largest age, and whether the robot missed the period's deadline.
-:class:`FlightStats` gathers the same telemetry into flight.json's percentiles;
-:func:`batched_flight` flies the batched env on the same flock for ``batched_cost``.
+:class:`FlightStats` gathers the same telemetry into flight.json's percentiles, and
+:func:`flight_json` all of flight.json; :func:`batched_flight` flies the batched env on the same
+flock for ``batched_cost``.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from collections import defaultdict
 from pathlib import Path
@@ -172,6 +174,55 @@ def batched_flight(scenario, policy, seed: int, steps: int, message_dtype: str =
     position = traj[POSITION][0]
     near = (torch.cdist(position, position) < scenario.config.radius).sum(-1) - 1
     return cost, position[0], int(near.max())
+
+
+def flight_json(flight, wall: float, exit_codes: dict[int, int]) -> dict:
+    """What flight.json holds of a :class:`~flockrl.flight.world.Flight` that has flown: ``wall``
+    seconds of it, its robots' ``exit_codes``."""
+    cfg, fleet, hellos, stats = flight.config, flight.fleet, flight.hellos, flight.stats
+    warnings = []
+    if flight.max_degree > cfg.max_neighbours:
+        warnings.append(
+            f"a robot had {flight.max_degree} neighbours within R in the batched flight, more than the model's "
+            f"max_neighbours={cfg.max_neighbours}: the nearest were kept, so the flight is not the batched "
+            "computation; export with a larger max_neighbours"
+        )
+    starts = [s for _, s in fleet.start_times]
+    return {
+        "mode": cfg.mode,
+        "robots": flight.robots,
+        "steps": flight.steps,
+        "rate_hz": None if flight.lockstep else cfg.rate_hz,
+        "wall_s": wall,
+        "scenario": flight.scenario.name,
+        "source": flight.source,
+        "model": str(flight.model_dir),
+        "message_dtype": flight.message_dtype,
+        "max_age": cfg.max_age,
+        "seed": flight.seed,
+        "cost": flight.cost,
+        "batched_cost": flight.batched_cost,
+        "cost_rel_diff": abs(flight.cost - flight.batched_cost) / max(abs(flight.batched_cost), 1e-12),
+        "max_degree": flight.max_degree,
+        "max_neighbours": cfg.max_neighbours,
+        **stats.summary(),
+        "late_periods": stats.late_periods,
+        "robot_imports_torch": any("torch" in h.get("imports", []) for h in hellos.values()),
+        "robot_imports": sorted({m for h in hellos.values() for m in h.get("imports", [])}),
+        "robot_start_s": {**percentiles(starts), "max": max(starts, default=None)},
+        "robot_start_s_reported": percentiles(h["start_s"] for h in hellos.values() if h.get("start_s") is not None),
+        "killed": {str(i): {"period": p, "exit_code": fleet.killed.get(i)} for i, p in flight.kill_at.items()},
+        "restarted": {str(i): p for i, p in flight.restart_at.items()},
+        "lost": sorted(set(flight.lost)),
+        "exit_codes": {str(i): c for i, c in sorted(exit_codes.items())},
+        "bad_messages": flight.link.bad[:10],
+        "warnings": warnings,
+        "archive": None if flight.archive is None else str(flight.archive.writer.path),
+        "cpu": cpu_name(),
+        "load_avg": {"before": flight.load_before, "after": os.getloadavg()},
+        "endpoints": flight.listen,
+        "swarm": flight.swarm,
+    }
 
 
 def cpu_name() -> str:

@@ -1,4 +1,4 @@
-"""The world: physics and motion capture for a flight of robot processes, ``fly(...)``.
+"""The world: physics and motion capture for a flight of robot processes, :class:`Flight`.
 
 The world runs the scenario's dynamics through :class:`~flockrl.sim.env.FlockingEnv` (any scenario
 plugin: its initial state, dt, command scale and clipping, which agents obey, its vehicle model,
@@ -14,11 +14,12 @@ its observation delay), and each period n:
 
 It also runs the batched env itself on the same initial flock and controller (ideal comms, the
 GNN from the checkpoint): ``batched_cost``. A lockstep flight equals that computation, up to
-float32 rounding. Faults: ``kill_at={robot: period}`` sends SIGKILL to a robot this world started
-(the others go on; their neighbours drop its messages after ``max_age`` periods; its body keeps
-its last action); ``restart_at={robot: period}`` starts it again and it rejoins once it says
-hello (lockstep waits for that). Robots started elsewhere (``start=`` leaves them out) connect
-to one of the ``listen`` endpoints; the world waits for their hello.
+float32 rounding. Faults (:class:`~flockrl.flight.plan.FlightConfig`): ``kill_at={robot: period}``
+sends SIGKILL to a robot this world started (the others go on; their neighbours drop its messages
+after ``max_age`` periods; its body keeps its last action); ``restart_at={robot: period}`` starts
+it again and it rejoins once it says hello (lockstep waits for that). Robots started elsewhere
+(``start`` leaves them out) connect to one of the ``listen`` endpoints; the world waits for their
+hello.
 
 Output, in ``out_dir``: ``model/`` (the ONNX export flown), ``flight.mcap`` (flockrl's archive
 format with per-robot timing topics, :mod:`flockrl.flight.flightlog`), ``flight.json`` and
@@ -40,14 +41,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flockrl.errors import BadInput
-from flockrl.flight import wire
+from flockrl.errors import BadInput, require
+from flockrl.flight import manifest, wire
 from flockrl.flight.export import export
-from flockrl.flight.fleet import Fleet, WorldLink, free_endpoint, percentiles
-from flockrl.flight.flightlog import FlightRecord, FlightStats, batched_flight, cpu_name
-from flockrl.flight.manifest import model_path
-from flockrl.flight.manifest import read as read_manifest
-from flockrl.flight.plan import check_flight
+from flockrl.flight.fleet import Fleet, WorldLink, free_endpoint
+from flockrl.flight.flightlog import FlightRecord, FlightStats, batched_flight, flight_json
+from flockrl.flight.plan import FlightConfig
 from flockrl.keys import POSITION
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
@@ -55,230 +54,292 @@ from flockrl.sim.flocking import velocity_variance
 from flockrl.sim.scenario import Scenario
 
 
-def fly(
-    policy: AggregationGNN,
-    scenario: Scenario,
-    *,
-    mode: str = "lockstep",
-    steps: int | None = None,
-    seconds: float | None = None,
-    rate_hz: float = 20.0,
-    max_age: int = 3,
-    kill_at: dict[int, int] | None = None,
-    restart_at: dict[int, int] | None = None,
-    record_path: str | Path | None = None,
-    record: bool = True,
-    out_dir: str | Path = "outputs/flight",
-    message_dtype: str = "float32",
-    max_neighbours: int = 32,
-    seed: int = 0,
-    swarm: str | None = None,
-    listen: list[str] | None = None,
-    start: list[int] | None = None,
-    ready_timeout: float = 60.0,
-    lockstep_timeout: float = 10.0,
-    live=None,
-    source: dict | None = None,
-) -> dict:
-    """Fly ``policy`` in ``scenario`` as one process per agent (``scenario.config.n_agents``
-    robots); returns what flight.json holds.
+class Flight:
+    """``policy`` flown in ``scenario`` as one robot process per agent (``scenario.config.n_agents``
+    robots), this process the world: :meth:`setup`, then :meth:`period` once per period, then
+    :meth:`summary`; :meth:`run` does all three. ``with flight:`` sets it up and, however the
+    block ends, stops its robots and closes its archive, view and transport.
 
-    ``steps`` periods in lockstep, ``seconds`` of wall clock at ``rate_hz`` in realtime; ``live``
-    is a :class:`flockrl.flight.live.LiveView` (or anything with its ``show``), shown each period,
-    or a port number: a LiveView at the scenario's R is served there for the flight. ``source``
-    (where the policy comes from) goes into the model's manifest and flight.json.
+    Args:
+        policy (AggregationGNN): the controller, exported to ONNX for the robots.
+        scenario (Scenario): the world's dynamics and initial flock; its episode is made as long
+            as the flight.
+        config (FlightConfig, optional): mode, length, faults, endpoints and timeouts.
+            Default: ``FlightConfig()`` (lockstep, 200 periods).
+        out_dir (str or Path, optional): where the model, flight.json, the archive and the robots'
+            logs go. Default: ``"outputs/flight"``.
+        message_dtype (str, optional): the messages' floats on the wire, ``"float32"`` or
+            ``"float16"`` (the batched reference rounds its messages alike). Default: ``"float32"``.
+        seed (int, optional): the seed of the initial flock. Default: 0.
+        record (bool, optional): write the flight's archive. Default: True.
+        record_path (str or Path, optional): the archive's file. Default: None
+            (``out_dir / "flight.mcap"``).
+        live (optional): a :class:`~flockrl.flight.live.LiveView` (or anything with its
+            ``show``), shown every period, or a port number: a LiveView at the scenario's R is
+            served there for the flight. Default: None.
+        source (dict, optional): where the policy comes from (its checkpoint and sha256, say),
+            recorded in the model's manifest and in flight.json. Default: None.
+
+    Examples:
+        >>> import tempfile
+        >>> from flockrl import AggregationGNN, make_scenario
+        >>> flight = Flight(AggregationGNN(K=2), make_scenario("random_flock", n_agents=3),
+        ...                 FlightConfig(steps=5), out_dir=tempfile.mkdtemp())
+        >>> with flight:                      # three robot processes start, and say hello
+        ...     while not flight.done:
+        ...         flight.period()
+        ...     summary = flight.summary()
+        >>> summary["steps"], summary["cost_rel_diff"] < 1e-3, summary["robot_imports_torch"]
+        (5, True, False)
     """
-    robots = scenario.config.n_agents
-    if mode == "lockstep" and seconds is not None:
-        raise BadInput(f"seconds={seconds!r} is not allowed: expected None in lockstep (give steps)")
-    if mode == "realtime" and steps is not None:
-        raise BadInput(f"steps={steps!r} is not allowed: expected None in realtime (give seconds)")
-    n_steps, kill_at, restart_at, start = check_flight(
-        mode, robots, steps, seconds, rate_hz, max_age, kill_at, restart_at, start
-    )
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    scen = type(scenario)(dataclasses.replace(scenario.config, max_steps=n_steps))  # episodes as long as the flight
-    model_dir = out / "model"
-    export(policy, scen, model_dir, max_neighbours=max_neighbours, message_dtype=message_dtype, source=source)
-    model_sha = hashlib.sha256(model_path(read_manifest(model_dir)).read_bytes()).hexdigest()
-    scale = scen.command_scale
-    batched_cost, batched_start, max_degree = batched_flight(scen, policy, seed, n_steps, message_dtype)
+    def __init__(
+        self,
+        policy: AggregationGNN,
+        scenario: Scenario,
+        config: FlightConfig | None = None,
+        *,
+        out_dir: str | Path = "outputs/flight",
+        message_dtype: str = "float32",
+        seed: int = 0,
+        record: bool = True,
+        record_path: str | Path | None = None,
+        live=None,
+        source: dict | None = None,
+    ):
+        config = FlightConfig() if config is None else config
+        require(isinstance(config, FlightConfig), "config", config, "a flockrl.flight.plan.FlightConfig")
+        manifest.require_dtype(message_dtype)
+        self.robots = scenario.config.n_agents
+        self.kill_at, self.restart_at, self.start = config.faults(self.robots)
+        self.steps = config.periods
+        self.policy, self.config, self.out = policy, config, Path(out_dir)
+        self.message_dtype, self.seed, self.record, self.record_path = message_dtype, seed, record, record_path
+        self.live, self.source = live, source
+        # the episode as long as the flight
+        self.scenario = type(scenario)(dataclasses.replace(scenario.config, max_steps=self.steps))
+        self.flown = 0  # periods flown
+        self.cost = 0.0  # the flight's cost so far: the flock's velocity variance summed over the periods
+        self.link = self.fleet = self.archive = self.view = None
+        self.closed = False
+        self._summary: dict | None = None
 
-    env = FlockingEnv(scen, aggregation=policy.aggregation, seed=seed)
-    td = env.reset()
-    assert torch.equal(td[POSITION][0], batched_start), "the flight's initial flock is the batched one's"
-    carried = {k: td["state", "agents", k] for k in td["state", "agents"].keys()}
-    flock = {k: td["state", k] for k in td["state"].keys() if k != "agents"}
-    observed = {k: td[group, k] for group in ("agents", "privileged") for k in td[group].keys()}
-    seen = deque(maxlen=scen.observation_delay + 1)  # the true states the robots' sensing lags behind
+    @property
+    def done(self) -> bool:
+        """Whether every period of the flight has flown."""
+        return self.flown == self.steps
 
-    listen = listen or [free_endpoint()]
-    swarm = swarm or f"flight-{uuid.uuid4().hex[:8]}"
-    load_before = os.getloadavg()
-    link = WorldLink(swarm, listen)
-    fleet = Fleet(model_dir, swarm, [listen[0]], out / "robots", max_age, mode == "lockstep")
-    archive = (
-        None
-        if not record
-        else FlightRecord(
-            Path(record_path) if record_path else out / "flight.mcap",
+    def setup(self) -> None:
+        """Export the model, fly the batched reference, reset the world's env, open the transport,
+        start the robots this world starts and wait for every robot's hello (``ready_timeout``);
+        a BadInput names the robots that did not say hello or fly another model."""
+        if self.link is not None or self.closed:
+            raise BadInput("Flight.setup() was called already: a Flight flies once (make another to fly again)")
+        try:
+            self._setup()
+        except BaseException:
+            self.close()
+            raise
+
+    def _setup(self) -> None:
+        cfg, scen, out = self.config, self.scenario, self.out
+        out.mkdir(parents=True, exist_ok=True)
+        self.model_dir = out / "model"
+        export(
+            self.policy,
             scen,
-            policy.aggregation,
-            n_steps,
-            mode,
-            {"scenario": scen.name, "n_agents": robots, "K": policy.K, "seed": seed},
+            self.model_dir,
+            max_neighbours=cfg.max_neighbours,
+            message_dtype=self.message_dtype,
+            source=self.source,
         )
-    )
-    stats = FlightStats()
-    own_view = isinstance(live, int) and not isinstance(live, bool)
-    if own_view:
-        from flockrl.flight.live import LiveView
+        model_sha = hashlib.sha256(manifest.model_path(manifest.read(self.model_dir)).read_bytes()).hexdigest()
+        self.batched_cost, batched_start, self.max_degree = batched_flight(
+            scen, self.policy, self.seed, self.steps, self.message_dtype
+        )
+        self.env = FlockingEnv(scen, aggregation=self.policy.aggregation, seed=self.seed)
+        td = self.env.reset()
+        assert torch.equal(td[POSITION][0], batched_start), "the flight's initial flock is the batched one's"
+        self.carried = {k: td["state", "agents", k] for k in td["state", "agents"].keys()}
+        self.flock = {k: td["state", k] for k in td["state"].keys() if k != "agents"}
+        self.observed = {k: td[group, k] for group in ("agents", "privileged") for k in td[group].keys()}
+        self.seen = deque(maxlen=scen.observation_delay + 1)  # the true states the robots' sensing lags behind
 
-        live = LiveView(radius=scen.config.radius, port=live)
-    try:
-        for i in start:
-            fleet.start(i)
-        missing = link.wait_hellos(range(robots), {}, ready_timeout)
+        self.listen = list(cfg.listen) or [free_endpoint()]
+        self.swarm = cfg.swarm or f"flight-{uuid.uuid4().hex[:8]}"
+        self.load_before = os.getloadavg()
+        self.link = WorldLink(self.swarm, self.listen)
+        self.fleet = Fleet(self.model_dir, self.swarm, [self.listen[0]], out / "robots", cfg.max_age, self.lockstep)
+        if self.record:
+            path = Path(self.record_path) if self.record_path else out / "flight.mcap"
+            metadata = {"scenario": scen.name, "n_agents": self.robots, "K": self.policy.K, "seed": self.seed}
+            self.archive = FlightRecord(path, scen, self.policy.aggregation, self.steps, cfg.mode, metadata)
+        self.stats = FlightStats()
+        if isinstance(self.live, int) and not isinstance(self.live, bool):
+            from flockrl.flight.live import LiveView
+
+            self.view = LiveView(radius=scen.config.radius, port=self.live)
+        else:
+            self.view = self.live
+
+        for i in self.start:
+            self.fleet.start(i)
+        missing = self.link.wait_hellos(range(self.robots), {}, cfg.ready_timeout)
         if missing:
             raise BadInput(
-                f"robots {sorted(missing)} did not say hello within ready_timeout={ready_timeout} s "
-                f"(their logs: {out / 'robots'}; robots started elsewhere connect to {listen})"
+                f"robots {sorted(missing)} did not say hello within ready_timeout={cfg.ready_timeout} s "
+                f"(their logs: {out / 'robots'}; robots started elsewhere connect to {self.listen})"
             )
-        fleet.ready(start, link.hellos)
-        for i, (_, info) in link.hellos.items():
+        self.fleet.ready(self.start, self.link.hellos)
+        for i, (_, info) in self.link.hellos.items():
             if info.get("model_sha256") != model_sha:
-                raise BadInput(f"robot {i} flies another model than {model_dir} (sha256 {info.get('model_sha256')})")
-        hellos = {i: dict(info) for i, (_, info) in link.hellos.items()}
+                raise BadInput(
+                    f"robot {i} flies another model than {self.model_dir} (sha256 {info.get('model_sha256')})"
+                )
+        self.hellos = {i: dict(info) for i, (_, info) in self.link.hellos.items()}
 
-        active, sent_prev = np.ones(robots, bool), np.zeros(robots, bool)
-        last_action = np.zeros((robots, 2), np.float32)
-        restarting: dict[int, float] = {}
-        lost: list[int] = []
-        closed: list[tuple] = []  # the period closed last: (period, active, missed)
-        cost, sim_time, t0 = 0.0, 0.0, time.monotonic()
-        for n in range(n_steps):
-            for i, period in kill_at.items():
-                if period == n:
-                    fleet.kill(i)
-                    active[i] = sent_prev[i] = False
-            for i, period in restart_at.items():
-                if period == n:
-                    fleet.start(i)
-                    restarting[i] = fleet.started[i]
-            if restarting:
-                if mode == "lockstep" and link.wait_hellos(restarting, restarting, ready_timeout):
-                    raise BadInput(f"restarted robots {sorted(restarting)} did not say hello within {ready_timeout} s")
-                with link.cond:
-                    joined = [i for i, since in restarting.items() if link.hellos.get(i, (0.0,))[0] >= since]
-                fleet.ready(joined, link.hellos)
-                for i in joined:
-                    active[i] = True
-                    del restarting[i]
-            seen.append((carried["position"][0].numpy().copy(), carried["velocity"][0].numpy().copy()))
-            status = active * wire.ACTIVE | sent_prev * wire.SENT_PREVIOUS
-            link.publish_state(n, sim_time, *seen[0], status.astype(np.uint8))
-            expected = [int(i) for i in np.flatnonzero(active)]
-            deadline = t0 + (n + 1) / rate_hz
-            if mode == "lockstep":
-                link.wait_outputs(n, expected, time.monotonic() + lockstep_timeout)
-            else:
-                time.sleep(max(0.0, deadline - time.monotonic()))
-            outputs = link.close_period(n)
-            sent_prev[:] = False
-            for i, o in outputs.items():
-                if 0 <= i < robots:
-                    last_action[i], sent_prev[i] = o.action, True
-            missed = [i for i in expected if i not in outputs]
-            stats.expected += len(expected)
-            for i in missed:
-                stats.missed[i] += 1
-            if mode == "lockstep" and missed:  # silent for lockstep_timeout: lost for the rest of the flight
-                lost += missed
-                active[missed] = False
-            action = torch.from_numpy(last_action / scale).unsqueeze(0)
-            carried, after, flock, dt, _ = env.transition(carried, flock, action)
-            if archive is not None:
-                archive.step(n, observed, action, after, dt, done=n == n_steps - 1)
-            cost += float(velocity_variance(carried["velocity"]).sum())
-            sim_time += float(dt.sum())
-            observed = {**after, **{k: carried[k] for k in ("position", "velocity", *scen.extra_state)}}
-            for t in link.take_telemetry():
-                stats.add(t)
-            if closed:  # telemetry trails the outputs: a period's timing is written one period late
-                _robot_records(archive, stats, *closed.pop())
-            closed.append((n, active.copy(), set(missed)))
-            if live is not None:
-                live.show(carried["position"][0].numpy(), carried["velocity"][0].numpy(), period=n)
-            if mode == "realtime" and time.monotonic() > deadline + 1 / rate_hz:
-                stats.late_periods += 1
-        wall = time.monotonic() - t0
-        link.publish_state(n_steps, sim_time, *seen[-1], np.zeros(robots, np.uint8), end=True)
-        exit_codes = fleet.stop()
+        self.active, self.sent_prev = np.ones(self.robots, bool), np.zeros(self.robots, bool)
+        self.last_action = np.zeros((self.robots, 2), np.float32)
+        self.restarting: dict[int, float] = {}
+        self.lost: list[int] = []
+        self.unrecorded: list[tuple] = []  # the period closed last, its robots' timing not yet written
+        self.sim_time, self.t0 = 0.0, time.monotonic()
+
+    @property
+    def lockstep(self) -> bool:
+        """Whether each period waits for every robot (``config.mode == "lockstep"``)."""
+        return self.config.mode == "lockstep"
+
+    def period(self) -> None:
+        """Fly the next period n: its kills and restarts, the state broadcast, the robots' outputs
+        collected (lockstep: every active robot's, or ``lockstep_timeout`` and the silent ones are
+        lost; realtime: what came by the period's wall-clock end), the step applied and recorded."""
+        if self.link is None or self.closed:
+            raise BadInput("Flight.period() needs a flight set up and not closed: setup() (or `with flight:`) first")
+        if self.done:
+            raise BadInput(f"Flight.period(): all {self.steps} periods have flown; summary() ends the flight")
+        n, cfg, link, fleet = self.flown, self.config, self.link, self.fleet
+        active, sent_prev = self.active, self.sent_prev
+        for i, period in self.kill_at.items():
+            if period == n:
+                fleet.kill(i)
+                active[i] = sent_prev[i] = False
+        for i, period in self.restart_at.items():
+            if period == n:
+                fleet.start(i)
+                self.restarting[i] = fleet.started[i]
+        if self.restarting:
+            if self.lockstep and link.wait_hellos(self.restarting, self.restarting, cfg.ready_timeout):
+                raise BadInput(
+                    f"restarted robots {sorted(self.restarting)} did not say hello within {cfg.ready_timeout} s"
+                )
+            with link.cond:
+                joined = [i for i, since in self.restarting.items() if link.hellos.get(i, (0.0,))[0] >= since]
+            fleet.ready(joined, link.hellos)
+            for i in joined:
+                active[i] = True
+                del self.restarting[i]
+        carried = self.carried
+        self.seen.append((carried["position"][0].numpy().copy(), carried["velocity"][0].numpy().copy()))
+        status = active * wire.ACTIVE | sent_prev * wire.SENT_PREVIOUS
+        link.publish_state(n, self.sim_time, *self.seen[0], status.astype(np.uint8))
+        expected = [int(i) for i in np.flatnonzero(active)]
+        deadline = self.t0 + (n + 1) / cfg.rate_hz
+        if self.lockstep:
+            link.wait_outputs(n, expected, time.monotonic() + cfg.lockstep_timeout)
+        else:
+            time.sleep(max(0.0, deadline - time.monotonic()))
+        outputs = link.close_period(n)
+        sent_prev[:] = False
+        for i, o in outputs.items():
+            if 0 <= i < self.robots:
+                self.last_action[i], sent_prev[i] = o.action, True
+        missed = [i for i in expected if i not in outputs]
+        self.stats.expected += len(expected)
+        for i in missed:
+            self.stats.missed[i] += 1
+        if self.lockstep and missed:  # silent for lockstep_timeout: lost for the rest of the flight
+            self.lost += missed
+            active[missed] = False
+        action = torch.from_numpy(self.last_action / self.scenario.command_scale).unsqueeze(0)
+        carried, after, self.flock, dt, _ = self.env.transition(carried, self.flock, action)
+        if self.archive is not None:
+            self.archive.step(n, self.observed, action, after, dt, done=n == self.steps - 1)
+        self.cost += float(velocity_variance(carried["velocity"]).sum())
+        self.sim_time += float(dt.sum())
+        self.carried = carried
+        self.observed = {**after, **{k: carried[k] for k in ("position", "velocity", *self.scenario.extra_state)}}
+        self._take_telemetry()
+        if self.unrecorded:  # telemetry trails the outputs: a period's timing is written one period late
+            self._robot_records(*self.unrecorded.pop())
+        self.unrecorded.append((n, active.copy(), set(missed)))
+        if self.view is not None:
+            self.view.show(carried["position"][0].numpy(), carried["velocity"][0].numpy(), period=n)
+        if not self.lockstep and time.monotonic() > deadline + 1 / cfg.rate_hz:
+            self.stats.late_periods += 1
+        self.flown += 1
+
+    def summary(self) -> dict:
+        """End the flight (the last state, marked as the end, sent; the robots' processes waited
+        for; the last telemetry read), close it, and write and return flight.json's content: cost
+        and batched_cost, message ages, compute times, deadline misses, the robots' memory and
+        imports, faults, exit codes, warnings."""
+        if self._summary is not None:
+            return self._summary
+        if self.closed:
+            raise BadInput("Flight.summary() of a flight closed before its end: it has no summary")
+        if not self.done:
+            raise BadInput(
+                f"Flight.summary() after {self.flown} of {self.steps} periods: every period flies first "
+                "(period() until done)"
+            )
+        wall = time.monotonic() - self.t0
+        self.link.publish_state(self.steps, self.sim_time, *self.seen[-1], np.zeros(self.robots, np.uint8), end=True)
+        exit_codes = self.fleet.stop()
         time.sleep(0.2)
-        for t in link.take_telemetry():
-            stats.add(t)
-        if closed:
-            _robot_records(archive, stats, *closed.pop())
-    finally:
-        if own_view:
-            live.close()
-        if archive is not None:
-            archive.close()
-        fleet.stop(timeout=2.0)
-        link.close()
-    warnings = []
-    if max_degree > max_neighbours:
-        warnings.append(
-            f"a robot had {max_degree} neighbours within R in the batched flight, more than the model's "
-            f"max_neighbours={max_neighbours}: the nearest were kept, so the flight is not the batched "
-            "computation; export with a larger max_neighbours"
-        )
-    summary = {
-        "mode": mode,
-        "robots": robots,
-        "steps": n_steps,
-        "rate_hz": rate_hz if mode == "realtime" else None,
-        "wall_s": wall,
-        "scenario": scen.name,
-        "source": source,
-        "model": str(model_dir),
-        "message_dtype": message_dtype,
-        "max_age": max_age,
-        "seed": seed,
-        "cost": cost,
-        "batched_cost": batched_cost,
-        "cost_rel_diff": abs(cost - batched_cost) / max(abs(batched_cost), 1e-12),
-        "max_degree": max_degree,
-        "max_neighbours": max_neighbours,
-        **stats.summary(),
-        "late_periods": stats.late_periods,
-        "robot_imports_torch": any("torch" in h.get("imports", []) for h in hellos.values()),
-        "robot_imports": sorted({m for h in hellos.values() for m in h.get("imports", [])}),
-        "robot_start_s": {
-            **percentiles(s for _, s in fleet.start_times),
-            "max": max((s for _, s in fleet.start_times), default=None),
-        },
-        "robot_start_s_reported": percentiles(h["start_s"] for h in hellos.values() if h.get("start_s") is not None),
-        "killed": {str(i): {"period": p, "exit_code": fleet.killed.get(i)} for i, p in kill_at.items()},
-        "restarted": {str(i): p for i, p in restart_at.items()},
-        "lost": sorted(set(lost)),
-        "exit_codes": {str(i): c for i, c in sorted(exit_codes.items())},
-        "bad_messages": link.bad[:10],
-        "warnings": warnings,
-        "archive": None if archive is None else str(archive.writer.path),
-        "cpu": cpu_name(),
-        "load_avg": {"before": load_before, "after": os.getloadavg()},
-        "endpoints": listen,
-        "swarm": swarm,
-    }
-    (out / "flight.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary
+        self._take_telemetry()
+        if self.unrecorded:
+            self._robot_records(*self.unrecorded.pop())
+        self.close()
+        self._summary = flight_json(self, wall, exit_codes)
+        (self.out / "flight.json").write_text(json.dumps(self._summary, indent=2) + "\n")
+        return self._summary
 
+    def run(self) -> dict:
+        """The whole flight: :meth:`setup`, every :meth:`period`, :meth:`summary` (returned)."""
+        with self:
+            while not self.done:
+                self.period()
+            return self.summary()
 
-def _robot_records(archive, stats, period: int, active: np.ndarray, missed: set[int]) -> None:
-    """Every robot's timing record of ``period``, from the telemetry that arrived for it (into the
-    flight's ``archive`` where it has one)."""
-    for i in range(len(active) if archive is not None else 0):
-        archive.robot_period(stats.record(i, period, bool(active[i]), i in missed))
+    def close(self) -> None:
+        """Stop the robots (2 s, then SIGKILL) and close the view this flight made, the archive and
+        the transport; a second call does nothing."""
+        if self.closed:
+            return
+        self.closed = True
+        if self.view is not None and self.view is not self.live:
+            self.view.close()
+        if self.archive is not None:
+            self.archive.close()
+        if self.fleet is not None:
+            self.fleet.stop(timeout=2.0)
+        if self.link is not None:
+            self.link.close()
+
+    def __enter__(self) -> Flight:
+        self.setup()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _take_telemetry(self) -> None:
+        for t in self.link.take_telemetry():
+            self.stats.add(t)
+
+    def _robot_records(self, period: int, active: np.ndarray, missed: set[int]) -> None:
+        """Every robot's timing record of ``period``, from the telemetry that arrived for it (into
+        the flight's archive where it has one)."""
+        for i in range(len(active) if self.archive is not None else 0):
+            self.archive.robot_period(self.stats.record(i, period, bool(active[i]), i in missed))
