@@ -60,7 +60,7 @@ def test_fly_flies_robot_processes_and_writes_flight_json_and_an_archive(tmp_pat
     info = run("flockrl-archive", "info", str(tmp_path / "flight.mcap"))
     assert "flight/lockstep" in info.stdout
     for bad, named in (
-        ("fly.kill_at={9:5}", "fly.kill_at"),
+        ("fly.kill_at={12:5}", "fly.kill_at"),  # robot 12 of 10: refused in either form of the dict
         ("fly.mode=fast", "fly.mode"),
         ("fly.robots=1", "fly.robots"),
     ):
