@@ -53,9 +53,10 @@ class ExportConfig:
 @dataclass
 class FlyConfig(FlightConfig):
     """flockrl-fly: the controller flown as one process per robot over zenoh, a world process
-    standing in for physics and motion capture (flockrl.flight.world); the flight's settings are
-    the library's :class:`~flockrl.flight.plan.FlightConfig`, which this adds the robots and the
-    live view to."""
+    standing in for physics and motion capture (flockrl.flight.world).
+
+    The flight's settings are the library's :class:`~flockrl.flight.plan.FlightConfig`; this adds
+    the robots (the scenario's n_agents) and the live view."""
 
     robots: int = 10  # robot processes: the flight's N
     live: bool = False  # stream the flight live through foxglove-sdk (at viewer.host and viewer.port)
