@@ -27,7 +27,9 @@ def assert_identical(a, b):
 def learner(critic="local", centralised=False, seed=0, **kw):
     torch.manual_seed(seed)
     gnn = AggregationGNN(K=2, hidden=[16], input_norm="symlog", out_key=LOC)
-    return PPOLearner(gnn, make_critic(2, N, critic, centralised, [16], "tanh"), minibatch_frames=4, **kw)
+    return PPOLearner(
+        gnn, make_critic(2, N, critic=critic, centralised=centralised, hidden=[16]), minibatch_frames=4, **kw
+    )
 
 
 def env(reward="agent", num_envs=2):
@@ -101,7 +103,7 @@ def test_ippo_learns_to_flock_below_the_local_expert():
 
     torch.manual_seed(0)
     gnn = AggregationGNN(K=3, input_norm="symlog", out_key=LOC)
-    ppo = PPOLearner(gnn, make_critic(3, 20, "local", False, [64, 64], "tanh"), minibatch_frames=100, seed=0)
+    ppo = PPOLearner(gnn, make_critic(3, 20, critic="local"), minibatch_frames=100, seed=0)
     train = FlockingEnv(num_envs=20, n_agents=20, max_steps=40, seed=0, reward="agent")
     collector = PolicyCollector(train, ppo.actor, steps=40)
     test = FlockingEnv(num_envs=20, n_agents=20, max_steps=40, seed=1234)

@@ -16,21 +16,26 @@ from flockrl.options import ACTIVATIONS, CRITICS, REWARDS
 
 
 @dataclass
-class DAggerAlgorithmConfig:
-    """algorithm=dagger: DAgger, the paper's: the GNN imitates the expert's action (trainer.* is its
-    learner, collector=dagger or offline its data)."""
+class AlgorithmConfig:
+    """The base of every ``algorithm=`` option's schema: flockrl's own and a plugin's (an
+    algorithm plugin's ``Config``, see flockrl.learn.algorithms, derives from it and adds its fields)."""
 
     name: str = MISSING
 
 
 @dataclass
-class PPOConfig:
+class DAggerAlgorithmConfig(AlgorithmConfig):
+    """algorithm=dagger: DAgger, the paper's: the GNN imitates the expert's action (trainer.* is its
+    learner, collector=dagger or offline its data)."""
+
+
+@dataclass
+class PPOConfig(AlgorithmConfig):
     """algorithm=mappo|ippo: clipped PPO from TorchRL's parts (ClipPPOLoss, GAE, MultiAgentMLP), the
     aggregation GNN as the actor, on collector.num_envs flocks per round (trainer.episodes,
     eval_every, checkpoint_every and seconds as for DAgger; trainer.lr and the replay buffer are
     DAgger's)."""
 
-    name: str = MISSING
     critic: str = (
         MISSING  # local: the agent's own history (IPPO); global: with its privileged place in the flock (MAPPO)
     )

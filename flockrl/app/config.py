@@ -44,7 +44,7 @@ from flockrl.app.groups import (
     WandbConfig,
 )
 from flockrl.errors import BadInput, check, integer, require
-from flockrl.options import ALGORITHMS
+from flockrl.learn.algorithms import available_algorithms
 from flockrl.sim.comms import CommsConfig
 
 
@@ -185,7 +185,8 @@ class AppConfig:
                 f"eval.baselines=[{name}] to compare the two on the checkpoint's protocol"
             )
         c, t = self.collector, self.trainer
-        require(self.algorithm.name in ALGORITHMS, "algorithm.name", self.algorithm.name, f"one of {ALGORITHMS}")
+        algorithms = available_algorithms()
+        require(self.algorithm.name in algorithms, "algorithm.name", self.algorithm.name, f"one of {algorithms}")
         if self.algorithm.name != "dagger":
             if isinstance(c, OfflineConfig) or c.backend != "direct":
                 what = "collector=offline" if isinstance(c, OfflineConfig) else f"collector.backend={c.backend}"

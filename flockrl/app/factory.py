@@ -139,7 +139,12 @@ class Run:
             K=p.K, hidden=p.hidden, activation=p.activation, shift=p.shift, input_norm=p.input_norm, out_key=LOC
         ).to(self.cfg.device)
         critic = make_critic(
-            p.K, self.scenario.config.n_agents, a.critic, a.centralised, list(a.critic_hidden), a.critic_activation
+            p.K,
+            self.scenario.config.n_agents,
+            critic=a.critic,
+            centralised=a.centralised,
+            hidden=list(a.critic_hidden),
+            activation=a.critic_activation,
         ).to(self.cfg.device)
         return PPOLearner(
             gnn,

@@ -210,14 +210,12 @@ def last_checkpoint(out: Path) -> str:
 
 
 class TrainingState:
-    """A training run's state, as its checkpoints hold it: the ``policy``, ``learner``,
-    ``collector`` and ``replay`` log of the run in ``out`` with the resolved ``config``, its
-    clock (the elapsed time survives a resume) and torch's global random stream. ``policy=None``:
-    the learner holds it (PPO: the actor, and the checkpoint's policy its ``controller()``)."""
+    """A training run's state, as its checkpoints hold it: the ``algorithm`` (its controller, its own
+    state and its collector's) and the ``replay`` log of the run in ``out`` with the resolved
+    ``config``, its clock (the elapsed time survives a resume) and torch's global random stream."""
 
-    def __init__(self, out: Path, config: dict, policy, learner, collector, replay: checkpoint.ReplayLog):
-        self.out, self.config = out, config
-        self.policy, self.learner, self.collector, self.replay = policy, learner, collector, replay
+    def __init__(self, out: Path, config: dict, algorithm, replay: checkpoint.ReplayLog):
+        self.out, self.config, self.algorithm, self.replay = out, config, algorithm, replay
         self.clock = time.perf_counter()
 
     @property
@@ -231,23 +229,21 @@ class TrainingState:
         kind, now = data["config"]["collector"]["name"], self.config["collector"]["name"]
         if kind != now:
             raise BadInput(f"the checkpoint {source} continues a collector={kind} run, not collector={now}")
-        if self.policy is not None:  # else the learner's own state holds the policy (PPO's actor)
-            self.policy.load_state_dict(checkpoint.policy_from(data, source).state_dict())
-        self.learner.load_state_dict(data["learner"])
-        self.collector.load_state_dict(data["collector"])
-        self.replay.load(data["replay"], source, lambda steps: self.learner.add(steps, observe=False))  # seen before
+        self.algorithm.load_state_dict(data["learner"], checkpoint.policy_from(data, source).state_dict())
+        self.algorithm.collector.load_state_dict(data["collector"])
+        self.replay.load(data["replay"], source, self.algorithm.replay)
         torch.set_rng_state(data["torch_rng"])
         self.clock = time.perf_counter() - data["elapsed_s"]
 
     def save(self) -> None:
         """Commit the checkpoint of the run at the collector's episode (see flockrl.app.checkpoint)."""
-        policy = self.learner.controller() if self.policy is None else self.policy
+        policy = self.algorithm.controller()
         data = {
             "policy": {"arch": policy.config(), "state_dict": policy.state_dict()},
             "config": self.config,
-            "episode": self.collector.episodes,
-            "learner": self.learner.state_dict(),
-            "collector": self.collector.state_dict(),
+            "episode": self.algorithm.collector.episodes,
+            "learner": self.algorithm.state_dict(),
+            "collector": self.algorithm.collector.state_dict(),
             "torch_rng": torch.get_rng_state(),
             "elapsed_s": self.elapsed,
             "metrics": rundir.metrics_state(self.out),

@@ -17,8 +17,10 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from flockrl.app import help, schema_cache
+from flockrl.app.algorithm_groups import AlgorithmConfig
 from flockrl.app.config import SCHEMAS, AppConfig
 from flockrl.errors import BadInput
+from flockrl.learn.algorithms import plugin_algorithms
 from flockrl.sim.plugins import load_plugin, scenario_entry_points
 
 
@@ -41,7 +43,24 @@ def register_configs(cached: bool = False, quiet: bool = False) -> dict[str, str
             raise BadInput(f"scenario plugin {name!r} ({ep.value}): its Config must be a ScenarioConfig dataclass")
         # The entry point's name is the scenario's one name: the config node carries it.
         cs.store(group="scenario", name=name, node=dataclasses.replace(config(), name=name))
+    if not cached:  # an algorithm plugin's module imports torch: its options are there for a run, not --help
+        for name in plugin_algorithms():
+            cs.store(group="algorithm", name=name, node=_algorithm_config(name))
     return broken
+
+
+def _algorithm_config(name: str):
+    """An algorithm plugin's ``Config`` (an AlgorithmConfig dataclass), named by its entry point."""
+    from flockrl.learn.algorithms import algorithm_class
+
+    cls = algorithm_class(name)
+    config = getattr(cls, "Config", None)
+    if not (isinstance(config, type) and issubclass(config, AlgorithmConfig) and dataclasses.is_dataclass(config)):
+        raise BadInput(
+            f"algorithm plugin {name!r} ({plugin_algorithms()[name].value}): its Config must be a dataclass "
+            "deriving from flockrl.app.algorithm_groups.AlgorithmConfig"
+        )
+    return dataclasses.replace(config(), name=name)
 
 
 def _scenario_class(name: str) -> type:

@@ -1,11 +1,15 @@
-"""flockrl-train, top to bottom (in the manner of TorchRL's sota-implementations): decide how the
-run starts in its directory, build the policy, learner and collector, then one ``for batch in
-collector`` loop that adds, updates, logs, evaluates and checkpoints; then the final test.
+"""flockrl-train, top to bottom (in the manner of TorchRL's sota-implementations and CleanRL):
+decide how the run starts in its directory, build the algorithm (``algorithm=``: DAgger, PPO or a
+plugin's, :mod:`flockrl.learn.algorithms`), then one ``for batch in collector`` loop that hands
+each batch to the algorithm, logs what it returns, evaluates and checkpoints; then the final
+test. The loop knows nothing of the algorithm but :class:`~flockrl.learn.algorithm.Algorithm`'s
+interface.
 
-Every round writes one line to ``metrics.jsonl`` (beta, loss, the expert's share, the training
-cost, buffer size, timings, the quick evaluation's cost when one ran); a checkpoint (see
-:mod:`flockrl.app.resume`) is committed every ``trainer.checkpoint_every`` episodes, at the end,
-and when the run is asked to stop.
+Every round writes one line to ``metrics.jsonl`` (the algorithm's figures: DAgger's beta, loss,
+the expert's share, the training cost and buffer size, PPO's losses and the actor's spread; the
+timings; the quick evaluation's cost when one ran); a checkpoint (see :mod:`flockrl.app.resume`)
+is committed every ``trainer.checkpoint_every`` episodes, at the end, and when the run is asked
+to stop.
 
 A run continues where it stands: rerun into its directory, it resumes from its checkpoint and
 its result is the uninterrupted run's, bit for bit at a fixed thread count (weights, metrics but
@@ -25,9 +29,10 @@ from flockrl.app import checkpoint, loggers, memory, results, resume, rundir
 from flockrl.app.factory import Run
 from flockrl.app.signals import Stop, StopSignals
 from flockrl.errors import BadInput
-from flockrl.keys import BETA, EXPERT_ACTED, HISTORY, REWARD
+from flockrl.keys import Aggregation
+from flockrl.learn.algorithm import Algorithm
+from flockrl.learn.algorithms import algorithm_class
 from flockrl.learn.evaluate import measure
-from flockrl.learn.imitation import non_finite
 
 
 def main(run: Run) -> dict:
@@ -38,10 +43,6 @@ def main(run: Run) -> dict:
             print(f"flockrl: {out} holds this run complete ({start.episode} episodes, {rundir.RESULTS}): nothing to do")
             return rundir.read_results(out)
         try:
-            if run.cfg.algorithm.name != "dagger":
-                from flockrl.app import rl_app
-
-                return rl_app.train(run, start, stop)
             return train(run, start, stop)
         except Stop as stopped:
             where = resume.last_checkpoint(out)
@@ -53,30 +54,35 @@ def main(run: Run) -> dict:
 
 
 def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
+    """The round loop of every algorithm: collect, learn, log, evaluate, checkpoint; then the final test."""
     cfg, out = run.cfg, run.out
     t = cfg.trainer
-    policy = run.gnn()
-    memory.check_run(run, "train", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
-    learner = run.learner(policy)
+    algorithm_cls = algorithm_class(cfg.algorithm.name)
+    aggregation = Aggregation(K=cfg.policy.K, shift=cfg.policy.shift)
+    memory.check_run(run, "train", aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
     quick_env = run.env(
         t.eval_episodes,
-        policy.aggregation,
+        aggregation,
         seed=cfg.eval.seed,
         flock_steps=t.eval_episodes * run.scenario.config.max_steps * (t.episodes // t.eval_every + 1),
     )
     if start.here:
         rundir.continue_metrics(out, start.episode, start.metrics_bytes)
+    # Without the training's episodes, the archive's final test is numbered after them.
+    first_episode = start.episode if algorithm_cls.records_training else t.episodes
     with (
-        run.archive(policy.aggregation, first_episode=start.episode, continuing=start.here) as archive,
+        run.archive(aggregation, first_episode=first_episode, continuing=start.here) as archive,
         run.tracking() as tracker,
         run.viewer() as view,
     ):
-        collector = run.collector(policy, archive, view)
+        algorithm = algorithm_cls.from_run(run, archive, view)
+        collector = algorithm.collector
         replay = checkpoint.ReplayLog(out, t.buffer_capacity)
-        state = resume.TrainingState(out, run.config_dict(), policy, learner, collector, replay)
+        state = resume.TrainingState(out, run.config_dict(), algorithm, replay)
         if start.data is not None:
             state.restore(start)
-        bar = tqdm(total=collector.total_episodes, initial=collector.episodes, desc="training", unit="ep")
+        total = collector.total_episodes
+        bar = tqdm(total=total, initial=collector.episodes, desc=f"training ({cfg.algorithm.name})", unit="ep")
         eval_cost, saved_at = math.nan, collector.episodes
         with open(out / rundir.METRICS, "ab") as metrics, bar:  # the bar closed however the loop ends: a line after it
             stop.deferred = True
@@ -84,33 +90,25 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
             for batch in collector:
                 collect_s = state.elapsed - round_start
                 episode, B = collector.episodes, batch.batch_size[0]
-                steps = batch.select(HISTORY, run.expert_cls.label_key).reshape(-1)
-                check_finite(run, steps, episode - B, episode)
-                learner.add(steps)
-                replay.append(episode, steps, resume.last_checkpoint(out))
                 update_start = state.elapsed
-                loss = learner.update(t.updates_per_episode * B)
-                check_loss(run, loss, episode)
-                row = {
-                    "episode": episode,
-                    "beta": float(batch[BETA][:, 0].mean()),
-                    "loss": loss,
-                    "expert_fraction": float(batch[EXPERT_ACTED].float().mean()),
-                    "train_cost": float(-batch["next"][REWARD][..., 0, 0].sum(-1).mean()),
-                    "buffer_steps": len(learner.buffer),
-                    "collect_s": collect_s,
-                    "update_s": state.elapsed - update_start,
-                }
-                last = episode == collector.total_episodes
+                figures = algorithm.learn(batch)
+                check_loss(algorithm, figures["loss"], episode)
+                if algorithm.stored is not None:  # on disk, for a resume to rebuild the replay buffer
+                    replay.append(episode, algorithm.stored, resume.last_checkpoint(out))
+                row = {"episode": episode, **figures, "collect_s": collect_s, "update_s": state.elapsed - update_start}
+                last = episode == total
                 if episode % t.eval_every < B or last:
-                    quick = measure(quick_env, policy, quick_env.max_steps, cfg.eval.seed, snapshot_steps=())
+                    quick = measure(
+                        quick_env, algorithm.controller(), quick_env.max_steps, cfg.eval.seed, snapshot_steps=()
+                    )
                     eval_cost = row["eval_cost"] = float(quick.costs.mean())
                     row["eval_s"] = quick.seconds
                 row["elapsed_s"] = state.elapsed
                 resume.write_row(out, metrics, row)
                 loggers.log_round(tracker, row)
                 bar.update(episode - bar.n)
-                bar.set_postfix(beta=f"{row['beta']:.3f}", loss=f"{loss:.3g}", eval_cost=f"{eval_cost:.4g}")
+                shown = {key: f"{figures[key]:.3g}" for key in algorithm.progress}
+                bar.set_postfix(**shown, eval_cost=f"{eval_cost:.4g}")
                 if episode % t.checkpoint_every < B or last or stop.received:
                     state.save()
                     saved_at = episode
@@ -125,29 +123,18 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
             raise Stop(stop.received)
         train_seconds = state.elapsed
         print(f"trained in {train_seconds:.1f} s; checkpoint: {out / checkpoint.NAME}")
-        summary = results.score(run, "gnn", policy, archive, view)
+        summary = results.score(run, "gnn", algorithm.controller(), archive, view)
         loggers.log_evaluation(tracker, summary, step=collector.episodes)
     summary["train_seconds"] = train_seconds
     results.write(out, summary)
     return summary
 
 
-def check_finite(run: Run, steps, first: int, last: int) -> None:
-    """Nothing non-finite enters the replay buffer: it would turn every weight to NaN."""
-    key = non_finite(steps)  # the learner's own rule (ImitationLearner.add), said with the episodes and source
-    if key is not None:
-        source = f"archive={run.cfg.archive!r}" if run.cfg.collector.name == "offline" else "the simulated flocks"
-        raise BadInput(
-            f"the training data of episodes {first + 1}..{last} holds non-finite {key[-1]!r} values ({source}): "
-            "nothing non-finite may enter the replay buffer"
-        )
-
-
-def check_loss(run: Run, loss: float, episode: int) -> None:
+def check_loss(algorithm: Algorithm, loss: float, episode: int) -> None:
     """A loss that is not finite means diverged weights: stop before they are checkpointed."""
     if not math.isfinite(loss):
-        lr = run.cfg.trainer.lr
+        option, lr = algorithm.lr_option, algorithm.lr
         raise BadInput(
-            f"the training loss became {loss} at episode {episode}: the weights diverged; trainer.lr={lr} is too "
-            f"large for these batches (try trainer.lr={lr / 10:g})"
+            f"the training loss became {loss} at episode {episode}: the weights diverged; {option}={lr} is too "
+            f"large for these batches (try {option}={lr / 10:g}{algorithm.diverged_hint})"
         )

@@ -35,6 +35,7 @@ from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
 from flockrl.errors import require
 from flockrl.keys import ACTION, GROUP, HISTORY, N_FEATURES, POSITION, REWARD, VELOCITY
+from flockrl.learn.algorithm import Algorithm
 from flockrl.learn.policy import ACTIVATION_CLASSES, AggregationGNN
 from flockrl.options import CRITICS
 
@@ -92,10 +93,32 @@ def make_actor(gnn: AggregationGNN, action_unit: float, init_sigma: float) -> Pr
 
 
 def make_critic(
-    K: int, n_agents: int, critic: str, centralised: bool, hidden: Sequence[int], activation: str
+    K: int,
+    n_agents: int,
+    *,
+    critic: str = "local",
+    centralised: bool = False,
+    hidden: Sequence[int] = (64, 64),
+    activation: str = "tanh",
 ) -> TensorDictSequential:
-    """The value network (:data:`VALUE`, per agent): ``critic="local"`` (IPPO) or ``"global"``
-    (MAPPO; ``centralised``: one value per flock from every agent's inputs)."""
+    """The value network (:data:`VALUE`, per agent).
+
+    Args:
+        K: the aggregation history's slots the critic reads (the actor's K).
+        n_agents: the agents of a flock.
+        critic: ``"local"`` (IPPO: the agent's own history) or ``"global"`` (MAPPO: with its
+            privileged place in the flock). Default: ``"local"``.
+        centralised: with ``critic="global"``, one value per flock from every agent's inputs
+            (default: False, one shared MLP per agent).
+        hidden: the MLP's hidden widths (default: ``(64, 64)``).
+        activation: one of :data:`flockrl.options.ACTIVATIONS` (default: ``"tanh"``).
+
+    Examples:
+        >>> from flockrl.learn.ppo import make_critic
+        >>> critic = make_critic(3, 100, critic="global", centralised=False, hidden=[64, 64], activation="tanh")
+        >>> critic.out_keys
+        [('agents', 'critic_input'), ('agents', 'state_value')]
+    """
     require(critic in CRITICS, "critic", critic, f"one of {CRITICS}")
     place = critic == "global"
     keys = [HISTORY] + ([POSITION, VELOCITY] if place else [])
@@ -239,3 +262,53 @@ class PPOLearner:
         self.updates = state["updates"]
         if lr is not None:
             self.set_lr(lr)
+
+
+class PPO(Algorithm):
+    """PPO (``ippo``, ``mappo``) as an :class:`~flockrl.learn.algorithm.Algorithm`: each batch of
+    whole episodes sampled from the actor is one :meth:`PPOLearner.update`; the controller is the
+    actor's mean (:meth:`PPOLearner.controller`). It keeps no replay buffer.
+
+    Args:
+        learner: the PPO learner (actor, critic, loss, Adam).
+        collector: on-policy batches from the learner's actor (a
+            :class:`~flockrl.learn.onpolicy.PolicyCollector`).
+
+    Examples:
+        >>> from flockrl import AggregationGNN, FlockingEnv
+        >>> from flockrl.learn.onpolicy import PolicyCollector
+        >>> from flockrl.learn.ppo import LOC, PPO, PPOLearner, make_critic
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, compile=False)
+        >>> critic = make_critic(K=3, n_agents=10, critic="local")
+        >>> learner = PPOLearner(AggregationGNN(K=3, out_key=LOC), critic, epochs=1, minibatch_frames=5)
+        >>> ppo = PPO(learner, PolicyCollector(env, learner.actor, steps=5, total_episodes=4))
+        >>> rounds = [ppo.learn(batch) for batch in ppo.collector]
+        >>> len(rounds), sorted(rounds[0])[:3]
+        (2, ['action_sigma', 'clip_fraction', 'entropy'])
+    """
+
+    diverged_hint = ", or policy.input_norm=symlog"
+
+    def __init__(self, learner: PPOLearner, collector):
+        super().__init__(collector, lr=learner.optimizer.param_groups[0]["lr"])
+        self.learner = learner
+
+    @classmethod
+    def from_run(cls, run, archive, view) -> PPO:
+        """flockrl-train's PPO: ``policy=gnn``'s architecture as the actor, ``algorithm.*``'s learner,
+        ``collector.num_envs`` flocks of whole episodes a round (the archive records the final test only)."""
+        learner = run.ppo()
+        return cls(learner, run.policy_collector(learner))
+
+    def learn(self, batch: TensorDictBase) -> dict[str, float]:
+        train_cost = float(-batch["next"][REWARD].mean(-2)[..., 0].sum(-1).mean())  # the flock's, per episode
+        return {**self.learner.update(batch), "train_cost": train_cost}
+
+    def controller(self) -> AggregationGNN:
+        return self.learner.controller()
+
+    def state_dict(self) -> dict:
+        return self.learner.state_dict()
+
+    def load_state_dict(self, state: dict, policy: dict) -> None:
+        self.learner.load_state_dict(state)  # the controller is the actor's mean: ``policy`` follows from it
