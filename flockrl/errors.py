@@ -13,7 +13,18 @@ from typing import Any
 
 
 class BadInput(ValueError):
-    """A parameter, file or state that cannot be used."""
+    """A parameter, file or state that cannot be used: its message names the value and what is allowed.
+
+    The command-line apps print it as one line, ``flockrl: error: ...``, and exit with status 2.
+
+    Examples:
+        >>> from flockrl import BadInput, FlockingEnv
+        >>> try:
+        ...     FlockingEnv(num_envs=0)
+        ... except BadInput as error:
+        ...     print(error)
+        num_envs=0 is not allowed: expected an integer >= 1
+    """
 
 
 class PluginError(BadInput, ImportError):

@@ -92,11 +92,25 @@ def _leaves(entries: dict, prefix: tuple = ()):
 
 @dataclass(frozen=True)
 class Aggregation:
-    """What a controller observes: the aggregation history of ``K`` slots (K - 1 neighbour
-    exchanges) built with the graph shift operator ``shift`` (``"mean"``: the neighbours'
-    average, ``"sum"``: binary adjacency). Policies and experts expose theirs as
-    ``.aggregation``; the env is built from it; checkpoints and archives store it. The experts
-    read their action from the env's own state and observe ``K = 1``."""
+    """What a controller observes: the aggregation history of K slots (K - 1 neighbour exchanges).
+
+    Policies and experts expose theirs as ``.aggregation``; the env is built from it; checkpoints and archives store
+    it. The experts read their action from the env's own state and observe ``K = 1``.
+
+    Args:
+        K (int, optional): the history's slots. Defaults to ``3``.
+        shift (str, optional): the graph shift operator: ``"mean"``, the neighbours' average, or ``"sum"``, binary
+            adjacency. Defaults to ``"mean"``.
+
+    Examples:
+        >>> from flockrl import Aggregation, AggregationGNN, FlockingEnv
+        >>> policy = AggregationGNN(K=4, shift="sum")
+        >>> policy.aggregation
+        Aggregation(K=4, shift='sum')
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, aggregation=policy.aggregation, compile=False, seed=0)
+        >>> env.reset()["agents", "history"].shape  # [B, N, K, 6]
+        torch.Size([2, 10, 4, 6])
+    """
 
     K: int = 3
     shift: str = "mean"

@@ -16,7 +16,29 @@ DTYPE_BYTES = {"float32": 4, "float16": 2}
 
 @dataclass
 class CommsConfig:
-    """The radio between neighbours (see flockrl.sim.comms); the defaults are the ideal channel."""
+    """The radio between neighbours: packet loss, delay and failing agents; the defaults are the ideal channel.
+
+    What ``comms=`` and ``FlockingEnv(comms=...)`` take; :mod:`flockrl.sim.channel` carries the packets.
+
+    Args:
+        name (str, optional): what the radio is called (the ``comms`` option it came from). Defaults to ``"ideal"``.
+        loss (float, optional): the probability that a packet is lost. Defaults to ``0.0``.
+        burst_length (int, optional): the steps lost together (1: independent per link and step). Defaults to ``1``.
+        delay (int, optional): the steps packets travel. Defaults to ``0``.
+        failed_agents (int, optional): the agents per flock that fail. Defaults to ``0``.
+        failure (str, optional): ``"silent"``: failed agents stop transmitting; ``"crash"``: they also stop obeying.
+            Defaults to ``"silent"``.
+        fail_step (int, optional): the step they fail at. Defaults to ``0``.
+        message_dtype (str, optional): the messages' floats on the wire, ``"float32"`` or ``"float16"`` (half the
+            bytes). Defaults to ``"float32"``.
+
+    Examples:
+        >>> from flockrl import CommsConfig, FlockingEnv, LocalExpert
+        >>> lossy = CommsConfig(name="lossy", loss=0.3, delay=1)
+        >>> env = FlockingEnv("random_flock", num_envs=2, n_agents=10, comms=lossy, compile=False, seed=0)
+        >>> env.rollout(5, LocalExpert())["next", "agents", "reward"].shape
+        torch.Size([2, 5, 10, 1])
+    """
 
     name: str = "ideal"
     loss: float = 0.0  # probability that a packet is lost

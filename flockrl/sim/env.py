@@ -1,16 +1,14 @@
 """FlockingEnv: B flocks of N agents stepped together as one TorchRL env.
 
-The env is stateless in TorchRL's sense (like ``torchrl.envs.PendulumEnv`` or the Brax envs):
-what it carries from step to step lives under ``"state"``, declared in ``state_spec``, and
-``_step`` reads it back from the input tensordict; a step is a pure function of that state and
-the action (random step lengths come from a key the state carries, :mod:`flockrl.sim.noise`).
-What an agent may observe is under the agent group ``"agents"`` (batch ``[B, N]``): the features
-x_i and the causal aggregation history z_i (``[B, N, K, 6]``, slot 0 = x_i), beside its action
-and reward. What no agent observes is under ``"privileged"`` (batch ``[B, N]``): the global
-positions and velocities, any scenario state and both experts' actions. Every observation is a
-tensor of its own, shared with nothing the env carries: transforms may rewrite them in place or
-drop them, and the flock's trajectory stays bit for bit what it was.
-docs/design.md gives the whole TensorDict contract.
+The env is stateless in TorchRL's sense (like ``torchrl.envs.PendulumEnv`` or the Brax envs): what it carries from
+step to step lives under ``"state"``, declared in ``state_spec``, and ``_step`` reads it back from the input
+tensordict; a step is a pure function of that state and the action (random step lengths come from a key the state
+carries, :mod:`flockrl.sim.noise`). What an agent may observe is under the agent group ``"agents"`` (batch
+``[B, N]``): the features x_i and the causal aggregation history z_i (``[B, N, K, 6]``, slot 0 = x_i), beside its
+action and reward. What no agent observes is under ``"privileged"`` (batch ``[B, N]``): the global positions and
+velocities, any scenario state and both experts' actions. Every observation is a tensor of its own, shared with
+nothing the env carries: transforms may rewrite them in place or drop them, and the flock's trajectory stays bit for
+bit what it was. docs/design.md gives the whole TensorDict contract.
 """
 
 from __future__ import annotations
@@ -38,37 +36,42 @@ EXPERT_ENTRIES = ("expert_action", "local_expert_action")
 
 
 class FlockingEnv(EnvBase):
-    """Batched flocking env; see the module docstring and docs/design.md.
+    """B flocks of N agents stepped together: a stateless TorchRL env (see the module docstring).
 
     Args:
-        scenario: a scenario name (an entry point of ``flockrl.scenarios``) or a Scenario.
-        num_envs: B, the number of flocks stepped together.
-        aggregation: the history the controller observes (:class:`~flockrl.keys.Aggregation`:
-            K slots, the shift operator; by default K = 3, the neighbours' mean); build it from
-            the policy's, ``policy.aggregation``.
-        neighbours: neighbour back-end, ``"auto"``, ``"dense"`` or ``"cell_list"``.
-        compile: TorchRL's constructor flag (``True`` or a dict of :meth:`compile` arguments):
-            ``torch.compile`` the dense transition, after a one-off compilation per shape
-            (``benchmarks/bench_env.py`` measures both). The cell list does not compile.
-        comms: the radio between neighbours (:class:`~flockrl.sim.comms.CommsConfig`: loss, delay,
-            failures); None is the ideal channel.
-        action_scale: None (the paper's semantics, the default): the action is the command in
-            the policy's units, bounded by ``u_max / l``. A number s: the action spec is [-1, 1]
-            and an action a asks for the command s a (then scaled by l and saturated at u_max as
-            always); the experts' actions come in the same units (they exceed 1 where s is less
-            than ``u_max / l``). ``scenario.action_limit`` maps [-1, 1] onto the whole range.
-        observation_norm: ``"none"`` (the paper's features, the default) or ``"symlog"``: the
-            agents are shown sign(x) log(1 + |x|) of their features and history, bounded by
-            +-89 (the sums of d / s^2 reach 1e8 when agents nearly meet); the history the env
-            carries stays the raw recursion.
-        reward: ``"flock"`` (the default): every agent's reward is the flock's, minus its velocity
-            variance c = (1/N) sum_i ||v_i - mean v||^2 (the paper's cost, step by step: a flock's
-            return is minus its episode cost). ``"agent"``: agent i's is minus its own share,
-            ||v_i - mean v||^2, so the flock's reward is the agents' mean (a credit each agent's
-            own action moves; what the per-agent critics of IPPO learn from).
-        device: where the flocks live. seed: the env's own random stream.
-        **scenario_params: with a scenario name, its parameters (``n_agents``, ``radius``,
-            ``rho``, ``dt``, ``u_max``, ``max_steps``, ``v_init``, ...; None keeps a default).
+        scenario (str or Scenario, optional): a scenario's name (an entry point of ``flockrl.scenarios``) or a
+            :class:`~flockrl.Scenario`. Defaults to ``"random_flock"``.
+
+    Keyword Args:
+        num_envs (int, optional): B, the number of flocks stepped together. Defaults to ``1``.
+        aggregation (Aggregation, optional): the history the controller observes (K slots, the shift operator);
+            build it from the policy's, ``policy.aggregation``. Defaults to ``None``: K = 3, the neighbours' mean.
+        neighbours (str, optional): the back-end, ``"auto"``, ``"dense"`` or ``"cell_list"``. Defaults to ``"auto"``.
+        comms (CommsConfig, optional): the radio (loss, delay, failures). Defaults to ``None``: the ideal channel.
+        action_scale (float, optional): None (the paper's semantics): the action is the command in the policy's units,
+            bounded by ``u_max / l``. A number s: the action spec is [-1, 1] and an action a asks for the command s a
+            (scaled by l and saturated at u_max as always), the experts' in the same units (above 1 where s is below
+            ``u_max / l``); ``scenario.action_limit`` maps [-1, 1] onto the whole range. Defaults to ``None``.
+        observation_norm (str, optional): ``"none"`` (the paper's features) or ``"symlog"``: the agents are shown
+            sign(x) log(1 + |x|) of their features and history, bounded by +-89 (the sums of d / s^2 reach 1e8
+            when agents nearly meet); the history the env carries stays the raw recursion. Defaults to ``"none"``.
+        reward (str, optional): ``"flock"``: every agent's reward is the flock's, minus its velocity variance c =
+            (1/N) sum_i ||v_i - mean v||^2 (the paper's cost, step by step: a flock's return is minus its episode
+            cost). ``"agent"``: agent i's is minus its own share, ||v_i - mean v||^2, whose mean is the flock's (a
+            credit its own action moves, for IPPO's per-agent critics). Defaults to ``"flock"``.
+        device (str or torch.device, optional): where the flocks live. Defaults to ``"cpu"``.
+        seed (int, optional): the env's own random stream. Defaults to ``None``: a random seed.
+        compile (bool or dict, optional): TorchRL's constructor flag (True, or a dict of :meth:`compile`'s arguments):
+            ``torch.compile`` the dense transition after a one-off compilation per shape. Defaults to ``False``.
+        **scenario_params: with a scenario's name, its parameters (``n_agents``, ``radius``, ``rho``, ``dt``,
+            ``u_max``, ``max_steps``, ``v_init``, ...; None keeps a default).
+
+    Examples:
+        >>> from flockrl import FlockingEnv, GlobalExpert
+        >>> env = FlockingEnv("random_flock", num_envs=2, n_agents=10, compile=False, seed=0)
+        >>> rollout = env.rollout(5, GlobalExpert())
+        >>> rollout["agents", "history"].shape  # [B, T, N, K, 6]
+        torch.Size([2, 5, 10, 3, 6])
     """
 
     _supports_set_state = True
@@ -143,10 +146,10 @@ class FlockingEnv(EnvBase):
     def compile(self, *, warmup: int | None = None, **kwargs) -> FlockingEnv:
         """``torch.compile`` the dense transition, the tensor math of a step; returns the env.
 
-        TorchRL's ``compile=`` flag (True, or a dict of these arguments) calls this in place of
-        EnvBase's, which would compile the TensorDict plumbing around an eager transition.
-        ``warmup`` steps run eagerly first; ``kwargs`` go to ``torch.compile``. Steps have one shape,
-        ``[B, N]``; resets of a few flocks stay eager. The cell list does not compile."""
+        TorchRL's ``compile=`` flag (True, or a dict of these arguments) calls this in place of EnvBase's, which
+        would compile the TensorDict plumbing around an eager transition. ``warmup`` steps run eagerly first;
+        ``kwargs`` go to ``torch.compile``. Steps have one shape, ``[B, N]``; resets of a few flocks stay eager. The
+        cell list does not compile."""
         rules.NATURAL.or_none("no eager steps first")("warmup", warmup)
         if self.backend == "dense":
             # One graph per (B, N, K): a sweep builds a few envs per job (training, quick and full
@@ -225,13 +228,11 @@ class FlockingEnv(EnvBase):
     ) -> tuple[dict, dict, dict, Tensor, Tensor]:
         """One step on plain tensors: what :meth:`step` does, without the TensorDicts.
 
-        ``carried`` and ``flock`` are the carried state's per-agent and per-flock entries (as
-        under ``("state", "agents")`` and ``"state"``), ``action`` ``[B, N, 2]``. A pure
-        function of them: dt comes from the scenario, random ones from the flock's noise key.
-        Checks that the action and the new state are finite, and returns the new carried
-        entries, the observations (with ``"reward"``; the history may be the carried tensor),
-        the new per-flock entries, dt and truncated (``[B, 1]``): what :meth:`_output` assembles.
-        """
+        ``carried`` and ``flock`` are the carried state's per-agent and per-flock entries (as under
+        ``("state", "agents")`` and ``"state"``), ``action`` ``[B, N, 2]``. A pure function of them: dt comes from the
+        scenario, random ones from the flock's noise key. Checks that the action and the new state are finite, and
+        returns the new carried entries, the observations (with ``"reward"``; the history may be the carried tensor),
+        the new per-flock entries, dt and truncated (``[B, 1]``): what :meth:`_output` assembles."""
         step = flock["step"]
         noise = FlockNoise(flock["noise_key"].squeeze(-1), step.squeeze(-1)) if self.scenario.random_steps else None
         dt = self.scenario.draw_dt(self.batch_size[0], noise, self.device)
@@ -247,11 +248,10 @@ class FlockingEnv(EnvBase):
     def _output(
         self, carried: dict, observed: dict, flock: dict, dt: Tensor, truncated: Tensor, fresh: bool = True
     ) -> TensorDict:
-        """The tensordict of one step or reset (or of a stack of them, ``truncated`` ``[*batch, 1]``):
-        observations, privileged entries, carried state, done flags. ``fresh``: every observation
-        that is a tensor the state carries (position, velocity, the history) is a copy, so that
-        nothing done to an observation reaches the dynamics; a rollout that stacks steps itself
-        and never hands these tensors to anyone's transform may share them (``fresh=False``)."""
+        """The tensordict of one step or reset (or of a stack of them, ``truncated`` ``[*batch, 1]``): observations,
+        privileged entries, carried state, done flags. ``fresh``: every observation that is a tensor the state carries
+        (position, velocity, the history) is a copy, so that nothing done to an observation reaches the dynamics; a
+        rollout that stacks steps itself and never hands these tensors to anyone's transform may share them."""
         batch = truncated.shape[:-1]
         seen = {name: observed[name] for name in (*AGENT_OBSERVATIONS, "reward") if name in observed}
         privileged = {name: observed[name] for name in EXPERT_ENTRIES}
@@ -346,10 +346,10 @@ class FlockingEnv(EnvBase):
     # ---------------------------------------------------------------------------- render
     def render(self, tensordict: TensorDictBase | None = None, mode: str = "rgb_array", flock: int = 0, **view):
         """One flock drawn as an image (``mode="rgb_array"``: ``[H, W, 3]`` uint8), as TorchRL's
-        ``PixelRenderTransform`` (``pass_tensordict=True``) and ``VideoRecorder`` take it: the
-        state of ``tensordict`` (any batch shape; its privileged positions and velocities, else
-        its carried state) or else the last state ``reset()`` or ``step()`` returned. ``flock``
-        picks one of the flattened batch; ``view`` sets the figure (``size`` in inches, ``dpi``)."""
+        ``PixelRenderTransform`` (``pass_tensordict=True``) and ``VideoRecorder`` take it: the state of ``tensordict``
+        (any batch shape; its privileged positions and velocities, else its carried state) or else the last state
+        ``reset()`` or ``step()`` returned. ``flock`` picks one of the flattened batch; ``view`` sets the figure
+        (``size`` in inches, ``dpi``)."""
         if mode != "rgb_array":
             raise BadInput(f"render(mode={mode!r}) is not allowed: FlockingEnv renders mode='rgb_array' only")
         td = tensordict if tensordict is not None else self._shown

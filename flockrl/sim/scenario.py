@@ -61,7 +61,28 @@ def smallest_dt(u_max: float, max_steps: int, radius: float) -> float:
 
 @dataclass
 class ScenarioConfig:
-    """The parameters every scenario has. A scenario's ``Config`` subclasses this."""
+    """The parameters every scenario has; a scenario's ``Config`` subclasses it with its own.
+
+    Each field is a Hydra option, ``scenario.<field>``, whose description is the comment beside it.
+
+    Args:
+        name (str, optional): the scenario's entry-point name, set when it is built by name. Defaults to ``None``.
+        n_agents (int, optional): N, the agents per flock. Defaults to ``100``.
+        radius (float, optional): R, the communication and sensing radius (m). Defaults to ``1.0``.
+        rho (float, optional): the collision potential's cut-off (m); None means rho = R. Defaults to ``None``.
+        dt (float, optional): the sampling time T_s (s). Defaults to ``0.01``.
+        u_max (float, optional): the per-axis saturation of the applied command (m/s^2). Defaults to ``100.0``.
+        max_steps (int, optional): the episode length. Defaults to ``1000``.
+
+    Examples:
+        >>> from flockrl import ScenarioConfig
+        >>> ScenarioConfig(n_agents=10, max_steps=5)
+        ScenarioConfig(name=None, n_agents=10, radius=1.0, rho=None, dt=0.01, u_max=100.0, max_steps=5)
+        >>> ScenarioConfig(n_agents=1)
+        Traceback (most recent call last):
+        ...
+        flockrl.errors.BadInput: scenario.n_agents=1 is not allowed: expected an integer in [2, 1000000]
+    """
 
     name: str | None = None  # the scenario's entry-point name (set when it is built by name)
     n_agents: int = 100  # N: agents per flock
@@ -98,12 +119,32 @@ class ScenarioConfig:
 
 
 class Scenario:
-    """Base class of a scenario plugin; see the module docstring for what it decides.
+    """The base class of a scenario plugin: its parameters, initial state and dynamics variant.
 
-    A plugin is one class: ``Config`` and :meth:`initial_state`; the other hooks have the
-    paper's defaults. Its name is the one its entry point gives it (``self.name``). The three
-    attributes below are class defaults that ``__init__`` may set per instance from the config
-    (e.g. a vehicle model chosen by a parameter).
+    The module docstring says what a scenario decides. A plugin is one class: ``Config`` and :meth:`initial_state`;
+    the other hooks have the paper's defaults. Its name is the one its entry point gives it (``self.name``). The
+    attributes below are class defaults that ``__init__`` may set per instance from the config (e.g. a vehicle model
+    chosen by a parameter).
+
+    Args:
+        config (ScenarioConfig): its parameters, an instance of the class's ``Config``.
+
+    Examples:
+        >>> import dataclasses, torch
+        >>> from flockrl import FlockingEnv, Scenario, ScenarioConfig
+        >>> @dataclasses.dataclass
+        ... class LineConfig(ScenarioConfig):
+        ...     spacing: float = 0.5  # m between neighbours
+        >>> class Line(Scenario):  # agents in a row, at random velocities
+        ...     Config = LineConfig
+        ...     def initial_state(self, n_flocks, generator, device):
+        ...         x = torch.arange(self.config.n_agents, device=device) * self.config.spacing
+        ...         position = torch.stack([x, torch.zeros_like(x)], -1).expand(n_flocks, -1, -1).clone()
+        ...         velocity = torch.rand(position.shape, generator=generator, device=device)
+        ...         return {"position": position, "velocity": velocity}
+        >>> env = FlockingEnv(Line(LineConfig(n_agents=10, max_steps=5)), num_envs=2, compile=False, seed=0)
+        >>> env.rollout(5)["privileged", "position"].shape
+        torch.Size([2, 5, 10, 2])
     """
 
     Config: ClassVar[type[ScenarioConfig]] = ScenarioConfig
@@ -176,7 +217,18 @@ def load_scenario_class(name: str) -> type[Scenario]:
 
 
 def make_scenario(name: str = "random_flock", **params: Any) -> Scenario:
-    """Build a scenario from its name and parameters; ``None`` values keep the defaults."""
+    """Build a scenario from its name (an entry point of ``flockrl.scenarios``) and its parameters.
+
+    Args:
+        name (str, optional): the scenario's name. Defaults to ``"random_flock"``.
+        **params: its parameters, fields of its ``Config``; ``None`` values keep the defaults.
+
+    Examples:
+        >>> from flockrl import make_scenario
+        >>> scenario = make_scenario("leaders", n_agents=10, max_steps=None)
+        >>> scenario.name, scenario.config.n_agents, scenario.config.max_steps, scenario.config.n_leaders
+        ('leaders', 10, 200, 2)
+    """
     require(isinstance(name, str), "scenario", name, f"a scenario's name: one of {available_scenarios()}")
     cls = load_scenario_class(name)
     fields = {f.name for f in dataclasses.fields(cls.Config)}
