@@ -123,34 +123,62 @@ class LocalDAgger:
 class DAggerCollector(BaseCollector):
     """A DAgger data source, as a TorchRL collector: each iteration, one batch ``[*batch, T]``.
 
-    Each batch holds ``episode_length`` (T) steps of each of the env's copies (any batch shape), with the
-    mixture's ``action_key``, ``"expert_acted"``, ``"beta"`` and, with ``label_key``, the expert's
-    action at every step. beta follows ``schedule`` per episode begun, in env order; with envs
-    whose episodes last T steps, each row is one whole episode. **Episodes that end early**: an
-    env that is done is reset at once (as by any TorchRL collector) and begins its next episode
-    with the schedule's next beta, so a row may hold the end of one episode and the start of
+    Each batch holds ``episode_length`` (T) steps of each of the env's copies (any batch shape), with the mixture's
+    ``action_key``, ``"expert_acted"``, ``"beta"`` and, with ``label_key``, the expert's action at every step. beta
+    follows ``schedule`` per episode begun, in env order; with envs whose episodes last T steps, each row is one whole
+    episode. **Episodes that end early**: an env that is done is reset at once (as by any TorchRL collector) and
+    begins its next episode with the schedule's next beta, so a row may hold the end of one episode and the start of
     others, every trajectory with its own beta; ``("collector", "traj_ids")`` tells them apart
-    (:func:`torchrl.collectors.utils.split_trajectories` splits a batch into them) and an episode
-    still running at the end of a batch goes on, with its beta, in the next. Iteration ends once
-    ``total_episodes`` episodes have begun (None: never).
+    (:func:`torchrl.collectors.utils.split_trajectories` splits a batch into them) and an episode still running at
+    the end of a batch goes on, with its beta, in the next.
 
-    The learner's action is clamped to the env's action spec when ``bound_learner_action`` (by
-    default, when that spec is :class:`~torchrl.data.Bounded`). ``action_key`` defaults to the
-    env's; ``postproc`` sees every batch; ``seed`` seeds the coin flips.
+    :meth:`state_dict` and :meth:`load_state_dict` carry what an exact resume needs, on every backend: the episode
+    count and, per collection, the schedule's position and betas in flight, the coin flips' stream, the rollout's
+    carrier and trajectory counter, every random stream and the module state of the env (a transformed, serial or
+    parallel env's workers' too) and torch's global stream.
 
-    ``backend="direct"`` steps ``env`` in this process (:class:`LocalDAgger`; ``fast_path`` as
-    there). ``"process"`` and ``"ray"`` run ``num_workers`` of them on worker processes or Ray
-    actors (:mod:`flockrl.learn.workers`): ``env`` is then a picklable ``env_fn(worker) -> EnvBase``
-    (a module-level function or a ``functools.partial`` of one), worker w has its own coin flips
-    (``seed + 1 + w``) and its share of the schedule (its k-th episode is the schedule's
-    ``k * num_workers + w``), a batch is ``[num_workers * B, T]`` with worker w's trajectory ids
-    ``k * num_workers + w``, and the learner's weights go to the workers before every batch.
+    Args:
+        env (EnvBase or callable): the env stepped in this process; with a remote ``backend``, a picklable
+            ``env_fn(worker) -> EnvBase`` (a module-level function or a ``functools.partial`` of one).
+        expert (TensorDictModule): the policy that acts with probability beta and gives the labels.
+        learner (TensorDictModule): the policy being trained; with a remote ``backend`` its weights go to the
+            workers before every batch.
 
-    :meth:`state_dict` and :meth:`load_state_dict` carry what an exact resume needs, on every
-    backend: the episode count and, per collection, the schedule's position and betas in flight,
-    the coin flips' stream, the rollout's carrier and trajectory counter, every random stream
-    and the module state of the env (a transformed, serial or parallel env's workers' too) and
-    torch's global stream.
+    Keyword Args:
+        episode_length (int): T, the steps per batch.
+        schedule (BetaSchedule, optional): beta per episode begun. Defaults to ``None``: the paper's,
+            ``BetaSchedule()``.
+        total_episodes (int, optional): iteration ends once this many episodes have begun. Defaults to ``None``:
+            never.
+        action_key (NestedKey, optional): where the policies write their action. Defaults to ``None``: the env's.
+        label_key (NestedKey, optional): where the expert's action is written at every step. Defaults to ``None``:
+            no label.
+        bound_learner_action (bool, optional): clamp the learner's action to the env's action spec. Defaults to
+            ``None``: where that spec is :class:`~torchrl.data.Bounded`.
+        seed (int, optional): the coin flips' stream; remote worker w has its own, ``seed + 1 + w``. Defaults to
+            ``0``.
+        postproc (callable, optional): sees every batch. Defaults to ``None``: the batches as they are.
+        fast_path (bool, optional): None takes the fused flocking rollout where it applies, False never, True
+            requires it (:class:`LocalDAgger`). Defaults to ``None``.
+        backend (str, optional): ``"direct"`` steps ``env`` in this process; ``"process"`` and ``"ray"`` run
+            ``num_workers`` collections on worker processes or Ray actors (:mod:`flockrl.learn.workers`): worker w
+            flies its share of the schedule (its k-th episode is the schedule's ``k * num_workers + w``), and a
+            batch is ``[num_workers * B, T]`` with worker w's trajectory ids ``k * num_workers + w``. Defaults to
+            ``"direct"``.
+        num_workers (int, optional): the remote backends' workers. Defaults to ``1``.
+
+    Examples:
+        >>> from flockrl import AggregationGNN, BetaSchedule, DAggerCollector, FlockingEnv, GlobalExpert
+        >>> learner = AggregationGNN(K=3)
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, aggregation=learner.aggregation, compile=False)
+        >>> collector = DAggerCollector(
+        ...     env, GlobalExpert(), learner, episode_length=5, schedule=BetaSchedule(decay=0.9), total_episodes=4,
+        ...     label_key=("privileged", "expert_action"),
+        ... )
+        >>> for batch in collector:  # two batches of two whole episodes
+        ...     print(batch.shape, batch["beta"][:, 0, 0])
+        torch.Size([2, 5]) tensor([0.9000, 0.8100])
+        torch.Size([2, 5]) tensor([0.7290, 0.6561])
     """
 
     def __init__(

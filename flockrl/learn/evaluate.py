@@ -76,9 +76,29 @@ def _checked_steps(steps, snapshot_steps) -> tuple[int, ...]:
 
 
 def measure(env: FlockingEnv, policy, steps: int, seed: int, snapshot_steps=None, postproc=None) -> ControllerResult:
-    """``env.batch_size[0]`` test episodes of ``steps`` steps from the flocks of ``seed`` (an env whose
-    reward is the flock's: the cost is read from it), with the positions and velocities of episode 0
-    at ``snapshot_steps`` (None: the first and last)."""
+    """One controller's test: ``env.batch_size[0]`` episodes of ``steps`` steps from the flocks of ``seed``.
+
+    The env's reward must be the flock's (the cost is read from it). Returns a :class:`ControllerResult`: the cost
+    per episode, the paper's measures per episode and step, and episode 0's flock at ``snapshot_steps``.
+
+    Args:
+        env (FlockingEnv): the test env, of ``reward="flock"``; it is re-seeded with ``seed``.
+        policy (TensorDictModule): the controller.
+        steps (int): the episodes' length.
+        seed (int): the test flocks' seed.
+        snapshot_steps (sequence of int, optional): where the positions and velocities of episode 0 are kept.
+            Defaults to ``None``: the first and the last step.
+        postproc (callable, optional): sees every collected chunk (the MCAP recorder, for one). Defaults to
+            ``None``.
+
+    Examples:
+        >>> from flockrl import FlockingEnv, LocalExpert
+        >>> from flockrl.learn.evaluate import measure
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, compile=False)
+        >>> result = measure(env, LocalExpert(), steps=5, seed=3)
+        >>> result.costs.shape, sorted(result.snapshots)
+        (torch.Size([2]), [0, 5])
+    """
     check(
         "",
         [
@@ -121,12 +141,31 @@ def evaluate(
     postproc_for=None,
     hook: Callable[[], object] | None = None,
 ) -> dict[str, ControllerResult]:
-    """Evaluate ``{name: policy}`` on the same flocks; ``make_env(policy.aggregation)`` builds the
-    test env for what a policy observes (one env per distinct aggregation).
+    """Evaluate every controller of ``{name: policy}`` on the same test flocks; returns ``{name: ControllerResult}``.
 
-    ``snapshot_steps``: where episode 0's flock is kept (None: the first and the last step);
-    ``postproc_for(name)`` may give a collector post-processing step per controller; ``hook()`` is
-    called before each controller (flockrl's apps set torch's thread count there).
+    Each controller flies in an env of what it observes, ``make_env(policy.aggregation)`` (one env per distinct
+    aggregation), re-seeded with ``seed`` (see :func:`measure`).
+
+    Args:
+        controllers (dict of str to TensorDictModule): the policies by name, each with its ``.aggregation``.
+        make_env (callable): ``make_env(aggregation) -> FlockingEnv``, the test env of that aggregation.
+        steps (int): the episodes' length.
+        seed (int): the test flocks' seed.
+        snapshot_steps (sequence of int, optional): where episode 0's flock is kept. Defaults to ``None``: the
+            first and the last step.
+        postproc_for (callable, optional): ``postproc_for(name)`` may give a collector post-processing step per
+            controller. Defaults to ``None``.
+        hook (callable, optional): called before each controller (flockrl's apps set torch's thread count there).
+            Defaults to ``None``.
+
+    Examples:
+        >>> from flockrl import AggregationGNN, FlockingEnv, GlobalExpert, LocalExpert, evaluate
+        >>> def make_env(aggregation):
+        ...     return FlockingEnv(num_envs=2, n_agents=10, max_steps=5, aggregation=aggregation, compile=False)
+        >>> controllers = {"gnn": AggregationGNN(K=3), "local": LocalExpert(), "global": GlobalExpert()}
+        >>> results = evaluate(controllers, make_env, steps=5, seed=3)
+        >>> {name: result.costs.shape for name, result in results.items()}
+        {'gnn': torch.Size([2]), 'local': torch.Size([2]), 'global': torch.Size([2])}
     """
     observes = rules.Rule(
         lambda c: (

@@ -36,14 +36,41 @@ class Expert(TensorDictModuleBase):
 
 
 class GlobalExpert(Expert):
-    """The clairvoyant centralized controller u*_i (needs every agent's state)."""
+    """The clairvoyant centralized controller u*_i (it needs every agent's state): DAgger's teacher.
+
+    It reads the env's ``("privileged", "expert_action")`` and observes ``K = 1``.
+
+    Args:
+        action_key (NestedKey, optional): where it writes its action. Defaults to ``("agents", "action")``.
+
+    Examples:
+        >>> from flockrl import FlockingEnv, GlobalExpert
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, compile=False, seed=0)
+        >>> rollout = env.rollout(5, GlobalExpert())
+        >>> (rollout["agents", "action"] == rollout["privileged", "expert_action"]).all()
+        tensor(True)
+    """
 
     name = "global_expert"
     label_key = EXPERT_ACTION
 
 
 class LocalExpert(Expert):
-    """The decentralized controller u+_i (sums over the neighbours N_i only)."""
+    """The decentralized controller u+_i: the global expert's sums over the neighbours N_i only.
+
+    It reads the env's ``("privileged", "local_expert_action")`` and observes ``K = 1``.
+
+    Args:
+        action_key (NestedKey, optional): where it writes its action. Defaults to ``("agents", "action")``.
+
+    Examples:
+        >>> from flockrl import FlockingEnv, LocalExpert
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, compile=False, seed=0)
+        >>> rollout = env.rollout(5, LocalExpert())
+        >>> cost = -rollout["next", "agents", "reward"][..., 0, 0].sum(-1)  # per flock: its velocity variance, summed
+        >>> cost.shape
+        torch.Size([2])
+    """
 
     name = "local_expert"
     label_key = LOCAL_EXPERT_ACTION

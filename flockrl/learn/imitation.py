@@ -44,22 +44,46 @@ def non_finite(steps: TensorDictBase):
 
 
 class ImitationLearner:
-    """Fits ``policy`` (a TensorDict module ``obs_keys -> action_key``) to ``label_key``.
+    """DAgger's learner: fits ``policy``'s action to the expert's label by Adam on a FIFO replay buffer.
+
+    :meth:`add` stores a collected batch's steps, :meth:`update` makes Adam steps on batches drawn from them; the
+    learner's ``state_dict`` (buffer, optimizer, generator) resumes a run exactly.
 
     Args:
-        obs_keys: the keys the policy reads, stored per step (default: ``policy.in_keys``);
-            ``obs_key`` names a single one.
-        lr, batch_size, capacity: Adam's step size (betas 0.9, 0.999, eps 1e-8), the steps per
-            batch (each with all its agents) and the buffer's size in steps.
-        fused: use the fused update where it applies (see the module docstring).
-        seed: the batches' random stream.
-        loss: what is minimized (:class:`~flockrl.learn.fused.ImitationLoss`; the paper's: MSE).
-        lr_schedule: the step size of update k (counted from 0 over the learner's life) is
-            ``lr * lr_schedule(k)`` (default: ``lr``; see :func:`cosine_schedule`). k is Adam's
-            own step count, so a resumed learner continues the schedule where it stood, at its
-            constructor's ``lr``.
-        hook: called every :data:`HOOK_EVERY` updates and after the last (flockrl's apps set
-            torch's thread count there: the machine's load may change while it updates).
+        policy (nn.Module): a TensorDict module ``obs_keys -> action_key`` with parameters to fit.
+
+    Keyword Args:
+        label_key (NestedKey): the expert's action in a collected batch, what the policy is fitted to.
+        action_key (NestedKey): where the policy writes its prediction, one of its ``out_keys``.
+        obs_keys (sequence of NestedKey, optional): the keys the policy reads, stored per step. Defaults to ``None``:
+            ``policy.in_keys``.
+        obs_key (NestedKey, optional): a single one, in place of ``obs_keys``. Defaults to ``None``.
+        lr (float, optional): Adam's step size (betas 0.9, 0.999, eps 1e-8). Defaults to ``5e-5``, the paper's.
+        batch_size (int, optional): the steps per update, each with all its agents. Defaults to ``20``.
+        capacity (int, optional): the buffer's size in steps; the oldest are overwritten first. Defaults to
+            ``10_000``.
+        device (str or torch.device, optional): where the buffer and the updates live. Defaults to ``"cpu"``.
+        seed (int, optional): the batches' random stream. Defaults to ``0``.
+        fused (bool, optional): use the fused update where it applies (see the module docstring). Defaults to
+            ``True``.
+        loss (ImitationLoss, optional): what is minimized (:class:`~flockrl.learn.fused.ImitationLoss`). Defaults
+            to ``None``: the paper's MSE.
+        lr_schedule (callable, optional): the step size of update k (counted from 0 over the learner's life) is
+            ``lr * lr_schedule(k)`` (see :func:`cosine_schedule`). k is Adam's own step count, so a resumed learner
+            continues the schedule where it stood, at its constructor's ``lr``. Defaults to ``None``: ``lr``.
+        hook (callable, optional): called every :data:`HOOK_EVERY` updates and after the last (flockrl's apps set
+            torch's thread count there: the machine's load may change while it updates). Defaults to ``None``.
+
+    Examples:
+        >>> from flockrl import AggregationGNN, FlockingEnv, GlobalExpert, ImitationLearner
+        >>> policy = AggregationGNN(K=3)
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, aggregation=policy.aggregation, compile=False, seed=0)
+        >>> label, action = ("privileged", "expert_action"), ("agents", "action")
+        >>> learner = ImitationLearner(policy, label_key=label, action_key=action, batch_size=4)
+        >>> learner.add(env.rollout(5, GlobalExpert()))  # 10 steps: the histories and the expert's labels
+        >>> loss = learner.update(3)  # three Adam steps on batches of 4 steps, drawn with replacement
+        >>> learner.updates_done
+        3
     """
 
     def __init__(

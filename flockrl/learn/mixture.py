@@ -25,7 +25,19 @@ BOUNDS = rules.Rule(
 
 @dataclass(frozen=True)
 class BetaSchedule:
-    """The k-th episode (0-based) flies with beta = max(start * decay^(k + 1), minimum)."""
+    """DAgger's beta per episode: the k-th (0-based) flies with beta = max(start * decay^(k + 1), minimum).
+
+    Args:
+        start (float, optional): the probability in [0, 1] that the decay starts from. Defaults to ``1.0``.
+        decay (float, optional): the factor per episode. Defaults to ``0.993``, the paper's.
+        minimum (float, optional): the floor, at most ``start``. Defaults to ``0.5``, the paper's.
+
+    Examples:
+        >>> from flockrl import BetaSchedule
+        >>> schedule = BetaSchedule(start=1.0, decay=0.9, minimum=0.5)
+        >>> [round(schedule.value(k), 3) for k in range(8)]
+        [0.9, 0.81, 0.729, 0.656, 0.59, 0.531, 0.5, 0.5]
+    """
 
     start: float = 1.0
     decay: float = 0.993
@@ -52,18 +64,42 @@ BETA_RULE = rules.Rule(_beta, "a probability in [0, 1], or a tensor of them (one
 
 
 class MixturePolicy(TensorDictModuleBase):
-    """Per env and per step: the expert's action with probability beta, else the learner's.
+    """DAgger's mixture, for any TorchRL env: per env and step, the expert's action with probability beta.
 
-    Writes ``action_key``, ``"expert_acted"`` (``[*batch, 1]`` bool) and ``"beta"`` (``[*batch, 1]``);
-    with ``label_key``, also the expert's action, whichever acted.
+    Else the learner's. Writes ``action_key``, ``"expert_acted"`` (``[*batch, 1]`` bool) and ``"beta"``
+    (``[*batch, 1]``); with ``label_key``, also the expert's action, whichever acted.
 
-    beta is per env (``beta``, ``[*batch]`` or a scalar; :meth:`set_beta`). With a ``schedule``,
-    each episode takes the schedule's next beta when it begins, which the mixture sees where an
-    env's ``("collector", "traj_ids")`` changes (every TorchRL collector writes it): an env that
-    ends its episode early starts the next with the next beta. Episode k of worker ``offset``
-    among ``stride`` (remote collectors) is the schedule's episode ``k * stride + offset``.
-    ``action_bounds`` (``(low, high)``, broadcast against the action) clamp the learner's action,
-    never the expert's. The coin flips come from the mixture's own generator (``seed``).
+    Args:
+        expert (TensorDictModule): the policy that acts with probability beta.
+        learner (TensorDictModule): the policy that acts otherwise.
+        beta (float or torch.Tensor, optional): the probability, per env (``[*batch]``) or one for all;
+            :meth:`set_beta` changes it. Defaults to ``1.0``.
+        action_key (NestedKey, optional): where both policies write their action. Defaults to ``"action"``.
+        label_key (NestedKey, optional): where the expert's action is also written, whichever acted.
+            Defaults to ``None``: nowhere.
+        batch_dims (int, optional): the leading dimensions of a tensordict that are envs (one coin flip each).
+            Defaults to ``1``.
+        seed (int, optional): the coin flips' own generator. Defaults to ``0``.
+
+    Keyword Args:
+        schedule (BetaSchedule, optional): each episode takes the schedule's next beta when it begins, which the
+            mixture sees where an env's ``("collector", "traj_ids")`` changes (every TorchRL collector writes it):
+            an env that ends its episode early starts the next with the next beta. Defaults to ``None``: beta as
+            set.
+        action_bounds (tuple of torch.Tensor, optional): ``(low, high)``, broadcast against the action: they clamp
+            the learner's action, never the expert's. Defaults to ``None``: unclamped.
+        stride (int, optional): the workers that share the schedule (remote collectors): episode k of worker
+            ``offset`` is the schedule's episode ``k * stride + offset``. Defaults to ``1``.
+        offset (int, optional): this worker's place among them, in ``[0, stride - 1]``. Defaults to ``0``.
+
+    Examples:
+        >>> from flockrl import AggregationGNN, FlockingEnv, GlobalExpert, MixturePolicy
+        >>> learner = AggregationGNN(K=3)
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, aggregation=learner.aggregation, compile=False, seed=0)
+        >>> mixture = MixturePolicy(GlobalExpert(), learner, beta=0.5, action_key=("agents", "action"))
+        >>> rollout = env.rollout(5, mixture)
+        >>> rollout["expert_acted"].shape, rollout["beta"][0, 0]
+        (torch.Size([2, 5, 1]), tensor([0.5000]))
     """
 
     def __init__(

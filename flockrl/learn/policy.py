@@ -66,16 +66,34 @@ class SymLog(nn.Module):
 
 
 class AggregationGNN(TensorDictModuleBase):
-    """Reads ``("agents", "history")`` ``[..., N, K, 6]``, writes ``("agents", "action")`` ``[..., N, 2]``.
+    """The paper's aggregation GNN: one MLP, shared by every agent, of its own aggregation history z_i.
+
+    Reads ``("agents", "history")`` ``[..., N, K, 6]`` and writes ``("agents", "action")`` ``[..., N, 2]``; an agent's
+    action depends on what its K - 1 neighbour exchanges brought it, nothing else.
 
     Args:
-        K: slots of the aggregation sequence it expects (K - 1 neighbour exchanges).
-        hidden: widths of the hidden layers (the paper: two of 32).
-        activation: one of :data:`flockrl.options.ACTIVATIONS` (the paper: tanh).
-        shift: the graph shift operator the env builds its history with (``"mean"``, ``"sum"``).
-        input_norm: what is done to z_i before the MLP (the paper: ``"none"``): ``"running"``
-            standardizes each input with the statistics of the training data (:class:`RunningNorm`,
-            fed by :meth:`observe`), ``"symlog"`` compresses it (:class:`SymLog`).
+        K (int, optional): the slots of the aggregation sequence it expects (K - 1 neighbour exchanges).
+            Defaults to ``3``.
+        hidden (sequence of int, optional): the widths of the hidden layers. Defaults to ``(32, 32)``, the paper's.
+        activation (str, optional): one of :data:`flockrl.options.ACTIVATIONS`. Defaults to ``"tanh"``, the paper's.
+        shift (str, optional): the graph shift operator the env builds its history with, ``"mean"`` or ``"sum"``.
+            Defaults to ``"mean"``.
+        input_norm (str, optional): what is done to z_i before the MLP: ``"none"`` (the paper's), ``"running"``
+            standardizes each input with the statistics of the training data (:class:`RunningNorm`, fed by
+            :meth:`observe`), ``"symlog"`` compresses it (:class:`SymLog`). Defaults to ``"none"``.
+        n_actions (int, optional): the action's size per agent. Defaults to ``2``.
+        in_key (NestedKey, optional): what it reads. Defaults to ``("agents", "history")``.
+        out_key (NestedKey, optional): what it writes. Defaults to ``("agents", "action")``.
+
+    Examples:
+        >>> import torch
+        >>> from flockrl import AggregationGNN, FlockingEnv
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> policy = AggregationGNN(K=3, hidden=[32, 32], activation="tanh")
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, aggregation=policy.aggregation, compile=False, seed=0)
+        >>> env.rollout(5, policy)["agents", "action"].shape
+        torch.Size([2, 5, 10, 2])
     """
 
     def __init__(
