@@ -1,17 +1,22 @@
 """flockrl: decentralized flocking controllers learned by imitation, on TorchRL.
 
 The public names, importable from here (loaded on first use, so that ``import flockrl`` costs
-nothing and the torch-free config path stays torch-free):
+nothing and the torch-free config path stays torch-free); each documents its arguments and
+runs its example (tests/test_docs.py):
 
 * the simulator: :class:`FlockingEnv`, :class:`Scenario`, :class:`ScenarioConfig`,
   :func:`make_scenario`, :class:`CommsConfig`, :class:`Aggregation`;
 * learning: :class:`AggregationGNN`, :class:`GlobalExpert`, :class:`LocalExpert`,
   :class:`MixturePolicy`, :class:`BetaSchedule`, :class:`DAggerCollector`,
-  :class:`ImitationLearner`, :func:`evaluate`;
+  :class:`ImitationLearner`, :class:`OfflineCollector`, :func:`evaluate`, :func:`measure`;
+* reinforcement learning: :class:`PPOLearner`, :func:`make_critic`, :class:`PolicyCollector`;
+* the round loop's algorithms: :class:`Algorithm`, :class:`DAgger`, :class:`PPO`;
+* flight: :func:`export` (a robot's step as ONNX or C), :class:`Flight` (one process per robot);
 * :class:`BadInput`, the error bad input gets.
 
-The layout: ``flockrl.sim`` (the env and its math), ``flockrl.learn`` (policies, DAgger, the
-learner, evaluation), ``flockrl.archive`` (MCAP), ``flockrl.app`` (the Hydra apps).
+The layout: ``flockrl.sim`` (the env and its math), ``flockrl.learn`` (policies, DAgger, PPO, the
+learners, evaluation), ``flockrl.archive`` (MCAP), ``flockrl.flight`` (export and flight),
+``flockrl.app`` (the Hydra apps).
 """
 
 import importlib
@@ -31,6 +36,16 @@ _PUBLIC = {
     "DAggerCollector": "flockrl.learn.collector",
     "ImitationLearner": "flockrl.learn.imitation",
     "evaluate": "flockrl.learn.evaluate",
+    "measure": "flockrl.learn.evaluate",
+    "OfflineCollector": "flockrl.learn.offline",
+    "PolicyCollector": "flockrl.learn.onpolicy",
+    "PPOLearner": "flockrl.learn.ppo",
+    "make_critic": "flockrl.learn.ppo",
+    "Algorithm": "flockrl.learn.algorithm",
+    "DAgger": "flockrl.learn.dagger",
+    "PPO": "flockrl.learn.ppo",
+    "export": "flockrl.flight.export",
+    "Flight": "flockrl.flight.world",
     "BadInput": "flockrl.errors",
 }
 __all__ = sorted(_PUBLIC)

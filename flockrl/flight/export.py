@@ -214,9 +214,36 @@ def export(
     message_dtype: str = "float32",
     source: dict | None = None,
 ) -> Path:
-    """Export ``policy`` flown in ``scenario`` into ``out_dir``: the model (``controller.onnx`` or
-    ``controller.c``) and ``manifest.json``, which records ``source`` (where the policy comes
-    from: its checkpoint and that file's sha256, say). Returns the manifest's path."""
+    """Export one robot's step of ``policy`` flown in ``scenario``, as ONNX or C, with its manifest.
+
+    Writes into ``out_dir`` the model (``controller.onnx`` or ``controller.c``) and ``manifest.json`` (its inputs,
+    outputs, message layout and the numbers it was built with); returns the manifest's path.
+
+    Args:
+        policy (AggregationGNN): the controller.
+        scenario (Scenario): where it flies: R, the command scale and u_max go into the model.
+        out_dir (str or Path): the folder written (made if missing).
+
+    Keyword Args:
+        format (str, optional): ``"onnx"`` or ``"c"`` (one dependency-free C99 file). Defaults to ``"onnx"``.
+        max_neighbours (int, optional): M, the neighbour slots the model takes (the nearest within R are kept).
+            Defaults to ``32``.
+        message_dtype (str, optional): the messages' floats on the wire, ``"float32"`` or ``"float16"``. Defaults
+            to ``"float32"``.
+        source (dict, optional): where the policy comes from (its checkpoint and that file's sha256, say),
+            recorded in the manifest. Defaults to ``None``.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from flockrl import AggregationGNN, export, make_scenario
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> path = export(AggregationGNN(K=3), make_scenario(n_agents=10), folder.name, format="onnx")
+        >>> sorted(p.name for p in path.parent.iterdir())
+        ['controller.onnx', 'manifest.json']
+        >>> json.loads(path.read_text())["K"]
+        3
+        >>> folder.cleanup()
+    """
     check_export(format, max_neighbours)
     manifest.require_dtype(message_dtype)
     spec = controller_spec(policy, scenario, max_neighbours)

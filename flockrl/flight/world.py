@@ -55,42 +55,45 @@ from flockrl.sim.scenario import Scenario
 
 
 class Flight:
-    """``policy`` flown in ``scenario`` as one robot process per agent (``scenario.config.n_agents``
-    robots), this process the world: :meth:`setup`, then :meth:`period` once per period, then
-    :meth:`summary`; :meth:`run` does all three. ``with flight:`` sets it up and, however the
-    block ends, stops its robots and closes its archive, view and transport.
+    """A flight: ``policy`` flown in ``scenario`` by one robot process per agent, this process the world.
+
+    :meth:`setup`, then :meth:`period` once per period, then :meth:`summary`; :meth:`run` does all three. ``with
+    flight:`` sets it up and, however the block ends, stops its robots and closes its archive, view and transport.
 
     Args:
         policy (AggregationGNN): the controller, exported to ONNX for the robots.
-        scenario (Scenario): the world's dynamics and initial flock; its episode is made as long
-            as the flight.
-        config (FlightConfig, optional): mode, length, faults, endpoints and timeouts.
-            Default: ``FlightConfig()`` (lockstep, 200 periods).
-        out_dir (str or Path, optional): where the model, flight.json, the archive and the robots'
-            logs go. Default: ``"outputs/flight"``.
-        message_dtype (str, optional): the messages' floats on the wire, ``"float32"`` or
-            ``"float16"`` (the batched reference rounds its messages alike). Default: ``"float32"``.
-        seed (int, optional): the seed of the initial flock. Default: 0.
-        record (bool, optional): write the flight's archive. Default: True.
-        record_path (str or Path, optional): the archive's file. Default: None
-            (``out_dir / "flight.mcap"``).
-        live (optional): a :class:`~flockrl.flight.live.LiveView` (or anything with its
-            ``show``), shown every period, or a port number: a LiveView at the scenario's R is
-            served there for the flight. Default: None.
-        source (dict, optional): where the policy comes from (its checkpoint and sha256, say),
-            recorded in the model's manifest and in flight.json. Default: None.
+        scenario (Scenario): the world's dynamics and initial flock (``scenario.config.n_agents`` robots); its
+            episode is made as long as the flight.
+        config (FlightConfig, optional): mode, length, faults, endpoints and timeouts. Defaults to ``None``:
+            ``FlightConfig()``, lockstep, 200 periods.
+
+    Keyword Args:
+        out_dir (str or Path, optional): where the model, flight.json, the archive and the robots' logs go.
+            Defaults to ``"outputs/flight"``.
+        message_dtype (str, optional): the messages' floats on the wire, ``"float32"`` or ``"float16"`` (the
+            batched reference rounds its messages alike). Defaults to ``"float32"``.
+        seed (int, optional): the seed of the initial flock. Defaults to ``0``.
+        record (bool, optional): write the flight's archive. Defaults to ``True``.
+        record_path (str or Path, optional): the archive's file. Defaults to ``None``: ``out_dir / "flight.mcap"``.
+        live (LiveView or int, optional): a :class:`~flockrl.flight.live.LiveView` (or anything with its ``show``),
+            shown every period, or a port number: a LiveView at the scenario's R is served there for the flight.
+            Defaults to ``None``.
+        source (dict, optional): where the policy comes from (its checkpoint and sha256, say), recorded in the
+            model's manifest and in flight.json. Defaults to ``None``.
 
     Examples:
         >>> import tempfile
-        >>> from flockrl import AggregationGNN, make_scenario
-        >>> flight = Flight(AggregationGNN(K=2), make_scenario("random_flock", n_agents=3),
-        ...                 FlightConfig(steps=5), out_dir=tempfile.mkdtemp())
-        >>> with flight:                      # three robot processes start, and say hello
+        >>> from flockrl import AggregationGNN, Flight, make_scenario
+        >>> from flockrl.flight.plan import FlightConfig
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> flight = Flight(AggregationGNN(K=2), make_scenario(n_agents=3), FlightConfig(steps=5), out_dir=folder.name)
+        >>> with flight:  # three robot processes start, and say hello
         ...     while not flight.done:
         ...         flight.period()
         ...     summary = flight.summary()
         >>> summary["steps"], summary["cost_rel_diff"] < 1e-3, summary["robot_imports_torch"]
         (5, True, False)
+        >>> folder.cleanup()
     """
 
     def __init__(

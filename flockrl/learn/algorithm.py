@@ -18,7 +18,7 @@ from torch import nn
 
 
 class Algorithm(ABC):
-    """What the round loop needs of a learning method.
+    """What flockrl-train's round loop needs of a learning method: its data, one step per batch, its controller.
 
     A subclass sets :attr:`collector` (an iterable of batches, a TorchRL collector: it counts
     ``episodes``, knows ``total_episodes`` or None, has ``state_dict``, ``load_state_dict`` and
@@ -27,7 +27,9 @@ class Algorithm(ABC):
     may build it directly and drive it with their own loop.
 
     Args:
-        collector: where the batches come from.
+        collector (iterable): where the batches come from.
+        lr (float, optional): the step size, named with :attr:`lr_option` where a loss diverges. Defaults to
+            ``nan``: none said.
 
     Examples:
         >>> import torch

@@ -16,13 +16,17 @@ from flockrl.learn.imitation import ImitationLearner, non_finite
 
 
 class DAgger(Algorithm):
-    """DAgger: imitation of an expert on the learner's own state distribution.
+    """DAgger: imitation of an expert on the learner's own state distribution, as an :class:`~flockrl.Algorithm`.
 
     Args:
-        learner: the imitation learner around the GNN (its policy is the controller).
-        collector: DAgger rounds (``DAggerCollector``) or an archive's episodes (``OfflineCollector``).
-        updates_per_episode: learner updates per episode of a batch (default: 200, the paper's).
-        source: what the data is, as an error about it says (default: ``"the simulated flocks"``).
+        learner (ImitationLearner): the imitation learner around the GNN (its policy is the controller).
+        collector (DAggerCollector or OfflineCollector): DAgger rounds, or an archive's episodes.
+
+    Keyword Args:
+        updates_per_episode (int, optional): learner updates per episode of a batch. Defaults to ``200``, the
+            paper's.
+        source (str, optional): what the data is, as an error about it says. Defaults to ``"the simulated
+            flocks"``.
 
     Examples:
         >>> from flockrl import AggregationGNN, DAggerCollector, FlockingEnv, GlobalExpert, ImitationLearner

@@ -18,8 +18,41 @@ from flockrl.keys import HISTORY, PRIVILEGED, Aggregation
 
 
 class OfflineCollector:
-    """The archive's complete episodes from ``sources`` (None: all), ``epochs`` times, one per
-    iteration; each must carry the history of ``aggregation.K`` slots and ``label_key``."""
+    """Training data from an archive alone: its complete episodes in recorded order, one ``[1, T]`` per iteration.
+
+    What ``collector=offline`` trains from, in the same loop as DAgger. Each episode must carry the history of
+    ``aggregation.K`` slots and ``label_key``; :meth:`state_dict` is the episodes given so far.
+
+    Args:
+        path (str): an ``.mcap`` archive, or a folder of them.
+
+    Keyword Args:
+        aggregation (Aggregation): what the learner observes: the archived histories must have its K.
+        label_key (NestedKey): the expert's action the learner is fitted to.
+        epochs (int, optional): the passes over the archive. Defaults to ``1``.
+        sources (str or list of str, optional): the collections replayed (``"dagger"``, ``"eval/gnn"``, ...).
+            Defaults to ``None``: all.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from flockrl import AggregationGNN, DAggerCollector, FlockingEnv, GlobalExpert, OfflineCollector
+        >>> from flockrl.archive.recorder import Recorder
+        >>> from flockrl.archive.writer import ArchiveWriter
+        >>> label, policy = ("privileged", "expert_action"), AggregationGNN(K=3)
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, aggregation=policy.aggregation, compile=False)
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> path = os.path.join(folder.name, "archive.mcap")
+        >>> with ArchiveWriter(path, topics="training") as writer:  # two DAgger episodes, recorded
+        ...     recorder = Recorder(writer, env.scenario, source="dagger", policy="mixture", label_key=label,
+        ...                         aggregation=policy.aggregation, episode_steps=5)
+        ...     for _ in DAggerCollector(env, GlobalExpert(), policy, episode_length=5, total_episodes=2,
+        ...                              label_key=label, postproc=recorder):
+        ...         pass
+        >>> offline = OfflineCollector(path, aggregation=policy.aggregation, label_key=label, epochs=2)
+        >>> [episode.shape for episode in offline]
+        [torch.Size([1, 5]), torch.Size([1, 5]), torch.Size([1, 5]), torch.Size([1, 5])]
+        >>> folder.cleanup()
+    """
 
     def __init__(self, path: str, *, aggregation: Aggregation, label_key, epochs: int = 1, sources=None):
         sources_rule = rules.Rule(

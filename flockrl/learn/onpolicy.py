@@ -30,10 +30,32 @@ from flockrl.learn.rollout import FlockRollout, episodes_begun
 
 
 class PolicyCollector(BaseCollector):
-    """Batches of ``steps`` steps of ``env`` under ``policy`` until ``total_episodes`` episodes
-    have begun (None: never); ``postproc`` sees every batch. The policy is the learner's own
-    module (nothing to send); ``fast_path`` as for DAggerCollector (None: FlockRollout where it
-    applies)."""
+    """On-policy batches for RL learners, as a TorchRL collector: ``steps`` steps of every env under ``policy``.
+
+    The batches are those TorchRL's ``Collector`` yields for the same env and policy (see the module docstring), and
+    a resumed collector (:meth:`state_dict`) gives the uninterrupted one's.
+
+    Args:
+        env (EnvBase): a batched env (``batch_size=[B]``, ``[W, B]``, ...).
+        policy (TensorDictModule): the learner's own module (nothing to send), sampled from.
+
+    Keyword Args:
+        steps (int): T, the steps of each env per batch.
+        total_episodes (int, optional): iteration ends once this many episodes have begun. Defaults to ``None``:
+            never.
+        postproc (callable, optional): sees every batch. Defaults to ``None``.
+        fast_path (bool, optional): as for :class:`~flockrl.DAggerCollector`: None takes the fused flocking
+            rollout where it applies, False never, True requires it. Defaults to ``None``.
+        exploration_type (ExplorationType, optional): how the policy acts. Defaults to ``ExplorationType.RANDOM``:
+            it samples, as TorchRL's Collector does.
+
+    Examples:
+        >>> from flockrl import AggregationGNN, FlockingEnv, PolicyCollector
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, compile=False, seed=0)
+        >>> collector = PolicyCollector(env, AggregationGNN(K=3), steps=5, total_episodes=4)
+        >>> [batch.shape for batch in collector], collector.episodes
+        ([torch.Size([2, 5]), torch.Size([2, 5])], 4)
+    """
 
     def __init__(
         self,

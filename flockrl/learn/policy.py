@@ -86,10 +86,7 @@ class AggregationGNN(TensorDictModuleBase):
         out_key (NestedKey, optional): what it writes. Defaults to ``("agents", "action")``.
 
     Examples:
-        >>> import torch
         >>> from flockrl import AggregationGNN, FlockingEnv
-        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
-        <torch._C.Generator object at ...>
         >>> policy = AggregationGNN(K=3, hidden=[32, 32], activation="tanh")
         >>> env = FlockingEnv(num_envs=2, n_agents=10, aggregation=policy.aggregation, compile=False, seed=0)
         >>> env.rollout(5, policy)["agents", "action"].shape

@@ -101,23 +101,32 @@ def make_critic(
     hidden: Sequence[int] = (64, 64),
     activation: str = "tanh",
 ) -> TensorDictSequential:
-    """The value network (:data:`VALUE`, per agent).
+    """PPO's value network: a ``MultiAgentMLP`` that writes each agent's value, :data:`VALUE`.
+
+    It trains only: it is never flown, so it may read what no agent observes.
 
     Args:
-        K: the aggregation history's slots the critic reads (the actor's K).
-        n_agents: the agents of a flock.
-        critic: ``"local"`` (IPPO: the agent's own history) or ``"global"`` (MAPPO: with its
-            privileged place in the flock). Default: ``"local"``.
-        centralised: with ``critic="global"``, one value per flock from every agent's inputs
-            (default: False, one shared MLP per agent).
-        hidden: the MLP's hidden widths (default: ``(64, 64)``).
-        activation: one of :data:`flockrl.options.ACTIVATIONS` (default: ``"tanh"``).
+        K (int): the aggregation history's slots the critic reads (the actor's K).
+        n_agents (int): the agents of a flock.
+
+    Keyword Args:
+        critic (str, optional): ``"local"`` (IPPO: the agent's own history) or ``"global"`` (MAPPO: with its
+            privileged place in the flock, its position and velocity less the flock's means). Defaults to
+            ``"local"``.
+        centralised (bool, optional): with ``critic="global"``, one value per flock from every agent's inputs at
+            once (what the flock's reward calls for). Defaults to ``False``: one shared MLP per agent.
+        hidden (sequence of int, optional): the MLP's hidden widths. Defaults to ``(64, 64)``.
+        activation (str, optional): one of :data:`flockrl.options.ACTIVATIONS`. Defaults to ``"tanh"``.
 
     Examples:
+        >>> from flockrl import FlockingEnv
         >>> from flockrl.learn.ppo import make_critic
-        >>> critic = make_critic(3, 100, critic="global", centralised=False, hidden=[64, 64], activation="tanh")
+        >>> critic = make_critic(3, 10, critic="global", centralised=False, hidden=[64, 64], activation="tanh")
         >>> critic.out_keys
         [('agents', 'critic_input'), ('agents', 'state_value')]
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, compile=False, seed=0)
+        >>> critic(env.reset())["agents", "state_value"].shape
+        torch.Size([2, 10, 1])
     """
     require(critic in CRITICS, "critic", critic, f"one of {CRITICS}")
     place = critic == "global"
@@ -140,15 +149,45 @@ def make_critic(
 
 
 class PPOLearner:
-    """Clipped PPO on collected batches ``[*batch, T]`` of a multi-agent env (reward and value per
-    agent, done flags per env, expanded to the agents as mappo_ippo's ``DoneTransform`` does).
+    """Clipped PPO on collected batches ``[*batch, T]`` of a multi-agent env, from TorchRL's parts.
 
-    Each :meth:`update` computes GAE (``gamma``, ``lmbda``) with the critic, then ``epochs`` passes
-    over the batch's frames in minibatches of ``minibatch_frames`` (drawn without replacement from
-    the learner's own generator, ``seed``), each an Adam step (``lr``) on the objective, the
-    critic's loss and ``entropy_coeff`` times the entropy bonus, gradients clipped at
-    ``max_grad_norm``. :meth:`state_dict` holds every weight, Adam and the generator: a resumed
-    learner continues bit for bit.
+    Reward and value are per agent, done flags per env, expanded to the agents as mappo_ippo's ``DoneTransform``
+    does. Each :meth:`update` computes GAE with the critic, then ``epochs`` passes over the batch's frames in
+    minibatches drawn without replacement from the learner's own generator, each an Adam step on the objective, the
+    critic's loss and the entropy bonus, gradients clipped. :meth:`state_dict` holds every weight, Adam and the
+    generator: a resumed learner continues bit for bit. :meth:`controller` is the deterministic controller flown.
+
+    Args:
+        gnn (AggregationGNN): the actor's network, writing :data:`LOC` (``AggregationGNN(out_key=LOC)``).
+        critic (TensorDictSequential): the value network (:func:`make_critic`).
+
+    Keyword Args:
+        action_unit (float, optional): the command an output of 1 stands for (m/s^2): the actor's mean is the GNN's
+            output times it (the GNN's last layer starts near 1, the experts' commands are tens of m/s^2).
+            Defaults to ``10.0``.
+        init_sigma (float, optional): the actor's initial spread (m/s^2), a learned state-independent scale.
+            Defaults to ``3.0``.
+        gamma (float, optional): the discount. Defaults to ``0.9``.
+        lmbda (float, optional): GAE's lambda. Defaults to ``0.9``.
+        clip_epsilon (float, optional): PPO's clip. Defaults to ``0.2``.
+        entropy_coeff (float, optional): the entropy bonus's weight. Defaults to ``0.0``.
+        epochs (int, optional): the passes over each batch. Defaults to ``2``.
+        minibatch_frames (int, optional): the frames (env steps) of a minibatch. Defaults to ``400``.
+        lr (float, optional): Adam's step size. Defaults to ``3e-4``.
+        max_grad_norm (float, optional): where gradients are clipped. Defaults to ``40.0``.
+        seed (int, optional): the minibatches' generator. Defaults to ``0``.
+
+    Examples:
+        >>> from flockrl import AggregationGNN, FlockingEnv, PolicyCollector, PPOLearner, make_critic
+        >>> from flockrl.learn.ppo import LOC
+        >>> env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, compile=False, seed=0)
+        >>> learner = PPOLearner(AggregationGNN(K=3, out_key=LOC), make_critic(3, 10), epochs=1, minibatch_frames=5)
+        >>> batch = next(iter(PolicyCollector(env, learner.actor, steps=5)))
+        >>> figures = learner.update(batch)  # GAE, then 2 minibatches of 5 frames
+        >>> learner.updates, "loss" in figures, "action_sigma" in figures
+        (2, True, True)
+        >>> learner.controller().out_keys  # the actor's mean, flown as a GNN
+        [('agents', 'action')]
     """
 
     def __init__(
@@ -265,14 +304,14 @@ class PPOLearner:
 
 
 class PPO(Algorithm):
-    """PPO (``ippo``, ``mappo``) as an :class:`~flockrl.learn.algorithm.Algorithm`: each batch of
-    whole episodes sampled from the actor is one :meth:`PPOLearner.update`; the controller is the
+    """PPO (``ippo``, ``mappo``) as an :class:`~flockrl.learn.algorithm.Algorithm` of flockrl-train's round loop.
+
+    Each batch of whole episodes sampled from the actor is one :meth:`PPOLearner.update`; the controller is the
     actor's mean (:meth:`PPOLearner.controller`). It keeps no replay buffer.
 
     Args:
-        learner: the PPO learner (actor, critic, loss, Adam).
-        collector: on-policy batches from the learner's actor (a
-            :class:`~flockrl.learn.onpolicy.PolicyCollector`).
+        learner (PPOLearner): the PPO learner (actor, critic, loss, Adam).
+        collector (PolicyCollector): on-policy batches from the learner's actor.
 
     Examples:
         >>> from flockrl import AggregationGNN, FlockingEnv
@@ -283,8 +322,8 @@ class PPO(Algorithm):
         >>> learner = PPOLearner(AggregationGNN(K=3, out_key=LOC), critic, epochs=1, minibatch_frames=5)
         >>> ppo = PPO(learner, PolicyCollector(env, learner.actor, steps=5, total_episodes=4))
         >>> rounds = [ppo.learn(batch) for batch in ppo.collector]
-        >>> len(rounds), sorted(rounds[0])[:3]
-        (2, ['action_sigma', 'clip_fraction', 'entropy'])
+        >>> len(rounds), "loss_objective" in rounds[0], "train_cost" in rounds[0]
+        (2, True, True)
     """
 
     diverged_hint = ", or policy.input_norm=symlog"
