@@ -1,8 +1,13 @@
-# flockrl-eval's primary config: config.yaml under the app's name (its --help, its log file
-# flockrl-eval.log in the run directory).
+# flockrl-eval's primary config: what every app composes (config.yaml) and the checkpoint,
+# under the app's name (its --help, its log file flockrl-eval.log in the run directory). A preset
+# (experiment=...) comes last: it may set any of it.
 defaults:
+  - EvalAppConfig
   - config
   - _self_
+  - experiment: null
+
+checkpoint: null
 
 hydra:
   job:

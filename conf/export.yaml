@@ -1,8 +1,19 @@
-# flockrl-export's primary config: config.yaml under the app's name (its --help, its log file
-# flockrl-export.log in the run directory).
+# flockrl-export's primary config: what every app composes (config.yaml), the checkpoint and the export,
+# under the app's name (its --help, its log file flockrl-export.log in the run directory). A preset
+# (experiment=...) comes last: it may set any of it.
 defaults:
+  - ExportAppConfig
   - config
   - _self_
+  - experiment: null
+
+checkpoint: null
+
+# flockrl-export: the per-agent step of a checkpoint's GNN as a standalone controller.
+export:
+  format: onnx
+  max_neighbours: 32
+  out: null
 
 hydra:
   run:

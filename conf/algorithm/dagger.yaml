@@ -3,4 +3,3 @@
 defaults:
   - /DAggerAlgorithmConfig@_here_
   - _self_
-name: dagger

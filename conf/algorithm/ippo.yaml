@@ -2,9 +2,8 @@
 # observes, nothing privileged) and, per agent, a critic of its own history; each agent rewarded
 # with minus its own share of the flock's velocity variance. collector.num_envs flocks per round.
 defaults:
-  - /PPOConfig@_here_
+  - /IPPOConfig@_here_
   - _self_
-name: ippo
 critic: local
 centralised: false
 reward: agent

@@ -4,9 +4,8 @@
 # its own share of the velocity variance. centralised=true reward=flock: one MultiAgentMLP(centralised=
 # True) over every agent at once, on the flock's reward (mappo_ippo's MAPPO). collector.num_envs flocks per round.
 defaults:
-  - /PPOConfig@_here_
+  - /MAPPOConfig@_here_
   - _self_
-name: mappo
 critic: global
 centralised: false
 reward: agent

@@ -3,7 +3,6 @@
 defaults:
   - /DAggerConfig@_here_
   - _self_
-name: dagger
 num_envs: 1
 beta_start: 1.0
 beta_decay: 0.993

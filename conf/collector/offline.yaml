@@ -2,6 +2,5 @@
 defaults:
   - /OfflineConfig@_here_
   - _self_
-name: offline
 epochs: 1
 sources: [dagger]

@@ -2,6 +2,5 @@
 defaults:
   - /CommsConfig@_here_
   - _self_
-name: bursty
 loss: 0.1
 burst_length: 10

@@ -2,6 +2,5 @@
 defaults:
   - /CommsConfig@_here_
   - _self_
-name: crash
 failed_agents: 5
 failure: crash

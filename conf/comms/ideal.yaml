@@ -2,4 +2,3 @@
 defaults:
   - /CommsConfig@_here_
   - _self_
-name: ideal

@@ -2,5 +2,4 @@
 defaults:
   - /CommsConfig@_here_
   - _self_
-name: lossy
 loss: 0.1

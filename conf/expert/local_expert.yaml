@@ -2,4 +2,3 @@
 defaults:
   - /ExpertConfig@_here_
   - _self_
-name: local_expert

@@ -2,4 +2,3 @@
 defaults:
   - /LoggerConfig@_here_
   - _self_
-name: csv

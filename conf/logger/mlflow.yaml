@@ -2,7 +2,6 @@
 defaults:
   - /MLflowConfig@_here_
   - _self_
-name: mlflow
 experiment: null
 project: flockrl
 tracking_uri: null

@@ -3,4 +3,3 @@
 defaults:
   - /LoggerConfig@_here_
   - _self_
-name: none

@@ -2,7 +2,6 @@
 defaults:
   - /WandbConfig@_here_
   - _self_
-name: wandb
 experiment: null
 project: flockrl
 entity: null

@@ -2,7 +2,6 @@
 defaults:
   - /GNNConfig@_here_
   - _self_
-name: gnn
 K: 3
 hidden: [32, 32]
 activation: tanh

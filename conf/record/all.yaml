@@ -2,7 +2,6 @@
 defaults:
   - /RecordConfig@_here_
   - _self_
-name: all
 enabled: true
 every: 1
 topics: all

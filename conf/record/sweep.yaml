@@ -4,5 +4,4 @@ defaults:
   - /RecordConfig@_here_
   - all
   - _self_
-name: sweep
 every: 20

@@ -3,4 +3,3 @@
 defaults:
   - none
   - _self_
-name: foxglove

@@ -2,7 +2,6 @@
 defaults:
   - /ViewerConfig@_here_
   - _self_
-name: none
 host: 127.0.0.1
 port: 8765
 max_hz: 30.0

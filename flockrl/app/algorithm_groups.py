@@ -8,6 +8,7 @@ meanings here, values in ``conf/algorithm/*.yaml``; each checks its own fields a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from omegaconf import MISSING
 
@@ -20,6 +21,10 @@ class AlgorithmConfig:
     """The base of every ``algorithm=`` option's schema: flockrl's own and a plugin's (an
     algorithm plugin's ``Config``, see flockrl.learn.algorithms, derives from it and adds its fields)."""
 
+    #: The options outside ``algorithm.*`` it reads (flockrl.app.command_line.refuse_unread refuses
+    #: the others where another algorithm reads them); None: any.
+    READS: ClassVar[tuple[str, ...] | None] = None
+
     name: str = MISSING
 
 
@@ -28,6 +33,8 @@ class DAggerAlgorithmConfig(AlgorithmConfig):
     """algorithm=dagger: DAgger, the paper's: the GNN imitates the expert's action (trainer.* is its
     learner, collector=dagger or offline its data)."""
 
+    READS = ("trainer", "collector", "expert", "archive", "policy.input_norm")
+
 
 @dataclass
 class PPOConfig(AlgorithmConfig):
@@ -35,6 +42,20 @@ class PPOConfig(AlgorithmConfig):
     aggregation GNN as the actor, on collector.num_envs flocks per round (trainer.episodes,
     eval_every, checkpoint_every and seconds as for DAgger; trainer.lr and the replay buffer are
     DAgger's)."""
+
+    #: The options outside ``algorithm.*`` it reads: no imitation learner (trainer.lr, loss, ...),
+    #: no expert, no beta mixture, no archive, and no running input norm (PPO never feeds it).
+    READS = (
+        "trainer.episodes",
+        "trainer.eval_every",
+        "trainer.eval_episodes",
+        "trainer.checkpoint_every",
+        "trainer.resume",
+        "collector.num_envs",
+        "collector.backend=direct",
+        "policy.input_norm=none",
+        "policy.input_norm=symlog",
+    )
 
     critic: str = (
         MISSING  # local: the agent's own history (IPPO); global: with its privileged place in the flock (MAPPO)
@@ -97,3 +118,17 @@ class PPOConfig(AlgorithmConfig):
                 ),
             ],
         )
+
+
+@dataclass
+class IPPOConfig(PPOConfig):
+    """algorithm=ippo: PPO with each agent's critic of its own history (algorithm.critic=local)."""
+
+    READS = (*PPOConfig.READS, "algorithm.critic=local")
+
+
+@dataclass
+class MAPPOConfig(PPOConfig):
+    """algorithm=mappo: PPO with a critic of privileged flock state (algorithm.critic=global)."""
+
+    READS = (*PPOConfig.READS, "algorithm.critic=global")

@@ -11,10 +11,11 @@ made from it, and the app runs.
     flockrl-fly checkpoint=outputs/runs/... fly.robots=10       # one process per robot over zenoh
 
 Bad input ends an app with a one-line ``flockrl: error: ...`` (or Hydra's message, for a wrong
-type or key) and exit status 2; so does an option of the other app, or one no app has
-(``+foo=1``). The heavy modules (torch, TorchRL) are imported only once the config has been
-read: a command that only reads the config (--help, --cfg, --info, tab completion) imports none
-of them, taking the scenario plugins' config schemas from their cache (flockrl.app.schema_cache).
+type or key) and exit status 2; so does an option the app or its algorithm does not read, naming
+who reads it (flockrl.app.command_line.refuse_unread), or one no app has (``+foo=1``). The heavy
+modules (torch, TorchRL) are imported only once the config has been read: a command that only
+reads the config (--help, --cfg, --info, tab completion) imports none of them, taking the scenario
+plugins' config schemas from their cache (flockrl.app.schema_cache).
 """
 
 from __future__ import annotations
@@ -30,7 +31,16 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from flockrl.app import store
-from flockrl.app.command_line import APPS, check_command_line, reads_config_only
+from flockrl.app.command_line import (
+    APPS,
+    check_command_line,
+    command_line_overrides,
+    follow_overrides,
+    name_groups,
+    reads_config_only,
+    refuse_unread,
+    typed,
+)
 from flockrl.errors import BadInput
 
 # Hydra 1.3 deep-copies its config repository, and with it the ConfigStore singleton and every
@@ -45,8 +55,10 @@ def make_run(cfg: DictConfig, task: str):
     from flockrl.app.factory import Run
 
     hydra_cfg = HydraConfig.get()
+    choices = dict(hydra_cfg.runtime.choices)
+    check_command_line(cfg, task, list(hydra_cfg.overrides.task), choices)
+    cfg = name_groups(follow_overrides(cfg, typed(hydra_cfg.overrides.task), hydra_cfg.job.config_name), choices)
     overrides = [o.lstrip("+~") for o in hydra_cfg.overrides.task]
-    check_command_line(cfg, task, overrides, dict(hydra_cfg.runtime.choices))
     loggers.check(cfg.logger)  # a tracker that cannot be had fails before the run's modules load
     asked = frozenset(o.split("=", 1)[0].split(".", 1)[1] for o in overrides if o.startswith("policy."))
     jobs = OmegaConf.select(hydra_cfg, "launcher.n_jobs", default=None)
@@ -82,6 +94,11 @@ def _app(task: str) -> None:
     broken = store.register_configs(cached=config_only, quiet=not config_only)
     if not config_only:
         store.refuse_broken(broken, sys.argv[1:])
+    try:  # before Hydra composes: it would refuse another app's section with its own message
+        refuse_unread(task, typed(command_line_overrides(sys.argv[1:])))
+    except BadInput as err:
+        print(f"flockrl: error: {err}", file=sys.stderr)
+        sys.exit(2)
     try:
         hydra.main(config_path="pkg://flockrl_conf", config_name=APPS[task][1], version_base="1.3")(main)()
     except SystemExit as stop:

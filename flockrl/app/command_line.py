@@ -1,14 +1,25 @@
-"""The command line's own checks: keys no schema has, options of another app (they would be
-silently ignored), a group's ``name`` other than the option chosen, booleans OmegaConf would read
-loosely; and whether Hydra only reads the config for the arguments given. Torch-free.
+"""The command line's own checks: options the app, or the algorithm chosen, does not read (they
+would be silently ignored), keys no schema has, a group's ``name`` (the option chosen names it),
+booleans OmegaConf would read loosely; each group's ``name`` from the option Hydra chose; and
+whether Hydra only reads the config for the arguments given. Torch-free.
+
+What an app reads is its config's sections (:data:`~flockrl.app.config.APP_CONFIGS`), narrowed by
+its ``READS``; what an algorithm reads outside ``algorithm.*`` is its schema's ``READS``
+(:mod:`flockrl.app.algorithm_groups`). :func:`refuse_unread` is the one rule over both.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+from importlib.resources import files
+
+import yaml
 from hydra._internal.utils import get_args_parser
+from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app.config import unknown_keys
+from flockrl.app.config import APP_CONFIGS, FOLLOWS, SCHEMAS, unknown_keys
 from flockrl.errors import BadInput
 
 #: What each app runs (its module in flockrl.app, and its primary config in conf/).
@@ -18,58 +29,210 @@ APPS = {
     "export": ("export_app", "export"),
     "fly": ("fly_app", "fly"),
 }
-#: The groups whose option names itself (``name``): it must be the option chosen.
-NAMED_GROUPS = ("scenario", "policy", "algorithm", "expert", "comms", "collector", "record", "logger", "viewer")
-#: Options only the other apps read: set for this one, they would be silently ignored.
-OTHER_APP = {
-    "train": ("checkpoint", "export", "fly"),
-    "evaluate": ("trainer", "collector", "algorithm", "archive", "export", "fly"),
-    "export": ("trainer", "collector", "algorithm", "archive", "fly"),
-    "fly": ("trainer", "collector", "algorithm", "archive", "export"),
-}
 APP_NAMES = {"train": "flockrl-train", "evaluate": "flockrl-eval", "export": "flockrl-export", "fly": "flockrl-fly"}
+#: The groups whose option names itself (``name``, filled from the option chosen: :func:`name_groups`).
+NAMED_GROUPS = ("scenario", "policy", "algorithm", "expert", "comms", "collector", "record", "logger", "viewer")
+#: Command-line keys every app takes: Hydra's own, and the presets.
+EVERY_APP = ("hydra", "experiment")
+
+
+def typed(overrides: list[str]) -> list[tuple[str, str | None]]:
+    """The ``(key, value)`` of each override as typed (``+``/``~`` dropped; a sweep gives one pair per
+    value; a deletion's value is None: any), in Hydra's own grammar; [] where Hydra cannot parse them
+    (it says why itself)."""
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except Exception:  # noqa: BLE001 - Hydra's own message follows, when it composes
+        return []
+    pairs = []
+    for override in parsed:
+        key = override.key_or_group
+        if override.is_delete() or override.value() is None:
+            pairs.append((key, None))
+        elif override.is_sweep_override():
+            pairs += [(key, value) for value in override.sweep_string_iterator()]
+        else:
+            pairs.append((key, override.get_value_element_as_str()))
+    return pairs
+
+
+def reads(entries: tuple[str, ...], key: str, value: str | None) -> bool:
+    """Whether ``entries`` (a ``READS``: sections, options, ``option=value``) read ``key`` set to
+    ``value`` (None: at some value)."""
+    for entry in entries:
+        name, restricted, only = entry.partition("=")
+        if (key == name or key.startswith(name + ".")) and (not restricted or value is None or value == only):
+            return True
+    return False
+
+
+def app_reads(task: str) -> tuple[str, ...]:
+    """What the app ``task`` reads: its config's ``READS``, or every section it composes."""
+    schema = APP_CONFIGS[task]
+    return schema.READS or tuple(f.name for f in dataclasses.fields(schema))
+
+
+@functools.cache
+def algorithm_schemas() -> dict[str, type]:
+    """Each ``algorithm=`` option (conf/algorithm/*.yaml) and its schema class (the ``/Class@_here_``
+    of its defaults)."""
+    by_name = {schema.__name__: schema for schema in SCHEMAS}
+    found = {}
+    for path in sorted(files("flockrl_conf").joinpath("algorithm").iterdir(), key=lambda p: p.name):
+        if path.name.endswith(".yaml"):
+            defaults = yaml.safe_load(path.read_text()).get("defaults", [])
+            schema = next((d[1:].split("@")[0] for d in defaults if isinstance(d, str) and d.startswith("/")), None)
+            if schema in by_name:
+                found[path.name.removesuffix(".yaml")] = by_name[schema]
+    return found
+
+
+def algorithm_reads(schema: type) -> tuple[str, ...] | None:
+    """What outside ``algorithm.*`` an algorithm's schema reads (its ``READS``); None: all of it."""
+    return getattr(schema, "READS", None)
+
+
+def refuse_unread(task: str, overrides: list[tuple[str, str | None]], algorithm: str | None = None) -> None:
+    """Refuse (BadInput, naming who reads it) each option set that the app ``task`` does not read,
+    or that the chosen ``algorithm`` (its option's name) does not read where some algorithm's
+    ``READS`` speaks of it; and a group's ``name``, which the option chosen gives."""
+    schemas = algorithm_schemas()
+    for key, value in overrides:
+        setting = key if value is None else f"{key}={value}"
+        section = key.split(".", 1)[0]
+        if section in EVERY_APP or key.startswith("hydra/"):
+            continue
+        if section in NAMED_GROUPS and key == f"{section}.name":
+            raise BadInput(
+                f"{setting} is not allowed: {key} is the name of the {section} option chosen (choose one with "
+                f"{section}={value or 'OPTION'})"
+            )
+        if not reads(app_reads(task), key, value):
+            others = [APP_NAMES[t] for t in APPS if t != task and reads(app_reads(t), key, value)]
+            if not others:
+                raise BadInput(
+                    f"{setting} is not allowed: there is no option {key} ({APP_NAMES[task]} --help lists them)"
+                )
+            parts = [e for e in app_reads(task) if e.startswith(key + ".")]
+            read = f"reads {' and '.join(parts)} only" if parts else f"does not read {key}"
+            raise BadInput(
+                f"{setting} is not allowed: {APP_NAMES[task]} {read}; {_readers(others)} "
+                f"({APP_NAMES[task]} --help lists what it reads)"
+            )
+        chosen = schemas.get(algorithm)
+        if chosen is None or algorithm_reads(chosen) is None:
+            continue
+        told = [e for s in schemas.values() for e in algorithm_reads(s) or ()]
+        if _speaks_of(told, key) and not reads(algorithm_reads(chosen), key, value):
+            others = [
+                f"algorithm={n}"
+                for n, s in schemas.items()
+                if n != algorithm and (algorithm_reads(s) is None or reads(algorithm_reads(s), key, value))
+            ]
+            values = [e.partition("=")[2] for e in algorithm_reads(chosen) if e.partition("=")[0] == key]
+            leaf = key.rsplit(".", 1)[-1]
+            own = (
+                f"its own is algorithm.{leaf}"
+                if key != f"algorithm.{leaf}" and leaf in {f.name for f in dataclasses.fields(chosen)}
+                else f"its own options are algorithm.*: flockrl-train algorithm={algorithm} --help"
+            )
+            raise BadInput(
+                f"{setting} is not allowed: algorithm={algorithm} "
+                + (f"reads {key}={' or '.join(values)} only" if values else "does not read it")
+                + (f"; {_readers(others)}" if others else "")
+                + f" ({own})"
+            )
+
+
+def _speaks_of(entries: list[str], key: str) -> bool:
+    """Whether some entry names ``key`` or a section it is in."""
+    return any(n == key or key.startswith(n + ".") for n in (entry.partition("=")[0] for entry in entries))
+
+
+def _readers(names: list[str]) -> str:
+    return f"{', '.join(names)} {'does' if len(names) == 1 else 'do'}"
+
+
+def follow_overrides(cfg: DictConfig, overrides: list[tuple[str, str | None]], config_name: str) -> DictConfig:
+    """``cfg`` with each option that follows others (:data:`~flockrl.app.config.FOLLOWS`) back at the
+    app's default where the command line sets an option it follows and not the option itself: a
+    preset's ``eval.snapshot_steps: [0, 300]`` is for its own 1000-step episodes, not for
+    ``eval.steps=100``."""
+    typed_keys = {key for key, _ in overrides}
+    defaults = None
+    for option, leaders in FOLLOWS.items():
+        if any(k == option or k.startswith(option + ".") for k in typed_keys) or not typed_keys & set(leaders):
+            continue
+        defaults = defaults if defaults is not None else compose_app(config_name)
+        default = OmegaConf.select(defaults, option)
+        if OmegaConf.select(cfg, option) != default:
+            OmegaConf.update(cfg, option, default, merge=False)
+    return cfg
+
+
+def name_groups(cfg: DictConfig, choices: dict) -> DictConfig:
+    """``cfg`` with each named group's ``name`` the option Hydra chose (``choices``: its runtime
+    choices), as every run records it."""
+    for group in NAMED_GROUPS:
+        if choices.get(group) is not None and group in cfg:
+            cfg[group].name = choices[group]
+    return cfg
+
+
+def compose_app(config_name: str, overrides: list[str] = ()) -> DictConfig:
+    """An app's config composed by Hydra's compose API (in an initialized Hydra), its groups named
+    as a run names them (:func:`name_groups`)."""
+    from hydra import compose
+    from omegaconf import open_dict
+
+    cfg = compose(config_name=config_name, overrides=list(overrides), return_hydra_config=True)
+    choices = dict(cfg.hydra.runtime.choices)
+    with open_dict(cfg):
+        del cfg["hydra"]
+    return name_groups(cfg, choices)
 
 
 def check_command_line(cfg: DictConfig, task: str, overrides: list[str], choices: dict) -> None:
-    """Refuse keys no schema has, options of the other app and a group's ``name`` other than its option's."""
+    """Refuse what the app or its algorithm does not read (:func:`refuse_unread`), keys no schema
+    has and a boolean written loosely."""
+    refuse_unread(task, typed(overrides), choices.get("algorithm"))
     unknown = unknown_keys(cfg)
     if unknown:
         key = unknown[0]
         raise BadInput(
-            f"{key}={OmegaConf.select(cfg, key)!r} is not allowed: there is no option {key} (flockrl-train --help "
-            "lists them)"
+            f"{key}={OmegaConf.select(cfg, key)!r} is not allowed: there is no option {key} ({APP_NAMES[task]} "
+            "--help lists them)"
         )
     for override in overrides:
-        key, _, value = override.partition("=")
+        key, _, value = override.lstrip("+~").partition("=")
         node = OmegaConf.select(cfg, key, default=None, throw_on_missing=False)
         if isinstance(node, bool) and value.lower() not in ("true", "false"):  # OmegaConf reads 2 as true
             raise BadInput(f"{override} is not allowed: expected {key}=true or {key}=false")
-        group = key.split(".", 1)[0].split("@", 1)[0]
-        if group in OTHER_APP[task] and value != "null":
-            others = ", ".join(APP_NAMES[t] for t in APP_NAMES if t != task and group not in OTHER_APP[t])
-            raise BadInput(
-                f"{override} is not allowed: {key} is an option of {others}, which {APP_NAMES[task]} ignores"
-            )
-    for group in NAMED_GROUPS:
-        name, chosen = OmegaConf.select(cfg, f"{group}.name"), choices.get(group)
-        if chosen is not None and name != chosen:
-            raise BadInput(
-                f"{group}.name={name!r} is not allowed: expected the name of the chosen {group} option, {chosen!r} "
-                f"(choose another with {group}=NAME)"
-            )
 
 
 def reads_config_only(argv: list[str]) -> bool:
     """Whether Hydra only reads the config for these arguments (--help, --hydra-help, --cfg,
     --info, --shell-completion), as Hydra's own argument parser reads them."""
+    args = _arguments(argv)
+    return args is not None and bool(args.help or args.hydra_help or args.cfg or args.info or args.shell_completion)
+
+
+def command_line_overrides(argv: list[str]) -> list[str]:
+    """The overrides of a command line (``argv`` without the program), as Hydra's parser reads them."""
+    args = _arguments(argv)
+    return [] if args is None else list(args.overrides)
+
+
+def _arguments(argv: list[str]):
+    """``argv`` as Hydra's own argument parser reads it; None for arguments it refuses (Hydra says so
+    itself, after a full registration)."""
 
     def refuse(message: str):
         raise ValueError(message)
 
     parser = get_args_parser()
-    parser.error = refuse  # bad arguments: Hydra says so itself, after a full registration
+    parser.error = refuse
     try:
-        args, _ = parser.parse_known_args(argv)
+        return parser.parse_known_args(argv)[0]
     except ValueError:
-        return False
-    return bool(args.help or args.hydra_help or args.cfg or args.info or args.shell_completion)
+        return None

@@ -23,12 +23,12 @@ from __future__ import annotations
 import dataclasses
 import os
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from flockrl import rules
-from flockrl.app.algorithm_groups import DAggerAlgorithmConfig, PPOConfig
+from flockrl.app.algorithm_groups import DAggerAlgorithmConfig, IPPOConfig, MAPPOConfig
 from flockrl.app.flight_config import ExportConfig, FlyConfig, ViewerConfig
 from flockrl.app.groups import (
     DAggerConfig,
@@ -74,10 +74,24 @@ ADDED_OPTIONS = {
 }
 
 
+#: Options whose value a preset derives from others (option -> the options it follows): where the
+#: command line sets one of these and not the option, the option has the app's default (the
+#: snapshot steps: the test episode's first and last step; the test's scenario changes: none).
+FOLLOWS = {
+    "eval.snapshot_steps": ("scenario", "scenario.max_steps", "eval.steps", "eval.scenario.max_steps"),
+    "eval.scenario": ("scenario",),
+}
+
+
 def differences(old: dict, new: dict) -> dict[str, tuple[Any, Any]]:
-    """The keys whose values differ between two resolved configs: ``key -> (old, new)``."""
+    """The keys whose values differ between two resolved configs: ``key -> (old, new)``. A section
+    ``new`` does not have (one an older flockrl gave every app: ``export`` in a training run's
+    config) is no difference."""
     a, b = flatten(old), flatten(new)
-    a = {k: v for k, v in ADDED_OPTIONS.items() if k in b} | a  # an older run: the behaviour it had
+    sections = {k.split(".", 1)[0] for k in b}
+    a = {k: v for k, v in ADDED_OPTIONS.items() if k in b} | {
+        k: v for k, v in a.items() if k.split(".", 1)[0] in sections
+    }
     missing = object()
     return {k: (a.get(k, missing), b.get(k, missing)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
@@ -114,24 +128,24 @@ def unknown_keys(cfg: DictConfig, schema=None, prefix: str = "") -> list[str]:
 # ---------------------------------------------------------------------------------- app configs
 @dataclass
 class AppConfig:
-    """The primary config of flockrl-train and flockrl-eval (conf/config.yaml)."""
+    """What every app composes (conf/config.yaml); each app's config adds its own sections
+    (:data:`APP_CONFIGS`), and says in ``READS`` which of its options it reads where it reads
+    only some (every option it composes where it is None)."""
+
+    #: The options the app reads (a section, an option, or ``option=value`` for one value of
+    #: it); None: every option it composes. :func:`flockrl.app.command_line.refuse_unread`
+    #: refuses the others.
+    READS: ClassVar[tuple[str, ...] | None] = None
 
     scenario: Any = MISSING  # what is simulated: a scenario plugin's config
     policy: Any = MISSING  # train: the learner; eval: the controller under test
-    algorithm: Any = MISSING  # flockrl-train: how the policy learns: dagger (imitation), mappo or ippo (PPO)
     expert: ExpertConfig = MISSING  # the expert DAgger imitates (acts with probability beta, labels every step)
     comms: CommsConfig = MISSING  # the radio between neighbours
-    collector: Any = MISSING  # where training data comes from
     record: RecordConfig = MISSING
     logger: Any = MISSING  # experiment tracking: none, csv, tensorboard, wandb or mlflow
     viewer: ViewerConfig = MISSING  # watching the run live: none or foxglove
     env: EnvConfig = MISSING
-    trainer: TrainerConfig = MISSING
     eval: EvalConfig = MISSING
-    export: ExportConfig = MISSING  # flockrl-export: the controller as ONNX or C
-    fly: FlyConfig = MISSING  # flockrl-fly: the controller flown by robot processes
-    checkpoint: str | None = MISSING  # flockrl-eval: a checkpoint.pt, or a folder of runs (the asked policy.K picks)
-    archive: str | None = MISSING  # collector=offline: the archive (an .mcap file or a folder) to train from
     seed: int = MISSING
     device: str = MISSING  # cpu, cuda, cuda:1, ...
     threads: int | None = MISSING  # torch threads; null: flockrl's thread policy
@@ -147,8 +161,6 @@ class AppConfig:
                 self.threads,
                 f"an integer in [1, {cores}] (this machine's cores), or null for the default",
             ),
-            (self.checkpoint is None or bool(self.checkpoint), "checkpoint", self.checkpoint, "a path, or null"),
-            (self.archive is None or bool(self.archive), "archive", self.archive, "a path, or null"),
         ]
         check("", checks)
 
@@ -156,11 +168,6 @@ class AppConfig:
     def validate(self, app: str | None = None) -> Derived:
         """Every rule that compares settings (each one alone was checked when it was read), and
         the sizes that follow from them, computed once; ``app``: "train", "evaluate", "export" or "fly"."""
-        name = getattr(self.policy, "name", "gnn")
-        if app == "train" and name != "gnn":
-            raise BadInput(
-                f"policy={name} has nothing to train: use policy=gnn, or flockrl-eval policy={name} to evaluate it"
-            )
         if isinstance(self.scenario, dict):  # a scenario plugin that failed to import: loading it gives its error
             from flockrl.sim.plugins import load_plugin
 
@@ -173,51 +180,7 @@ class AppConfig:
         if steps is not None:
             length = f"the test episodes are {test.max_steps} steps long (scenario.max_steps, eval.steps)"
             rules.steps_within(test.max_steps, length)("eval.snapshot_steps", steps)
-        if self.checkpoint is not None and name != "gnn":  # an option the chosen policy ignores
-            if app in ("export", "fly"):
-                raise BadInput(
-                    f"checkpoint={self.checkpoint!r} is read by policy=gnn only, and policy={name} is an expert: "
-                    f"flockrl-{app} takes a trained GNN (policy=gnn checkpoint=PATH)"
-                )
-            raise BadInput(
-                f"checkpoint={self.checkpoint!r} is read by policy=gnn only: policy={name} evaluates the expert alone, "
-                "on the command line's protocol, not the checkpoint's. Drop checkpoint=, or give policy=gnn with "
-                f"eval.baselines=[{name}] to compare the two on the checkpoint's protocol"
-            )
-        c, t = self.collector, self.trainer
-        algorithms = available_algorithms()
-        require(self.algorithm.name in algorithms, "algorithm.name", self.algorithm.name, f"one of {algorithms}")
-        if self.algorithm.name != "dagger":
-            if isinstance(c, OfflineConfig) or c.backend != "direct":
-                what = "collector=offline" if isinstance(c, OfflineConfig) else f"collector.backend={c.backend}"
-                raise BadInput(
-                    f"algorithm={self.algorithm.name} learns on its own flocks in this process: {what} is DAgger's; "
-                    "use collector=dagger with collector.backend=direct (collector.num_envs flocks per round)"
-                )
-        if isinstance(c, OfflineConfig):
-            if self.archive is None:
-                raise BadInput(
-                    "collector=offline needs archive=PATH: an archive.mcap (or a folder of them) a run recorded"
-                )
-            per_round = 1
-        else:
-            if self.archive is not None:
-                raise BadInput(f"archive={self.archive!r} is read by collector=offline only, not collector=dagger")
-            remote = c.backend != "direct"
-            per_round = c.num_envs * (c.num_workers if remote else 1)
-            if t.episodes % per_round:
-                raise BadInput(
-                    f"trainer.episodes={t.episodes} is not allowed: expected a multiple of the episodes per round, "
-                    f"{per_round} (collector.num_envs={c.num_envs}"
-                    + (f" x collector.num_workers={c.num_workers})" if remote else ")")
-                )
-        return Derived(
-            test_scenario=test,
-            episodes_per_round=per_round,
-            rounds=t.episodes // per_round,
-            total_updates=t.episodes * t.updates_per_episode,
-            warnings=tuple(dict.fromkeys(said)),
-        )
+        return Derived(test_scenario=test, warnings=tuple(dict.fromkeys(said)))
 
     def _test_scenario(self):
         """The scenario as tested: ``eval.scenario``'s changes and ``eval.steps`` as its episode length."""
@@ -255,17 +218,134 @@ class Derived:
     """What follows from a config's settings together (:meth:`AppConfig.validate`)."""
 
     test_scenario: Any  # the scenario's config as tested
-    episodes_per_round: int  # flocks flown per training round, over every collector worker (1 offline)
-    rounds: int  # training rounds (DAgger)
-    total_updates: int  # the learner's updates over the run
     warnings: tuple[str, ...] = ()  # settings a user may mean whose experiment shows less than asked: said once
+    episodes_per_round: int = 0  # flockrl-train: flocks per training round, over every collector worker (1 offline)
+    rounds: int = 0  # flockrl-train: training rounds (DAgger)
+    total_updates: int = 0  # flockrl-train: the learner's updates over the run
+
+
+@dataclass
+class TrainAppConfig(AppConfig):
+    """flockrl-train's config (conf/train.yaml): what every app composes, and how the policy learns."""
+
+    algorithm: Any = MISSING  # how the policy learns: dagger (imitation), mappo or ippo (PPO)
+    collector: Any = MISSING  # where training data comes from
+    trainer: TrainerConfig = MISSING
+    archive: str | None = MISSING  # collector=offline: the archive (an .mcap file or a folder) to train from
+
+    def __post_init__(self):
+        super().__post_init__()
+        require(self.archive is None or bool(self.archive), "archive", self.archive, "a path, or null")
+
+    def validate(self, app: str | None = "train") -> Derived:
+        name = getattr(self.policy, "name", "gnn")
+        if name != "gnn":
+            raise BadInput(
+                f"policy={name} has nothing to train: use policy=gnn, or flockrl-eval policy={name} to evaluate it"
+            )
+        derived = super().validate(app)
+        c, t = self.collector, self.trainer
+        algorithms = available_algorithms()
+        require(self.algorithm.name in algorithms, "algorithm.name", self.algorithm.name, f"one of {algorithms}")
+        if self.algorithm.name != "dagger":
+            if isinstance(c, OfflineConfig) or c.backend != "direct":
+                what = "collector=offline" if isinstance(c, OfflineConfig) else f"collector.backend={c.backend}"
+                raise BadInput(
+                    f"algorithm={self.algorithm.name} learns on its own flocks in this process: {what} is DAgger's; "
+                    "use collector=dagger with collector.backend=direct (collector.num_envs flocks per round)"
+                )
+        if isinstance(c, OfflineConfig):
+            if self.archive is None:
+                raise BadInput(
+                    "collector=offline needs archive=PATH: an archive.mcap (or a folder of them) a run recorded"
+                )
+            per_round = 1
+        else:
+            if self.archive is not None:
+                raise BadInput(f"archive={self.archive!r} is read by collector=offline only, not collector=dagger")
+            remote = c.backend != "direct"
+            per_round = c.num_envs * (c.num_workers if remote else 1)
+            if t.episodes % per_round:
+                raise BadInput(
+                    f"trainer.episodes={t.episodes} is not allowed: expected a multiple of the episodes per round, "
+                    f"{per_round} (collector.num_envs={c.num_envs}"
+                    + (f" x collector.num_workers={c.num_workers})" if remote else ")")
+                )
+        return dataclasses.replace(
+            derived,
+            episodes_per_round=per_round,
+            rounds=t.episodes // per_round,
+            total_updates=t.episodes * t.updates_per_episode,
+        )
+
+
+@dataclass
+class CheckpointAppConfig(AppConfig):
+    """The config of an app that takes a trained policy (or, flockrl-eval, an expert): what every
+    app composes, and the checkpoint."""
+
+    checkpoint: str | None = MISSING  # a checkpoint.pt, or a folder of runs (the asked policy.K picks)
+
+    def __post_init__(self):
+        super().__post_init__()
+        require(self.checkpoint is None or bool(self.checkpoint), "checkpoint", self.checkpoint, "a path, or null")
+
+    def validate(self, app: str | None = None) -> Derived:
+        derived = super().validate(app)
+        name = getattr(self.policy, "name", "gnn")
+        if self.checkpoint is not None and name != "gnn":  # an option the chosen policy ignores
+            if app in ("export", "fly"):
+                raise BadInput(
+                    f"checkpoint={self.checkpoint!r} is read by policy=gnn only, and policy={name} is an expert: "
+                    f"flockrl-{app} takes a trained GNN (policy=gnn checkpoint=PATH)"
+                )
+            raise BadInput(
+                f"checkpoint={self.checkpoint!r} is read by policy=gnn only: policy={name} evaluates the expert alone, "
+                "on the command line's protocol, not the checkpoint's. Drop checkpoint=, or give policy=gnn with "
+                f"eval.baselines=[{name}] to compare the two on the checkpoint's protocol"
+            )
+        return derived
+
+
+@dataclass
+class EvalAppConfig(CheckpointAppConfig):
+    """flockrl-eval's config (conf/eval.yaml): a checkpoint's GNN (or an expert) against the baselines."""
+
+
+@dataclass
+class ExportAppConfig(CheckpointAppConfig):
+    """flockrl-export's config (conf/export.yaml): a checkpoint's GNN as a standalone controller."""
+
+    # The controller's architecture and its test scenario (the manifest's radius, dt, u_max), the
+    # messages' floats: no test flocks, no radio, no archive, tracker or viewer.
+    READS = ("scenario", "policy", "comms.message_dtype", "eval.scenario", "eval.steps", "checkpoint", "export")
+    READS += ("seed", "device", "threads")
+
+    export: ExportConfig = MISSING  # the controller as ONNX or C
+
+
+@dataclass
+class FlyAppConfig(CheckpointAppConfig):
+    """flockrl-fly's config (conf/fly.yaml): a checkpoint's GNN flown by robot processes."""
+
+    # The flight has no simulated radio (its messages go over zenoh), flies one flock of fly.steps
+    # periods from eval.seed, and records flight.mcap unless record.enabled=false.
+    READS = ("scenario", "policy", "comms.message_dtype", "eval.scenario", "eval.seed", "record.enabled", "viewer")
+    READS += ("checkpoint", "fly", "seed", "device", "threads")
+
+    fly: FlyConfig = MISSING  # the controller flown by robot processes
+
+
+#: Each app's config, by the app's name in flockrl.app.command_line.APPS.
+APP_CONFIGS = {"train": TrainAppConfig, "evaluate": EvalAppConfig, "export": ExportAppConfig, "fly": FlyAppConfig}
 
 
 #: Every option file's schema, stored by class: ``- /<ClassName>@_here_`` in its defaults.
 SCHEMAS = (
     GNNConfig,
     DAggerAlgorithmConfig,
-    PPOConfig,
+    IPPOConfig,
+    MAPPOConfig,
     ExpertConfig,
     CommsConfig,
     DAggerConfig,

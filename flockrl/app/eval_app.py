@@ -38,13 +38,14 @@ IGNORES = (
 def configure(cfg: DictConfig, config_name: str, overrides: list[str], asked_policy: frozenset[str]):
     """The config of an evaluation of ``cfg.checkpoint``: the checkpoint's protocol, with what the
     command line asked for on top (see :mod:`flockrl.app.protocol`); and the checkpoint, read."""
-    from hydra import compose
     from omegaconf.errors import OmegaConfBaseException
+
+    from flockrl.app.command_line import compose_app
 
     path = checkpoint.resolve(cfg.checkpoint, cfg.policy, asked_policy)
     data = checkpoint.load(path)
     composed = OmegaConf.to_container(cfg, resolve=True)
-    defaults = OmegaConf.to_container(compose(config_name=config_name), resolve=True)
+    defaults = OmegaConf.to_container(compose_app(config_name), resolve=True)
     asked = protocol.asked(composed, defaults, [o.split("=", 1)[0] for o in overrides])
     updates = protocol.from_checkpoint(composed, data["config"], asked)
     try:

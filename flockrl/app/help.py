@@ -18,17 +18,18 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app.config import AppConfig
+from flockrl.app.command_line import APP_NAMES, refuse_unread
 from flockrl.app.fielddocs import class_doc, field_docs
+from flockrl.errors import BadInput
 
-RESOLVER = "flockrl.options"
 KEY_WIDTH = 34  # the value column: descriptions start here, or after a longer key=value
 
 
 def options(*, _root_: DictConfig) -> str:
-    """The resolver ``${flockrl.options:}``: the app config's options as help text."""
+    """The resolver ``${flockrl.options:}``: the options the app (and its algorithm) reads, as help text."""
     choices = {k: v for k, v in _root_.hydra.runtime.choices.items() if not k.startswith("hydra/")}
-    about = field_docs(AppConfig)
+    task = next(t for t, name in APP_NAMES.items() if name == _root_.hydra.job.name)
+    about = field_docs(OmegaConf.get_type(_root_))
     written = OmegaConf.to_container(_root_, resolve=False)  # values as written: ???, ${...}
     sections, loose = [], []
     for key, value in written.items():
@@ -36,17 +37,47 @@ def options(*, _root_: DictConfig) -> str:
         if key == "hydra":
             continue
         if not dataclasses.is_dataclass(schema):
-            loose.append(_line(key, _flow(value), about.get(key, "")))
+            if _shown(task, choices.get("algorithm"), key):
+                loose.append(_line(key, _flow(value), about.get(key, "")))
             continue
         title = f"{key}={choices[key]}" if key in choices else key
         doc = class_doc(schema).removeprefix(f"{title}:").strip() or about.get(key, "")
         docs = field_docs(schema)
-        lines = [f"{title}: {doc}" if doc else title]
-        lines += [_line(f"{key}.{field}", _flow(v), docs.get(field, "")) for field, v in value.items()]
-        sections.append("\n".join(lines))
+        lines = [
+            _line(f"{key}.{field}", _flow(v), docs.get(field, ""))
+            for field, v in value.items()
+            if field != "name" and _shown(task, choices.get("algorithm"), f"{key}.{field}")
+        ]
+        if lines or (key in choices and _shown(task, choices.get("algorithm"), key)):  # expert: a choice alone
+            sections.append("\n".join([f"{title}: {doc}" if doc else title, *lines]))
     sections.append("\n".join(["top level:", *loose]))
     # Hydra's help template is a string.Template: a '$' of ours must not start a placeholder.
     return "\n\n".join(sections).replace("$", "$$")
+
+
+def groups(*, _root_: DictConfig) -> str:
+    """The resolver ``${flockrl.groups:}``: the config groups the app (and its algorithm) reads, and
+    the options of each (Hydra's ``$APP_CONFIG_GROUPS`` lists every group of every app)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    choices = {k: v for k, v in _root_.hydra.runtime.choices.items() if not k.startswith("hydra/")}
+    task = next(t for t, name in APP_NAMES.items() if name == _root_.hydra.job.name)
+    loader = GlobalHydra.instance().config_loader()
+    return "\n".join(
+        f"{group}: {', '.join(loader.get_group_options(group))}"
+        for group in sorted(choices)
+        if _shown(task, choices.get("algorithm"), group)
+    )
+
+
+def _shown(task: str, algorithm: str | None, key: str) -> bool:
+    """Whether the app ``task`` reads ``key`` (at some value), and the chosen algorithm too where
+    algorithms differ in reading it (flockrl.app.command_line.refuse_unread's rule)."""
+    try:
+        refuse_unread(task, [(key, None)], algorithm)
+    except BadInput:
+        return False
+    return True
 
 
 def _line(key: str, value: str, doc: str) -> str:
@@ -65,3 +96,7 @@ def _flow(value: Any) -> str:
     if isinstance(value, bool):
         return str(value).lower()
     return str(value)
+
+
+#: The help template's resolvers (conf/hydra/help/flockrl.yaml), registered by flockrl.app.store.
+RESOLVERS = {"flockrl.groups": groups, "flockrl.options": options}

@@ -17,7 +17,7 @@ from flockrl.sim.devices import device
 def check(cfg: AppConfig) -> None:
     """That the machine can run ``cfg``: its device, and the packages its options need."""
     check_device(cfg.device)
-    if getattr(cfg.collector, "backend", None) == "ray" and importlib.util.find_spec("ray") is None:
+    if getattr(getattr(cfg, "collector", None), "backend", None) == "ray" and importlib.util.find_spec("ray") is None:
         raise BadInput("collector.backend='ray' needs Ray, which is not installed: pip install 'flockrl[ray]'")
     if cfg.viewer.name == "foxglove" and importlib.util.find_spec("foxglove") is None:
         raise BadInput("viewer=foxglove needs foxglove-sdk, which is not installed: pip install 'flockrl[fly]'")

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import typing
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from flockrl.app import help, schema_cache
 from flockrl.app.algorithm_groups import AlgorithmConfig
-from flockrl.app.config import SCHEMAS, AppConfig
+from flockrl.app.config import APP_CONFIGS, SCHEMAS
 from flockrl.errors import BadInput
 from flockrl.learn.algorithms import plugin_algorithms
 from flockrl.sim.plugins import load_plugin, scenario_entry_points
@@ -28,10 +29,13 @@ def register_configs(cached: bool = False, quiet: bool = False) -> dict[str, str
     """Store the schemas and the installed scenarios' configs (``cached``: from the schema cache,
     importing no plugin); returns the plugins that failed to import (name -> error), each said on
     stderr unless ``quiet`` (a job says them once it knows its scenario: see flockrl.app.cli)."""
-    OmegaConf.register_new_resolver(help.RESOLVER, help.options, replace=True)
+    for name, resolver in help.RESOLVERS.items():
+        OmegaConf.register_new_resolver(name, resolver, replace=True)
     cs = ConfigStore.instance()
-    for schema in (AppConfig, *SCHEMAS):  # at the root, not a group: kept out of --help's groups
+    for schema in SCHEMAS:  # at the root, not a group: kept out of --help's groups
         cs.store(name=schema.__name__, node=schema)
+    for schema in APP_CONFIGS.values():
+        cs.store(name=schema.__name__, node=_with_open_dicts(schema))
     configs, broken = schema_cache.scenario_configs(_scenario_class, cached)
     for name, err in broken.items():
         if not quiet:
@@ -61,6 +65,22 @@ def _algorithm_config(name: str):
             "deriving from flockrl.app.algorithm_groups.AlgorithmConfig"
         )
     return dataclasses.replace(config(), name=name)
+def _with_open_dicts(schema: type) -> DictConfig:
+    """An app's config schema whose dict options (``fly.kill_at``, ``eval.scenario``) take new keys
+    on the command line: Hydra merges ``fly.kill_at={3:40}`` into the option, and a closed dict
+    would refuse the key 3."""
+    node = OmegaConf.structured(schema)
+    for name, section in typing.get_type_hints(schema).items():
+        if not dataclasses.is_dataclass(section) or name.isupper():
+            continue
+        dicts = [key for key, kind in typing.get_type_hints(section).items() if typing.get_origin(kind) is dict]
+        if dicts:
+            part = OmegaConf.structured(section)
+            for key in dicts:
+                part[key] = {}
+                OmegaConf.set_struct(part[key], False)
+            node[name] = part
+    return node
 
 
 def _scenario_class(name: str) -> type:

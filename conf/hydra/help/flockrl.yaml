@@ -1,6 +1,6 @@
-# --help of flockrl-train and flockrl-eval: the app, its config groups, and every option with its
-# current value (this command line's overrides applied) and its description (flockrl/app/help.py
-# renders ${flockrl.options:} from the dataclass schemas).
+# --help of each app: the app, the config groups and every option it reads, with its current value
+# (this command line's overrides applied) and its description (flockrl/app/help.py renders
+# ${flockrl.groups:} and ${flockrl.options:} from the dataclass schemas).
 app_name: ${hydra.job.name}
 header: ${hydra.help.app_name}
 footer: |-
@@ -11,7 +11,7 @@ template: |-
   ${hydra.help.header}
 
   == Config groups (group=option) ==
-  $APP_CONFIG_GROUPS
+  ${flockrl.groups:}
 
   == Options (key=value), with the values this command line sets ==
   ${flockrl.options:}
