@@ -90,16 +90,17 @@ def child_step(n_agents: int, disc: float | None, steps: int, threads: int) -> N
 # ------------------------------------------------------------------------------ estimates
 def app_estimate(overrides: list[str], app: str, K: int) -> float:
     """flockrl.app.memory's estimate (GB) of the app under these overrides."""
-    from hydra import compose, initialize_config_module
+    from hydra import initialize_config_module
     from omegaconf import OmegaConf
 
+    from flockrl.app.command_line import compose_app
     from flockrl.app.factory import Run
     from flockrl.app.memory import GB, run_estimate
     from flockrl.app.store import register_configs
 
     register_configs()
     with initialize_config_module("flockrl_conf", version_base="1.3"):
-        cfg = compose("train" if app == "train" else "eval", overrides=overrides)
+        cfg = compose_app("train" if app == "train" else "eval", overrides)
     return run_estimate(Run(OmegaConf.to_object(cfg), Path(tempfile.gettempdir())), app, K).total / GB
 
 
@@ -117,16 +118,17 @@ def step_estimate(n_agents: int, disc: float | None) -> float:
 
 def make_checkpoint(path: Path) -> None:
     """An untrained K = 3 GNN in the checkpoint format (the time and memory do not depend on its weights)."""
-    from hydra import compose, initialize_config_module
+    from hydra import initialize_config_module
     from omegaconf import OmegaConf
 
     from flockrl.app import checkpoint
+    from flockrl.app.command_line import compose_app
     from flockrl.app.factory import Run
     from flockrl.app.store import register_configs
 
     register_configs()
     with initialize_config_module("flockrl_conf", version_base="1.3"):
-        cfg = compose("train")
+        cfg = compose_app("train")
     run = Run(OmegaConf.to_object(cfg), path.parent)
     checkpoint.save(path, run.gnn(), run.config_dict(), episode=0)
 

@@ -36,8 +36,19 @@ COUNTS = ["0", "-1", "-7", "1.5", "abc", "null", "true", "''"]  # for an integer
 NATURALS = ["-1", "-7", "1.5", "abc", "null", "true"]  # for an integer >= 0
 NON_FINITE = ["nan", "inf", "-inf"]
 HAS_RAY = importlib.util.find_spec("ray") is not None
-#: flockrl-eval's tiny job: TINY less what only flockrl-train reads.
-TINY_EVAL = [o for o in TINY if not o.startswith(("trainer.", "collector."))]
+
+
+def tiny(app: str, algorithm: str | None = None) -> list[str]:
+    """The tiny job of ``app`` (training by ``algorithm``): TINY less what they do not read
+    (flockrl-eval: the training's options; flockrl-export: the test flocks too; PPO: DAgger's learner)."""
+    from flockrl.app.command_line import APP_NAMES, is_read
+
+    task = next(t for t, name in APP_NAMES.items() if name == app)
+    return [o for o in TINY if is_read(task, *o.split("=", 1), algorithm=algorithm)]
+
+
+#: flockrl-eval's tiny job.
+TINY_EVAL = tiny("flockrl-eval")
 #: A trained GNN, for the apps that need one (flockrl-export, flockrl-fly).
 GNN = f"checkpoint={Path(__file__).parent / 'data' / 'flight_gnn_k3.pt'}"
 
@@ -69,7 +80,7 @@ OPTIONS = [
     Option("device", ["cuda", "cuda:3", "gpu", "''", "meta", "mps", "cpu:x"], ["cpu"]),
     Option("threads", ["0", "-1", "100000", "1.5", "abc"], ["1", "null"]),
     Option("archive", ["/tmp/flockrl-no-such.mcap", "''"], ["null"]),
-    Option("checkpoint", ["x.pt", "''"], ["null"], names=("checkpoint",)),
+    Option("checkpoint", ["x.pt", "''", "null"], [], names=("checkpoint",)),  # flockrl-train takes none
     # env
     Option("env.neighbours", ["gpu", "''", "1", "Dense"], ["auto", "dense", "cell_list"]),
     Option("env.compile", ["abc", "2", "null"], ["false"]),
@@ -132,9 +143,12 @@ OPTIONS = [
     # ray: refused where Ray is not installed (pip install 'flockrl[ray]'), the only case a tiny job shows
     Option("collector.backend", [*([] if HAS_RAY else ["ray"]), "threads", "''", "1"], ["direct"]),
     Option("collector.num_workers", COUNTS, ["1", "4"]),
-    Option("collector.name", ["offline", "foo"], ["dagger"]),
+    # a group's name is the option chosen (collector=offline chooses another): never an option of its own
+    Option("collector.name", ["offline", "foo", "dagger"], []),
     # algorithm=ippo|mappo (PPO)
-    Option("algorithm.critic", ["oracle", "''", "1"], ["local", "global"], extra=["algorithm=mappo"]),
+    # mappo's critic is global, ippo's local (algorithm=ippo algorithm.critic=global would train MAPPO as ippo)
+    Option("algorithm.critic", ["oracle", "''", "1", "local"], ["global"], extra=["algorithm=mappo"]),
+    Option("algorithm.critic", ["global"], ["local"], extra=["algorithm=ippo"]),
     Option("algorithm.reward", ["team", "''"], ["agent", "flock"], extra=["algorithm=ippo"]),
     Option(
         "algorithm.centralised",
@@ -152,7 +166,17 @@ OPTIONS = [
     Option("algorithm.init_sigma", POSITIVE, ["0.5"], extra=["algorithm=ippo"]),
     Option("algorithm.critic_hidden", ["[]", "[0]", "abc"], ["[8]"], extra=["algorithm=ippo"]),
     Option("algorithm.critic_activation", ["sigmoid", "''"], ["relu"], extra=["algorithm=ippo"]),
-    Option("algorithm.name", ["dagger", "foo"], ["ippo"], extra=["algorithm=ippo"]),
+    Option("algorithm.name", ["dagger", "foo", "ippo"], [], extra=["algorithm=ippo"]),
+    # what PPO does not read: DAgger's learner, its beta mixture and expert, the running input norm
+    Option("trainer.lr", ["0.01"], [], extra=["algorithm=ippo"], names=("algorithm.lr",)),
+    Option("trainer.loss", ["huber", "mse"], [], extra=["algorithm=ippo"]),
+    Option("trainer.updates_per_episode", ["3"], [], extra=["algorithm=ippo"]),
+    Option("trainer.lr_schedule", ["cosine"], [], extra=["algorithm=mappo"]),
+    Option("collector.beta_start", ["0.5"], [], extra=["algorithm=ippo"]),
+    Option("collector.beta_decay", ["0.9"], [], extra=["algorithm=ippo"]),
+    Option("collector.beta_min", ["0.1"], [], extra=["algorithm=ippo"]),
+    Option("expert", ["local_expert"], [], extra=["algorithm=ippo"], names=("expert=",)),
+    Option("policy.input_norm", ["running"], ["none", "symlog"], extra=["algorithm=ippo"]),
     Option("collector.backend", ["process"], [], extra=["algorithm=ippo"]),
     # collector=offline: from the archive of a tiny recorded run ({archive})
     Option("collector.epochs", COUNTS, ["1", "2"], extra=["collector=offline", "archive={archive}"]),
@@ -177,9 +201,8 @@ OPTIONS = [
     Option("policy.activation", ["sigmoid", "''", "1"], ["tanh", "relu", "elu", "gelu", "silu"]),
     Option("policy.shift", ["max", "''", "1"], ["mean", "sum"]),
     Option("policy.input_norm", ["batch", "''", "1"], ["none", "running", "symlog"]),
-    Option("policy.name", ["global_expert", "foo"], ["gnn"]),
-    # expert.name is the chosen group option's own (expert=local_expert chooses another): any other name is refused
-    Option("expert.name", ["foo", "gnn", "local_expert"], ["global_expert"]),
+    Option("policy.name", ["global_expert", "foo", "gnn"], []),
+    Option("expert.name", ["foo", "gnn", "local_expert", "global_expert"], []),
     # comms
     Option("comms.loss", ["-0.1", "1.5", *NON_FINITE, "abc"], ["0", "0.5", "1"]),
     Option("comms.burst_length", COUNTS, ["1", "5"]),
@@ -192,14 +215,14 @@ OPTIONS = [
     Option("comms.failed_agents", [], ["5"], extra=["comms.failure=crash", "comms.fail_step=1"]),
     Option("comms.failure", ["explode", "''", "1"], ["silent", "crash"]),
     Option("comms.fail_step", [*NATURALS, "4", "1000"], ["0", "3"], extra=["comms.failed_agents=1"]),
-    Option("comms.name", ["foo", "''"], ["ideal"]),
+    Option("comms.name", ["foo", "''", "ideal"], []),
     Option("comms.message_dtype", ["float64", "half", "''", "1"], ["float32", "float16"]),
     # the live viewer
     Option("viewer", ["foo"], []),
     Option("viewer.port", ["-1", "70000", "1.5", "abc"], [], extra=["viewer=foxglove"]),
     Option("viewer.max_hz", ["0", "-1", "2000", *NON_FINITE, "abc"], [], extra=["viewer=foxglove"]),
     Option("viewer.host", ["''"], [], extra=["viewer=foxglove"]),
-    Option("viewer.name", ["foxglove"], []),
+    Option("viewer.name", ["foxglove", "none"], []),
     # flockrl-export
     Option("export.format", ["tflite", "''", "1", "ONNX"], ["onnx", "c"], app="flockrl-export", extra=[GNN]),
     Option("export.max_neighbours", [*COUNTS, "5000"], ["1", "8"], app="flockrl-export", extra=[GNN]),
@@ -213,6 +236,11 @@ OPTIONS = [
     ),  # fmt: skip
     Option("policy", ["local_expert"], [], app="flockrl-export"),
     Option("trainer.lr", ["0.01"], [], app="flockrl-export", extra=[GNN]),
+    # what a standalone controller does not read: the radio, the test flocks, the archive
+    Option("comms", ["lossy", "delayed"], [], app="flockrl-export", extra=[GNN], names=("comms=",)),
+    Option("comms.message_dtype", [], ["float16"], app="flockrl-export", extra=[GNN]),
+    Option("eval.episodes", ["3"], [], app="flockrl-export", extra=[GNN]),
+    Option("record", ["all", "off"], [], app="flockrl-export", extra=[GNN], names=("record=",)),
     Option("fly.robots", ["3"], [], app="flockrl-export", extra=[GNN]),
     # flockrl-fly: refused before any robot starts
     Option("fly.mode", ["fast", "''", "1"], [], app="flockrl-fly", extra=[GNN]),
@@ -234,6 +262,10 @@ OPTIONS = [
     Option("fly.live", ["abc", "2"], [], app="flockrl-fly", extra=[GNN]),
     Option("policy", ["local_expert"], [], app="flockrl-fly"),
     Option("collector.num_envs", ["2"], [], app="flockrl-fly", extra=[GNN]),
+    # a flight has no simulated radio (its messages go over zenoh) and flies one flock
+    Option("comms", ["lossy", "delayed"], [], app="flockrl-fly", extra=[GNN], names=("comms=",)),
+    Option("comms.loss", ["0.5"], [], app="flockrl-fly", extra=[GNN, "comms=lossy"], names=("comms=",)),
+    Option("eval.episodes", ["7"], [], app="flockrl-fly", extra=[GNN]),
     Option("export.format", ["c"], [], app="flockrl-fly", extra=[GNN]),
     Option("fly.robots", ["3"], [], app="flockrl-eval", extra=["policy=local_expert"]),
     Option("fly.robots", ["3"], []),
@@ -253,7 +285,7 @@ OPTIONS = [
     _scenario("random_flock", "min_distance", ["0", "-1", "1e-9", "5", *NON_FINITE, "abc"], ["0.01", "0.1"]),
     _scenario("random_flock", "init_method", ["foo", "''", "1"], ["auto", "flock", "agent"]),
     _scenario("random_flock", "init_max_tries", ["0", "-1", "1.5", "abc"], ["null", "100000"]),
-    _scenario("random_flock", "name", ["leaders", "foo"], ["random_flock"]),
+    _scenario("random_flock", "name", ["leaders", "foo", "random_flock"], []),
     # the other scenarios' own parameters
     _scenario("leaders", "n_leaders", ["-1", "5", "6", "1.5", "abc"], ["0", "2"]),
     _scenario("grid_radial", "spacing", [*POSITIVE, "1e-9", "1e7"], ["0.8", "2"]),
@@ -355,7 +387,8 @@ def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
 
 def try_value(opt: Option, value: str, out: Path, archive: Path | None = None) -> Outcome:
     """``opt`` at ``value`` in a tiny job; ``archive`` (:func:`tiny_archive`) where it needs one."""
-    base = TINY if opt.app == "flockrl-train" else TINY_EVAL
+    chosen = [o.split("=", 1)[1] for o in [*opt.extra, opt.override(value)] if o.startswith("algorithm=")]
+    base = tiny(opt.app, chosen[-1] if chosen else "dagger")
     found = {"{archive}": str(archive), "{checkpoint}": str(Path(str(archive)).parent / "checkpoint.pt")}
     overrides = [*base, *opt.extra, opt.override(value)]
     for placeholder, path in found.items():

@@ -230,16 +230,17 @@ def test_policy_refuses_a_history_of_another_length():
 )
 def test_every_experiment_preset_composes_into_a_valid_config(preset):
     """Each preset, for the app it is run with, gives a config whose checks pass."""
-    from hydra import compose, initialize_config_module
+    from hydra import initialize_config_module
     from omegaconf import OmegaConf
 
+    from flockrl.app.command_line import compose_app
     from flockrl.app.reproduce import EXPERIMENTS
     from flockrl.app.store import register_configs
 
     app = next((e.app for e in EXPERIMENTS if e.name == preset), "flockrl-train")
     register_configs()
     with initialize_config_module("flockrl_conf", version_base="1.3"):
-        cfg = compose("train" if app == "flockrl-train" else "eval", overrides=[f"experiment={preset}"])
+        cfg = compose_app("train" if app == "flockrl-train" else "eval", [f"experiment={preset}"])
     config = OmegaConf.to_object(cfg)  # the schemas' checks: a bad preset raises BadInput here
     if preset.startswith("best"):  # the recipes RESULTS.md reports
         steps = 1000 if preset.startswith("best_reference") else 200

@@ -68,7 +68,7 @@ def test_help_names_the_app_and_describes_every_option_with_its_value():
         r"  policy\.K=3 +slots of the aggregation sequence \(K - 1 neighbour exchanges\)",
         r"  trainer\.lr=5e-05 +Adam's learning rate",
         r"  eval\.baselines=\[local_expert, global_expert\] +experts evaluated beside the policy",
-        r"  logger\.name=none +none, csv, tensorboard, wandb or mlflow",
+        r"logger=none: Experiment tracking through TorchRL's loggers .*",
         r"  device=cpu +cpu, cuda, cuda:1, \.\.\.",
     ):
         assert re.search(f"^{line}$", helped, re.M), line
@@ -272,7 +272,7 @@ def test_evaluation_is_tracked_by_an_mlflow_run(tmp_path):
 
 def test_a_tracker_that_cannot_be_had_is_a_one_line_error(tmp_path):
     p = run("flockrl-eval", *EXPERT_EVAL, "logger.name=bogus", f"hydra.run.dir={tmp_path}", ok=False)
-    assert p.returncode == 2 and "logger.name='bogus' is not allowed" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 2 and "logger.name=bogus is not allowed" in p.stderr and "Traceback" not in p.stderr
     try:
         import mlflow  # noqa: F401
     except ImportError:

@@ -144,6 +144,16 @@ def refuse_unread(task: str, overrides: list[tuple[str, str | None]], algorithm:
             )
 
 
+def is_read(task: str, key: str, value: str | None = None, algorithm: str | None = None) -> bool:
+    """Whether :func:`refuse_unread` lets the app ``task`` (training by ``algorithm``) set ``key`` to
+    ``value`` (None: to some value)."""
+    try:
+        refuse_unread(task, [(key, value)], algorithm)
+    except BadInput:
+        return False
+    return True
+
+
 def _speaks_of(entries: list[str], key: str) -> bool:
     """Whether some entry names ``key`` or a section it is in."""
     return any(n == key or key.startswith(n + ".") for n in (entry.partition("=")[0] for entry in entries))
@@ -218,9 +228,10 @@ def reads_config_only(argv: list[str]) -> bool:
 
 
 def command_line_overrides(argv: list[str]) -> list[str]:
-    """The overrides of a command line (``argv`` without the program), as Hydra's parser reads them."""
+    """The overrides of a command line (``argv`` without the program), as Hydra's parser reads them
+    (none for tab completion: its words, ``query=bash``, are no overrides)."""
     args = _arguments(argv)
-    return [] if args is None else list(args.overrides)
+    return [] if args is None or args.shell_completion else list(args.overrides)
 
 
 def _arguments(argv: list[str]):

@@ -18,9 +18,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app.command_line import APP_NAMES, refuse_unread
+from flockrl.app.command_line import APP_NAMES, is_read
 from flockrl.app.fielddocs import class_doc, field_docs
-from flockrl.errors import BadInput
 
 KEY_WIDTH = 34  # the value column: descriptions start here, or after a longer key=value
 
@@ -29,6 +28,7 @@ def options(*, _root_: DictConfig) -> str:
     """The resolver ``${flockrl.options:}``: the options the app (and its algorithm) reads, as help text."""
     choices = {k: v for k, v in _root_.hydra.runtime.choices.items() if not k.startswith("hydra/")}
     task = next(t for t, name in APP_NAMES.items() if name == _root_.hydra.job.name)
+    algorithm = choices.get("algorithm")
     about = field_docs(OmegaConf.get_type(_root_))
     written = OmegaConf.to_container(_root_, resolve=False)  # values as written: ???, ${...}
     sections, loose = [], []
@@ -37,7 +37,7 @@ def options(*, _root_: DictConfig) -> str:
         if key == "hydra":
             continue
         if not dataclasses.is_dataclass(schema):
-            if _shown(task, choices.get("algorithm"), key):
+            if is_read(task, key, algorithm=algorithm):
                 loose.append(_line(key, _flow(value), about.get(key, "")))
             continue
         title = f"{key}={choices[key]}" if key in choices else key
@@ -46,9 +46,9 @@ def options(*, _root_: DictConfig) -> str:
         lines = [
             _line(f"{key}.{field}", _flow(v), docs.get(field, ""))
             for field, v in value.items()
-            if field != "name" and _shown(task, choices.get("algorithm"), f"{key}.{field}")
+            if field != "name" and is_read(task, f"{key}.{field}", algorithm=algorithm)
         ]
-        if lines or (key in choices and _shown(task, choices.get("algorithm"), key)):  # expert: a choice alone
+        if lines or (key in choices and is_read(task, key, algorithm=algorithm)):  # expert: a choice alone
             sections.append("\n".join([f"{title}: {doc}" if doc else title, *lines]))
     sections.append("\n".join(["top level:", *loose]))
     # Hydra's help template is a string.Template: a '$' of ours must not start a placeholder.
@@ -66,18 +66,8 @@ def groups(*, _root_: DictConfig) -> str:
     return "\n".join(
         f"{group}: {', '.join(loader.get_group_options(group))}"
         for group in sorted(choices)
-        if _shown(task, choices.get("algorithm"), group)
+        if is_read(task, group, algorithm=choices.get("algorithm"))
     )
-
-
-def _shown(task: str, algorithm: str | None, key: str) -> bool:
-    """Whether the app ``task`` reads ``key`` (at some value), and the chosen algorithm too where
-    algorithms differ in reading it (flockrl.app.command_line.refuse_unread's rule)."""
-    try:
-        refuse_unread(task, [(key, None)], algorithm)
-    except BadInput:
-        return False
-    return True
 
 
 def _line(key: str, value: str, doc: str) -> str:

@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from flockrl.app.command_line import OTHER_APP
+from flockrl.app.command_line import is_read, typed
 from flockrl.app.report import report
 from flockrl.errors import BadInput
 from flockrl.files import writable
@@ -63,13 +63,13 @@ VARIANTS = {  # the comms sweeps again, on the models trained under loss
 
 def command(name: str, launcher: str | None, overrides: list[str] = ()) -> list[str]:
     """The multirun of experiment ``name``, run by ``launcher`` (a hydra/launcher preset), with
-    the extra Hydra ``overrides`` its app reads: options of the other app only (``trainer.*`` and
+    the extra Hydra ``overrides`` its app reads: options the app does not read (``trainer.*`` and
     ``collector.*`` for an evaluation, ``checkpoint`` for a training) are left out, as the app
     would refuse them."""
     app = "flockrl-eval" if name in VARIANTS else next(e.app for e in EXPERIMENTS if e.name == name)
-    ignored = OTHER_APP["evaluate" if app == "flockrl-eval" else "train"]
+    task = "evaluate" if app == "flockrl-eval" else "train"
     launch = [f"hydra/launcher={launcher}"] if launcher else []
-    launch += [o for o in overrides if o.lstrip("+~").split("=", 1)[0].split(".", 1)[0].split("@", 1)[0] not in ignored]
+    launch += [o for o in overrides if all(is_read(task, key, value) for key, value in typed([o]))]
     if name in VARIANTS:
         preset = VARIANTS[name][0]
         return [
