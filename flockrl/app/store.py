@@ -65,6 +65,8 @@ def _algorithm_config(name: str):
             "deriving from flockrl.app.algorithm_groups.AlgorithmConfig"
         )
     return dataclasses.replace(config(), name=name)
+
+
 def _with_open_dicts(schema: type) -> DictConfig:
     """An app's config schema whose dict options (``fly.kill_at``, ``eval.scenario``) take new keys
     on the command line: Hydra merges ``fly.kill_at={3:40}`` into the option, and a closed dict
