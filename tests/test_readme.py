@@ -101,14 +101,14 @@ def call(main, argv: list[str]) -> tuple[int, str]:
 
 def hydra_jobs(app: str, words: list[str], tmp: Path) -> list[tuple[str, list[str]]]:
     """The Hydra jobs a command line starts, each as (app, overrides): one, a multirun's first and
-    last, or for flockrl-reproduce the first job of each experiment it runs."""
+    last, or for flockrl-reproduce each experiment's preset with the overrides it passes on."""
     if app == "flockrl-reproduce":
         from flockrl.app import reproduce
 
         overrides = [w for w in words if "=" in w]
         names = [w for w in words if "=" not in w] or [e.name for e in reproduce.EXPERIMENTS] + list(reproduce.VARIANTS)
         commands = [reproduce.command(name, "parallel", overrides) for name in names]
-        return [(c[0], sweep_jobs(c[0], [w for w in c[1:] if w != "-m"], tmp)[0]) for c in commands]
+        return [(c[0], [w for w in c[1:] if w != "-m"]) for c in commands]
     multirun = [w for w in words if w in ("-m", "--multirun")]
     overrides = [w for w in words if w not in multirun]
     return [(app, job) for job in (sweep_jobs(app, overrides, tmp) if multirun else [overrides])]
