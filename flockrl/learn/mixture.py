@@ -64,9 +64,9 @@ BETA_RULE = rules.Rule(_beta, "a probability in [0, 1], or a tensor of them (one
 
 
 class MixturePolicy(TensorDictModuleBase):
-    """DAgger's mixture, for any TorchRL env: per env and step, the expert's action with probability beta.
+    """DAgger's mixture: per env and step, the expert's action with probability beta, else the learner's.
 
-    Else the learner's. Writes ``action_key``, ``"expert_acted"`` (``[*batch, 1]`` bool) and ``"beta"``
+    For any TorchRL env. Writes ``action_key``, ``"expert_acted"`` (``[*batch, 1]`` bool) and ``"beta"``
     (``[*batch, 1]``); with ``label_key``, also the expert's action, whichever acted.
 
     Args:
