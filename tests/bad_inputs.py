@@ -8,30 +8,14 @@ that names the option, or Hydra's own message for a wrong type or key (it names 
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
-import io
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-#: A tiny job: a round of one flock of 5 agents for 4 steps, one update, one test episode.
-TINY = [
-    "env.compile=false",
-    "scenario.n_agents=5",
-    "scenario.max_steps=4",
-    "trainer.episodes=1",
-    "trainer.updates_per_episode=1",
-    "trainer.batch_size=2",
-    "trainer.buffer_capacity=10",
-    "trainer.eval_every=1",
-    "trainer.eval_episodes=1",
-    "eval.episodes=1",
-    "eval.baselines=[]",
-    "eval.plots=false",
-    "record.enabled=false",
-]
+from tests.cli import run
+from tests.tiny import TINY
+
 COUNTS = ["0", "-1", "-7", "1.5", "abc", "null", "true", "''"]  # for an integer >= 1
 NATURALS = ["-1", "-7", "1.5", "abc", "null", "true"]  # for an integer >= 0
 NON_FINITE = ["nan", "inf", "-inf"]
@@ -364,25 +348,10 @@ class Outcome:
 
 
 def run_app(app: str, overrides: list[str], out: Path) -> Outcome:
-    """Run ``app`` with ``overrides`` in this process, as its console script would."""
-    import torch
-
-    from flockrl.app import cli
-
-    argv, threads = sys.argv, torch.get_num_threads()  # a run's threads= must not outlive it here
+    """Run ``app`` with ``overrides`` in this process (into ``out``, unless they give hydra.run.dir)."""
     given = any(o.startswith("hydra.run.dir=") for o in overrides)
-    sys.argv = [app, *overrides] + ([] if given else [f"hydra.run.dir={out}"])
-    err, out_text = io.StringIO(), io.StringIO()
-    code = 0
-    try:
-        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out_text):
-            getattr(cli, app.replace("-", "_"))()
-    except SystemExit as stop:
-        code = stop.code if isinstance(stop.code, int) else 1
-    finally:
-        sys.argv = argv
-        torch.set_num_threads(threads)
-    return Outcome(code, err.getvalue(), out_text.getvalue())
+    proc = run(app, *overrides, *([] if given else [f"hydra.run.dir={out}"]), ok=False)
+    return Outcome(proc.returncode, proc.stderr, proc.stdout)
 
 
 def try_value(opt: Option, value: str, out: Path, archive: Path | None = None) -> Outcome:

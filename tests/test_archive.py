@@ -703,12 +703,12 @@ def test_train_records_by_default_and_trains_offline_from_the_archive(tmp_path):
 def test_a_full_disk_stops_the_recording_not_the_run(tmp_path):
     limit = 150_000  # bytes per file: the archive outgrows it during training, nothing else does
 
-    def small_files():
+    def small_files():  # in the app's own process (process=True): the tests' process keeps its limits
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails (EFBIG), as on a full disk
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
     small = ["trainer.episodes=16", "collector.num_envs=2", "trainer.buffer_capacity=50"]
-    proc = run("flockrl-train", *TINY, *small, f"hydra.run.dir={tmp_path}", preexec_fn=small_files)
+    proc = run("flockrl-train", *TINY, *small, f"hydra.run.dir={tmp_path}", preexec_fn=small_files, process=True)
     assert "recording stopped, the run goes on" in proc.stderr and "(incomplete: File too large" in proc.stdout
     assert json.loads((tmp_path / "results.json").read_text())["controllers"]["gnn"]["cost_mean"] > 0
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["episode"] == 16
@@ -717,7 +717,7 @@ def test_a_full_disk_stops_the_recording_not_the_run(tmp_path):
 
     # a checkpoint that does not fit (a wide network's): a one-line error
     args = [*TINY, "record.enabled=false", "policy.hidden=[256,256]", f"hydra.run.dir={tmp_path / 'wide'}"]
-    proc = run("flockrl-train", *args, ok=False, preexec_fn=small_files)
+    proc = run("flockrl-train", *args, ok=False, preexec_fn=small_files, process=True)
     assert proc.returncode == 2 and "flockrl: error: cannot write" in proc.stderr and "Traceback" not in proc.stderr
 
 

@@ -22,7 +22,7 @@ from flockrl.errors import BadInput
 from flockrl.keys import EXPERT_ACTION, Aggregation
 from flockrl.learn.experts import GlobalExpert
 from flockrl.sim.env import FlockingEnv
-from tests.bad_inputs import COUNTS, NATURALS, OPTIONS, POSITIVE, TINY, run_app, tiny_archive, try_value
+from tests.bad_inputs import COUNTS, NATURALS, OPTIONS, POSITIVE, TINY, run_app, try_value
 from tests.cli import run
 
 PROBABILITIES = {"comms.loss", "collector.beta_start", "collector.beta_min"}
@@ -48,9 +48,9 @@ def bad_values(opt) -> st.SearchStrategy[str]:
     return listed if more is None else listed | more
 
 
-@pytest.fixture(scope="module")
-def archive(tmp_path_factory):
-    return tiny_archive(tmp_path_factory.mktemp("archive"))
+@pytest.fixture
+def archive(tiny_run):
+    return tiny_run / "archive.mcap"
 
 
 def scratch() -> Path:
@@ -109,7 +109,8 @@ def test_every_listed_value(archive):
     ],
 )
 def test_the_console_script_exits_2_with_one_line(override, line, tmp_path):
-    proc = run("flockrl-train", *TINY, override, f"hydra.run.dir={tmp_path}", ok=False)
+    # A process: the console script's own exit status and all it prints, to its end.
+    proc = run("flockrl-train", *TINY, override, f"hydra.run.dir={tmp_path}", ok=False, process=True)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert line in proc.stderr
     if line.startswith("flockrl: error:"):

@@ -102,21 +102,24 @@ def test_which_commands_only_read_the_config(argv, config_only):
 
 
 def test_reading_the_config_imports_no_torch(tmp_path):
+    # Processes: what a console script imports as it starts is what is tested (PYTHONPATH poisons torch).
     env = {"FLOCKRL_CACHE_DIR": str(tmp_path / "cache")}
-    run("flockrl-train", "--help", env=env)  # the first one fills the cache
+    run("flockrl-train", "--help", env=env, process=True)  # the first one fills the cache
     poisoned = tmp_path / "poisoned"
     poisoned.mkdir()
     (poisoned / "torch.py").write_text("raise ImportError('torch was imported')\n")
     env["PYTHONPATH"] = str(poisoned)
-    assert "scenario.n_agents=100" in run("flockrl-train", "--help", env=env).stdout
-    assert "scenario.v_init=3.0" in run("flockrl-eval", "--help", env=env).stdout
-    assert "n_leaders: 2" in run("flockrl-train", "scenario=leaders", "--cfg", "job", env=env).stdout
-    completed = run("flockrl-train", "-sc", "query=bash", env=env | {"COMP_LINE": "flockrl-train scenario.n_"})
+    assert "scenario.n_agents=100" in run("flockrl-train", "--help", env=env, process=True).stdout
+    assert "scenario.v_init=3.0" in run("flockrl-eval", "--help", env=env, process=True).stdout
+    assert "n_leaders: 2" in run("flockrl-train", "scenario=leaders", "--cfg", "job", env=env, process=True).stdout
+    completed = run(
+        "flockrl-train", "-sc", "query=bash", env=env | {"COMP_LINE": "flockrl-train scenario.n_"}, process=True
+    )
     assert completed.stdout.split() == ["scenario.n_agents="]
-    completed = run("flockrl-eval", "-sc", "query=bash", env=env | {"COMP_LINE": "flockrl-eval logger="})
+    completed = run("flockrl-eval", "-sc", "query=bash", env=env | {"COMP_LINE": "flockrl-eval logger="}, process=True)
     assert "logger=tensorboard" in completed.stdout.split()
     # Running does import torch: the poison shows that the commands above really went without it.
-    failed = run("flockrl-eval", *EXPERT_EVAL, f"hydra.run.dir={tmp_path / 'run'}", env=env, ok=False)
+    failed = run("flockrl-eval", *EXPERT_EVAL, f"hydra.run.dir={tmp_path / 'run'}", env=env, ok=False, process=True)
     assert failed.returncode != 0 and "torch was imported" in failed.stderr
 
 
@@ -130,32 +133,33 @@ def test_the_plugin_schema_cache_follows_the_plugin(tmp_path):
     module = tmp_path / "probe_plugin.py"
     module.write_text(textwrap.dedent(PROBE))
     log, cache = tmp_path / "imports.log", tmp_path / "cache"
+    # Processes: the plugin is installed (PYTHONPATH) and imported, or not, by each console script's start.
     env = {"PYTHONPATH": str(tmp_path), "PROBE_LOG": str(log), "FLOCKRL_CACHE_DIR": str(cache)}
 
     def imports():
         return len(log.read_text().splitlines()) if log.exists() else 0
 
     for _ in range(2):
-        helped = run("flockrl-train", "scenario=probe", "--help", env=env).stdout
+        helped = run("flockrl-train", "scenario=probe", "--help", env=env, process=True).stdout
         assert "scenario=probe: A scenario that says when it is imported." in helped
         assert re.search(r"^  scenario\.width=1\.5 +the probe's width \(m\)$", helped, re.M)
         assert imports() == 1
-    bad = run("flockrl-train", "scenario=probe", "scenario.width=wide", "--cfg", "job", env=env, ok=False)
+    bad = run("flockrl-train", "scenario=probe", "scenario.width=wide", "--cfg", "job", env=env, ok=False, process=True)
     assert bad.returncode != 0 and "scenario.width" in bad.stderr and imports() == 1
 
     module.write_text(
         textwrap.dedent(PROBE).replace("width: float = 1.5  # the probe's width (m)", "depth: int = 3  # how deep")
     )
-    helped = run("flockrl-train", "scenario=probe", "scenario.depth=4", "--help", env=env).stdout
+    helped = run("flockrl-train", "scenario=probe", "scenario.depth=4", "--help", env=env, process=True).stdout
     assert re.search(r"^  scenario\.depth=4 +how deep$", helped, re.M) and "scenario.width" not in helped
     assert imports() == 2
-    shown = run("flockrl-train", "scenario=probe", "scenario.depth=5", "--cfg", "job", env=env).stdout
+    shown = run("flockrl-train", "scenario=probe", "scenario.depth=5", "--cfg", "job", env=env, process=True).stdout
     assert "depth: 5" in shown and imports() == 2
 
     (dist / "entry_points.txt").unlink()
     (dist / "METADATA").unlink()
     dist.rmdir()
-    helped = run("flockrl-train", "--help", env=env).stdout
+    helped = run("flockrl-train", "--help", env=env, process=True).stdout
     assert "scenario: grid_radial, leaders, quadrotor_lite, random_flock" in helped and "probe" not in helped
     (entries,) = [json.loads(f.read_text())["entries"] for f in cache.iterdir()]
     assert "probe" not in entries and "random_flock" in entries

@@ -217,6 +217,7 @@ RING = (Path(__file__).parents[1] / "plugins" / "flockrl-ring" / "flockrl_ring.p
 
 
 def test_a_scenario_plugin_that_fails_to_import_is_one_line_and_its_run_continues_once_fixed(tmp_path):
+    # The apps run as processes: the plugin is installed by PYTHONPATH, read as an interpreter starts.
     env = broken_plugin(tmp_path / "site", RING.replace("class Ring(Scenario)", "class Broken(Scenario)"))
     args = ["scenario=broken", *RUN[1:4], "trainer.episodes=6", "trainer.updates_per_episode=2", "eval.plots=false"]
     out = tmp_path / "run"
@@ -230,7 +231,7 @@ def test_a_scenario_plugin_that_fails_to_import_is_one_line_and_its_run_continue
     done = rows(out)
     for failure in ("raise RuntimeError('the plugin is broken')\n", "def broken(:\n", "import no_such_module\n"):
         (tmp_path / "site" / "broken_scenario.py").write_text(failure)
-        failed = run("flockrl-train", *args, "threads=1", f"hydra.run.dir={out}", env=env, ok=False)
+        failed = run("flockrl-train", *args, "threads=1", f"hydra.run.dir={out}", env=env, ok=False, process=True)
         said = lines(failed.stderr)
         assert failed.returncode == 2 and len(said) == 1 and "Traceback" not in failed.stderr, failed.stderr
         assert said[0].startswith(
@@ -238,7 +239,7 @@ def test_a_scenario_plugin_that_fails_to_import_is_one_line_and_its_run_continue
             "'flockrl.scenarios') failed to import: "
         )
         other = run("flockrl-eval", "policy=local_expert", *RUN[1:4], "eval.episodes=1", "eval.baselines=[]",
-                    f"hydra.run.dir={tmp_path / f'other{len(failure)}'}", env=env)  # fmt: skip
+                    f"hydra.run.dir={tmp_path / f'other{len(failure)}'}", env=env, process=True)  # fmt: skip
         assert lines(other.stderr) == [said[0].replace("flockrl: error: ", "flockrl: ")]  # the others work, said once
         from flockrl.errors import PluginError
         from flockrl.sim.plugins import load_plugin
@@ -255,6 +256,6 @@ def test_a_scenario_plugin_that_fails_to_import_is_one_line_and_its_run_continue
     (tmp_path / "site" / "broken_scenario.py").write_text(
         RING.replace("class Ring(Scenario)", "class Broken(Scenario)")
     )
-    fixed = run("flockrl-train", *args, "threads=1", f"hydra.run.dir={out}", env=env)
+    fixed = run("flockrl-train", *args, "threads=1", f"hydra.run.dir={out}", env=env, process=True)
     assert f"from episode {done} of 6" in fixed.stdout and (out / "results.json").is_file()
     shutil.rmtree(tmp_path / "site" / "cache", ignore_errors=True)

@@ -19,15 +19,6 @@ def error_line(outcome) -> str:
     return said[0]
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A tiny recorded run."""
-    out = tmp_path_factory.mktemp("trained")
-    outcome = run_app("flockrl-train", [*TINY, "trainer.episodes=2", "record.enabled=true"], out)
-    assert outcome.code == 0, outcome.stderr
-    return out
-
-
 @pytest.mark.parametrize(
     "where, said",
     [
@@ -58,9 +49,9 @@ def test_an_archive_path_that_cannot_be_written_is_refused_before_any_work(tmp_p
     assert not (out / "run.json").exists()  # nothing was started
 
 
-def test_render_to_a_place_that_cannot_be_written_is_one_line(trained, capsys):
+def test_render_to_a_place_that_cannot_be_written_is_one_line(tiny_run, capsys):
     with pytest.raises(SystemExit) as stop:
-        archive_cli.main(["render", str(trained / "archive.mcap"), "--out", "/proc/flockrl-no-such/flock.gif"])
+        archive_cli.main(["render", str(tiny_run / "archive.mcap"), "--out", "/proc/flockrl-no-such/flock.gif"])
     err = capsys.readouterr().err
     assert stop.value.code == 2 and err.count("\n") == 1 and "Traceback" not in err
     assert err.startswith("flockrl-archive: error: --out='/proc/flockrl-no-such/flock.gif' cannot be created")
@@ -82,10 +73,10 @@ def test_a_folder_with_foreign_files_and_no_run_json_is_not_written_into(tmp_pat
     assert run_app("flockrl-train", TINY, hydras).code == 0
 
 
-def test_a_folder_of_symlinked_runs_is_searched(trained, tmp_path):
+def test_a_folder_of_symlinked_runs_is_searched(tiny_run, tmp_path):
     runs = tmp_path / "runs"
     runs.mkdir()
-    os.symlink(trained, runs / "k3")
+    os.symlink(tiny_run, runs / "k3")
     os.symlink(runs, runs / "loop")  # a loop costs nothing
     outcome = run_app("flockrl-eval", [*TINY_EVAL, f"checkpoint={runs}", "policy.K=3"], tmp_path / "eval")
     assert outcome.code == 0, outcome.stderr

@@ -1,4 +1,7 @@
-"""The plugin route: a third-party package adds a scenario; a broken plugin hurts only itself."""
+"""The plugin route: a third-party package adds a scenario; a broken plugin hurts only itself.
+
+The console scripts run as processes here: a plugin is installed (pip's editable install, a
+dist-info on PYTHONPATH) for the interpreters that start after it, as for a user."""
 
 import json
 from pathlib import Path
@@ -20,7 +23,7 @@ def ring_installed():
 
 
 def test_installed_plugin_is_listed_and_trains(ring_installed, tmp_path):
-    helped = run("flockrl-train", "--help")
+    helped = run("flockrl-train", "--help", process=True)
     assert "scenario: grid_radial, leaders, quadrotor_lite, random_flock, ring" in helped.stdout
     proc = run(
         "flockrl-train",
@@ -34,12 +37,13 @@ def test_installed_plugin_is_listed_and_trains(ring_installed, tmp_path):
         "trainer.updates_per_episode=5",
         "eval.episodes=2",
         f"hydra.run.dir={tmp_path}",
+        process=True,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["scenario"]["name"] == "ring" and results["scenario"]["speed"] == 1.5
     assert results["controllers"]["gnn"]["cost_mean"] > 0
-    bad = run("flockrl-train", "scenario=ring", "scenario.radius_of_ring=3", "--cfg", "job", ok=False)
+    bad = run("flockrl-train", "scenario=ring", "scenario.radius_of_ring=3", "--cfg", "job", ok=False, process=True)
     assert bad.returncode != 0 and "radius_of_ring" in bad.stderr
 
 
@@ -49,7 +53,7 @@ def test_a_broken_plugin_is_named_and_does_not_break_the_others(tmp_path):
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-plugin\nVersion: 0.0\n")
     (dist / "entry_points.txt").write_text("[flockrl.scenarios]\nbroken = no_such_module:Broken\n")
     env = {"PYTHONPATH": str(tmp_path)}
-    helped = run("flockrl-train", "--help", env=env)
+    helped = run("flockrl-train", "--help", env=env, process=True)
     assert helped.returncode == 0 and "broken, grid_radial, leaders" in helped.stdout
     assert "scenario plugin 'broken' (entry point 'no_such_module:Broken'" in helped.stderr
     ok = run(
@@ -62,9 +66,12 @@ def test_a_broken_plugin_is_named_and_does_not_break_the_others(tmp_path):
         "scenario.n_agents=10",
         f"hydra.run.dir={tmp_path / 'ok'}",
         env=env,
+        process=True,
     )
     assert ok.returncode == 0, ok.stderr[-2000:]
-    proc = run("flockrl-eval", "scenario=broken", "policy=global_expert", "env.compile=false", env=env, ok=False)
+    proc = run(
+        "flockrl-eval", "scenario=broken", "policy=global_expert", "env.compile=false", env=env, ok=False, process=True
+    )
     assert proc.returncode == 2
     assert (
         "scenario plugin 'broken' (entry point 'no_such_module:Broken' in group 'flockrl.scenarios') "
