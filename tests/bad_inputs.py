@@ -14,12 +14,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tests.cli import run
-from tests.tiny import TINY
+from tests.tiny import tiny_preset
 
 COUNTS = ["0", "-1", "-7", "1.5", "abc", "null", "true", "''"]  # for an integer >= 1
 NATURALS = ["-1", "-7", "1.5", "abc", "null", "true"]  # for an integer >= 0
 NON_FINITE = ["nan", "inf", "-inf"]
 HAS_RAY = importlib.util.find_spec("ray") is not None
+#: A tiny job: the tiny preset with a buffer of 10 steps and only the policy tested, nothing drawn or recorded.
+TINY = tiny_preset(
+    "trainer.batch_size=2",
+    "trainer.buffer_capacity=10",
+    "trainer.eval_every=1",
+    "eval.baselines=[]",
+    "eval.plots=false",
+    "record.enabled=false",
+)
 
 
 def tiny(app: str, algorithm: str | None = None) -> list[str]:

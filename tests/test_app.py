@@ -10,9 +10,9 @@ from flockrl.keys import Aggregation
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 from tests.cli import run
+from tests.tiny import tiny_preset
 
-TINY = [
-    "env.compile=false",
+TINY = tiny_preset(
     "trainer.episodes=4",
     "collector.num_envs=2",
     "scenario.n_agents=20",
@@ -21,7 +21,7 @@ TINY = [
     "trainer.eval_every=2",
     "trainer.eval_episodes=2",
     "eval.episodes=3",
-]
+)
 
 
 @pytest.fixture(scope="module")

@@ -44,6 +44,7 @@ from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.neighbours import pairs_within
 from tests.cli import BIN, run
+from tests.tiny import tiny_preset
 
 RECORDED = [
     ("privileged", "position"),
@@ -663,8 +664,7 @@ def test_reading_a_training_run_whole_names_its_kinds_of_episodes(tmp_path):
 
 
 # --------------------------------------------------------------------------- apps
-TINY = [
-    "env.compile=false",
+TINY = tiny_preset(
     "scenario.n_agents=12",
     "scenario.max_steps=10",
     "trainer.updates_per_episode=3",
@@ -673,7 +673,8 @@ TINY = [
     "eval.episodes=2",
     "eval.baselines=[local_expert]",
     "eval.plots=false",
-]
+    without=("trainer.episodes",),
+)
 
 
 def test_train_records_by_default_and_trains_offline_from_the_archive(tmp_path):

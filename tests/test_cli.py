@@ -10,9 +10,9 @@ import pytest
 
 from flockrl.app.command_line import reads_config_only
 from tests.cli import run
+from tests.tiny import tiny_preset
 
-TINY = [
-    "env.compile=false",
+TINY = tiny_preset(
     "trainer.episodes=4",
     "collector.num_envs=2",
     "scenario.n_agents=20",
@@ -23,7 +23,7 @@ TINY = [
     "eval.episodes=3",
     "eval.plots=false",
     "record=off",
-]
+)
 EXPERT_EVAL = [
     "policy=global_expert",
     "eval.baselines=[local_expert]",

@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 
 from tests.cli import run
+from tests.tiny import tiny_preset
 
-TINY = [
-    "env.compile=false",
+TINY = tiny_preset(
     "trainer.episodes=2",
     "collector.num_envs=2",
     "scenario.n_agents=10",
@@ -17,7 +17,8 @@ TINY = [
     "trainer.updates_per_episode=2",
     "eval.episodes=2",
     "record.enabled=false",
-]
+    without=("trainer.eval_episodes",),
+)
 
 
 def train(*args):

@@ -26,6 +26,7 @@ from flockrl.learn.imitation import ImitationLearner
 from flockrl.learn.policy import AggregationGNN
 from tests.bad_inputs import run_app
 from tests.cli import BIN, run
+from tests.tiny import tiny_preset
 
 #: Thirty rounds of one short episode, a buffer of 25 steps (it wraps, off the rounds' edges).
 RUN = [
@@ -292,8 +293,7 @@ def test_a_full_disk_says_what_is_intact(tmp_path):
 
 
 # -------------------------------------------------------------------- run directories
-TINY = ["env.compile=false", "scenario.n_agents=5", "scenario.max_steps=4", "trainer.episodes=1"]
-TINY += ["trainer.updates_per_episode=1", "trainer.eval_episodes=1", "eval.episodes=1", "eval.plots=false"]
+TINY = tiny_preset("eval.plots=false")
 EVAL = [*TINY[:3], "eval.plots=false", "policy=local_expert"]
 
 
