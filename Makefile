@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo lint test test-all bench clean
+.PHONY: setup demo lint test test-fast test-all bench clean
 
 setup: $(STAMP)
 
@@ -25,6 +25,11 @@ lint: setup
 test: setup lint
 	$(BIN)/python -m pytest -q
 
+# The library layer alone (tests marked fast: no app, no Hydra run), in under a minute.
+test-fast: setup
+	$(BIN)/python -m pytest -q -m 'fast and not slow'
+
+# Everything, the slow tests included.
 test-all: setup
 	$(BIN)/python -m pytest -q -m ''
 

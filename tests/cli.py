@@ -88,9 +88,11 @@ def run_in_process(argv: list[str], env: dict | None = None, cwd=None) -> subpro
 def _app_globals_restored(argv: list[str], env: dict | None, cwd):
     """``sys.argv``, ``env`` and ``cwd`` for the app; afterwards every global an app changes as it was:
     the environment, the working directory, torch's threads and random streams (and Python's and
-    NumPy's), signal handlers, warnings filters, logging, Hydra's singletons and flockrl's thread policy."""
+    NumPy's), signal handlers, warnings filters, logging, Hydra's singletons (its config store
+    included) and flockrl's thread policy."""
     import numpy as np
     import torch
+    from hydra.core.config_store import ConfigStore
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.hydra_config import HydraConfig
 
@@ -100,7 +102,7 @@ def _app_globals_restored(argv: list[str], env: dict | None, cwd):
     saved_threads, saved_policy = torch.get_num_threads(), threads._policy
     saved_rng = torch.get_rng_state(), random.getstate(), np.random.get_state()
     saved_signals = {s: signal.getsignal(s) for s in SIGNALS}
-    saved_hydra = HydraConfig.instance().cfg
+    saved_hydra, saved_store = HydraConfig.instance().cfg, _tree(ConfigStore.instance().repo)
     loggers = [
         logging.getLogger(),
         *(v for v in logging.Logger.manager.loggerDict.values() if isinstance(v, logging.Logger)),
@@ -127,6 +129,7 @@ def _app_globals_restored(argv: list[str], env: dict | None, cwd):
             if signal.getsignal(s) is not handler and handler is not None:
                 signal.signal(s, handler)
         HydraConfig.instance().cfg = saved_hydra
+        ConfigStore.instance().repo = saved_store  # a plugin's config group option goes with its test
         GlobalHydra.instance().clear()
         for lg, (level, disabled, propagate, handlers) in saved_logging.items():  # Hydra's job logging
             for handler in lg.handlers:
@@ -134,3 +137,8 @@ def _app_globals_restored(argv: list[str], env: dict | None, cwd):
                     handler.close()  # the job's log file, its console handler
             lg.setLevel(level)
             lg.disabled, lg.propagate, lg.handlers = disabled, propagate, handlers
+
+
+def _tree(repo: dict) -> dict:
+    """A copy of the config store's tree of groups (its config nodes shared: they are replaced, not changed)."""
+    return {k: _tree(v) if isinstance(v, dict) else v for k, v in repo.items()}
