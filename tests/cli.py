@@ -31,6 +31,8 @@ SCRIPTS = {
     e.name: e.value for e in importlib.metadata.distribution("flockrl").entry_points if e.group == "console_scripts"
 }
 #: The signals an app or a library it uses may take over (stop signals, Slurm's, resource limits').
+#: The config groups the plugins' options are stored in (flockrl.app.store), each app run again.
+PLUGIN_GROUPS = ("scenario", "algorithm")
 SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2, signal.SIGXFSZ, signal.SIGALRM)
 
 
@@ -102,7 +104,8 @@ def _app_globals_restored(argv: list[str], env: dict | None, cwd):
     saved_threads, saved_policy = torch.get_num_threads(), threads._policy
     saved_rng = torch.get_rng_state(), random.getstate(), np.random.get_state()
     saved_signals = {s: signal.getsignal(s) for s in SIGNALS}
-    saved_hydra, saved_store = HydraConfig.instance().cfg, _tree(ConfigStore.instance().repo)
+    saved_hydra, store = HydraConfig.instance().cfg, ConfigStore.instance().repo
+    saved_store = {group: dict(store[group]) for group in PLUGIN_GROUPS if group in store}
     loggers = [
         logging.getLogger(),
         *(v for v in logging.Logger.manager.loggerDict.values() if isinstance(v, logging.Logger)),
@@ -129,7 +132,11 @@ def _app_globals_restored(argv: list[str], env: dict | None, cwd):
             if signal.getsignal(s) is not handler and handler is not None:
                 signal.signal(s, handler)
         HydraConfig.instance().cfg = saved_hydra
-        ConfigStore.instance().repo = saved_store  # a plugin's config group option goes with its test
+        for group in PLUGIN_GROUPS:  # a plugin's option goes with its test, as with its process
+            store = ConfigStore.instance().repo
+            store.pop(group, None)
+            if group in saved_store:
+                store[group] = saved_store[group]
         GlobalHydra.instance().clear()
         for lg, (level, disabled, propagate, handlers) in saved_logging.items():  # Hydra's job logging
             for handler in lg.handlers:
@@ -137,8 +144,3 @@ def _app_globals_restored(argv: list[str], env: dict | None, cwd):
                     handler.close()  # the job's log file, its console handler
             lg.setLevel(level)
             lg.disabled, lg.propagate, lg.handlers = disabled, propagate, handlers
-
-
-def _tree(repo: dict) -> dict:
-    """A copy of the config store's tree of groups (its config nodes shared: they are replaced, not changed)."""
-    return {k: _tree(v) if isinstance(v, dict) else v for k, v in repo.items()}
