@@ -20,6 +20,8 @@ from flockrl.sim.env import FlockingEnv
 from tests.linear_env import LinearSystemEnv, expert_module
 from tests.pendulum_example import AngleFeatures, swing_up
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def flocks(num_envs: int = 3, seed: int = 0) -> FlockingEnv:
     return FlockingEnv(num_envs=num_envs, n_agents=6, max_steps=8, seed=seed)

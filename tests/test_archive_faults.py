@@ -15,6 +15,8 @@ from flockrl.learn.experts import GlobalExpert
 from flockrl.sim.env import FlockingEnv
 from tests.test_archive import flipped, layout, recorder
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def read(path) -> tuple[dict, list[str]]:
     """The intact episodes by number, and the warnings reading them gave."""

@@ -20,6 +20,8 @@ from flockrl.sim.comms import CommsConfig
 from flockrl.sim.env import FlockingEnv
 from tests.linear_env import LinearSystemEnv, expert_module
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 STEPS = 8
 # Low betas, so that the learner acts at most steps of most flocks.
 SCHEDULE = BetaSchedule(start=0.7, decay=0.8, minimum=0.2)

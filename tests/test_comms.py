@@ -15,6 +15,8 @@ from flockrl.sim.flocking import features
 from flockrl.sim.neighbours import DensePairs
 from flockrl.sim.sampling import uniform_disc
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def rollout(comms, steps=25, **kw):
     kw = {"num_envs": 2, "n_agents": 24, "max_steps": 100, "seed": 4, "v_init": 3.0, **kw}

@@ -20,6 +20,8 @@ from flockrl.learn.imitation import ImitationLearner
 from flockrl.learn.mixture import BetaSchedule, MixturePolicy
 from tests.linear_env import GAIN, LinearSystemEnv, expert_module
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def constant(value):
     return TensorDictModule(

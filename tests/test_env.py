@@ -13,6 +13,8 @@ from flockrl.sim.env import FlockingEnv
 from flockrl.sim.flocking import velocity_variance
 from flockrl.sim.neighbours import DensePairs
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def trajectory(roll):
     """The states x_0 .. x_T of a rollout ``[B, T]`` as ``[B, T + 1]``."""

@@ -17,6 +17,8 @@ from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 from tests.flight_support import TOLERANCE, TRAINED, flown, mixed_error, replay, rollout, write_checkpoint
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def _onnx_step(folder):
     controller = OnnxController(folder)

@@ -17,6 +17,8 @@ from tensordict import TensorDict
 from flockrl.errors import BadInput
 from flockrl.flight.live import LiveView
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
 

@@ -10,6 +10,8 @@ import pytest
 from flockrl.errors import BadInput
 from flockrl.flight import wire
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def test_header_fields_sit_at_the_documented_offsets():
     data = wire.encode_output(7, 123456, 1_700_000_000_123_456_789, [1.5, -2.0], np.zeros((2, 6)))

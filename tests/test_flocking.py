@@ -17,6 +17,8 @@ from flockrl.sim.flocking import (
 from flockrl.sim.neighbours import DensePairs
 from flockrl.sim.sampling import offending_agents, sample_flock_positions, uniform_disc
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 # r1 - r2 = (-0.5, 0): neighbours. r2 - r3 = (0, -0.9): neighbours. |r1 - r3| = 1.0296 > R = 1.
 POS = torch.tensor([[0.0, 0.0], [0.5, 0.0], [0.5, 0.9]])
 VEL = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]])  # mean velocity (0, 0)

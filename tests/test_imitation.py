@@ -13,6 +13,8 @@ from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.learn.imitation import FusedMLPUpdate, ImitationLearner, ImitationLoss, cosine_schedule
 from flockrl.learn.policy import AggregationGNN
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def flock_batch(steps=300, n_agents=7, K=3, seed=1):
     """Stored steps of a small flock; the label is a fixed smooth function of the history."""

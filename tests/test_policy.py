@@ -6,6 +6,8 @@ from tensordict import TensorDict
 
 from flockrl.learn.policy import AggregationGNN, RunningNorm
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def test_running_norm_merges_batches_into_the_exact_statistics():
     x = torch.randn(1000, 4, generator=torch.Generator().manual_seed(0)) * torch.tensor([1.0, 10.0, 100.0, 0.1]) + 3

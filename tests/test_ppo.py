@@ -14,6 +14,8 @@ from flockrl.learn.policy import AggregationGNN
 from flockrl.learn.ppo import LOC, PPOLearner, make_critic
 from flockrl.sim.env import FlockingEnv
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 N, T = 8, 6
 
 

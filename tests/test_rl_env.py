@@ -18,6 +18,8 @@ from flockrl.learn.mixture import BetaSchedule
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 
 def _position_key(td):
     """Where this flockrl puts the positions the agents' observations were made of."""

@@ -14,6 +14,8 @@ from flockrl.sim.flocking import features
 from flockrl.sim.noise import FlockNoise
 from flockrl.sim.scenario import available_scenarios, make_scenario
 
+pytestmark = pytest.mark.fast  # the library layer: make test-fast
+
 BUILT_IN = ["random_flock", "leaders", "grid_radial", "quadrotor_lite"]
 
 
