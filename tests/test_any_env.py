@@ -20,8 +20,6 @@ from flockrl.sim.env import FlockingEnv
 from tests.linear_env import LinearSystemEnv, expert_module
 from tests.pendulum_example import AngleFeatures, swing_up
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 
 def flocks(num_envs: int = 3, seed: int = 0) -> FlockingEnv:
     return FlockingEnv(num_envs=num_envs, n_agents=6, max_steps=8, seed=seed)
@@ -80,6 +78,7 @@ def learner():
     return TensorDictModule(lambda x: 0.5 * x[..., :1], in_keys=["observation"], out_keys=["action"])
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "make_env, make_expert, make_learner",
     [
@@ -110,6 +109,7 @@ def test_a_resume_of_any_env_continues_exactly(make_env, make_expert, make_learn
     resumed.shutdown()
 
 
+@pytest.mark.fast
 def test_a_rollout_state_of_another_env_is_refused():
     from flockrl.learn.env_rollout import EnvRollout
 

@@ -24,8 +24,6 @@ from flockrl import options
 from flockrl.errors import BadInput
 from tests.api_inputs import attempt, params
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 ALLOWED = {v for name, values in vars(options).items() if name.isupper() for v in values}
 WORDS = st.text(max_size=6).filter(lambda w: w not in ALLOWED)
 NOT_FINITE = st.sampled_from([math.nan, math.inf, -math.inf])

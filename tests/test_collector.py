@@ -20,8 +20,6 @@ from flockrl.sim.comms import CommsConfig
 from flockrl.sim.env import FlockingEnv
 from tests.linear_env import LinearSystemEnv, expert_module
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 STEPS = 8
 # Low betas, so that the learner acts at most steps of most flocks.
 SCHEDULE = BetaSchedule(start=0.7, decay=0.8, minimum=0.2)
@@ -96,6 +94,7 @@ def test_the_fast_rollout_gives_the_generic_batches_bit_for_bit(case):
     assert generic.episodes == fast.episodes == 9
 
 
+@pytest.mark.fast
 def test_the_learner_acted_and_beta_follows_the_schedule():
     _, fast = collectors()
     batch = next(fast)
@@ -121,6 +120,7 @@ def test_the_fast_rollout_matches_bit_for_bit_with_a_compiled_env():
         assert_identical(next(generic), next(fast))
 
 
+@pytest.mark.fast
 def test_the_fast_rollout_applies_to_bare_flocking_envs_only():
     from torchrl.envs import StepCounter, TransformedEnv
 

@@ -15,8 +15,6 @@ from flockrl.sim.flocking import features
 from flockrl.sim.neighbours import DensePairs
 from flockrl.sim.sampling import uniform_disc
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 
 def rollout(comms, steps=25, **kw):
     kw = {"num_envs": 2, "n_agents": 24, "max_steps": 100, "seed": 4, "v_init": 3.0, **kw}
@@ -30,6 +28,7 @@ def trajectory(roll):
     return torch.cat([roll[:, :1].select(*keys), roll["next"].select(*keys)], dim=1)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "comms",
     [
@@ -51,6 +50,7 @@ def test_zero_faults_are_bit_identical_to_the_ideal_channel(comms):
         assert torch.equal(same[("next", *key)], ideal[("next", *key)]), key
 
 
+@pytest.mark.fast
 def test_loss_rate_matches_p_and_is_independent():
     g = torch.Generator().manual_seed(0)
     pos = uniform_disc((8, 60), 100.0, g, "cpu")
@@ -69,6 +69,7 @@ def test_loss_rate_matches_p_and_is_independent():
     assert abs((~masks & ~masks.transpose(-1, -2)).float().mean() / 0.3 - 0.3) < 0.01
 
 
+@pytest.mark.fast
 def test_bursts_keep_the_rate_and_lose_packets_in_runs():
     g = torch.Generator().manual_seed(1)
     pairs = DensePairs(uniform_disc((4, 50), 100.0, g, "cpu"), 1.0)
@@ -81,6 +82,7 @@ def test_bursts_keep_the_rate_and_lose_packets_in_runs():
     assert stay > 0.85  # within a block of 8 a lost link stays lost (7 of 8 transitions, plus new blocks)
 
 
+@pytest.mark.fast
 def test_dense_and_cell_list_lose_the_same_packets():
     g = torch.Generator().manual_seed(2)
     pos = uniform_disc((3, 200), 4.0, g, "cpu")
@@ -93,6 +95,7 @@ def test_dense_and_cell_list_lose_the_same_packets():
     torch.testing.assert_close(cells.adjacency(b.float()), (a & (dense.sq_dist < 1.0)).float())
 
 
+@pytest.mark.fast
 def test_hash_is_uniform():
     u = link_uniform(torch.tensor(12345), torch.arange(1000)[:, None], torch.arange(1000)[None, :], torch.tensor(7))
     assert abs(float(u.mean()) - 0.5) < 0.002 and float(u.min()) >= 0 and float(u.max()) < 1
@@ -100,6 +103,7 @@ def test_hash_is_uniform():
     assert (counts / u.numel() - 0.1).abs().max() < 0.002
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("delay", [1, 2, 5])
 def test_delay_is_exact(delay):
     env, roll = rollout(CommsConfig(delay=delay), steps=12)
@@ -117,6 +121,7 @@ def test_delay_is_exact(delay):
     assert not torch.allclose(x[5], features(r[5], v[5], 1.0), atol=1e-3)
 
 
+@pytest.mark.fast
 def test_silent_agents_are_never_heard_but_keep_flying():
     env, roll = rollout(CommsConfig(failed_agents=3, failure="silent", fail_step=4), steps=15, n_agents=20)
     fails = roll[:, 0]["state", "agents", "fails"]
@@ -138,6 +143,7 @@ def test_silent_agents_are_never_heard_but_keep_flying():
         assert dv.abs().sum() > 0
 
 
+@pytest.mark.fast
 def test_crashed_agents_stop_obeying_and_transmitting():
     env, roll = rollout(CommsConfig(failed_agents=2, failure="crash", fail_step=3), steps=12, n_agents=20)
     fails = roll[:, 0]["state", "agents", "fails"]
@@ -148,6 +154,7 @@ def test_crashed_agents_stop_obeying_and_transmitting():
     assert not torch.equal(v_next[:, 3:][~crashed[:, 3:]], v[:, 3:][~crashed[:, 3:]])
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("backend", ["dense", "cell_list"])
 def test_history_equals_decentralized_agents_over_a_faulty_channel(backend):
     comms = CommsConfig(loss=0.3, burst_length=3, delay=2, failed_agents=2, fail_step=6)
@@ -171,6 +178,7 @@ def test_history_equals_decentralized_agents_over_a_faulty_channel(backend):
     torch.testing.assert_close(u, (-x[..., 0:2] + 2 * x[..., 2:4] - 2 * x[..., 4:6]).clamp(-100, 100))
 
 
+@pytest.mark.fast
 def test_global_expert_stays_clairvoyant():
     env, roll = rollout(CommsConfig(loss=0.5, delay=3, failed_agents=4), steps=6, num_envs=1)
     ideal = FlockingEnv(num_envs=1, n_agents=24, aggregation=Aggregation(K=3), max_steps=100, seed=4)
@@ -179,10 +187,12 @@ def test_global_expert_stays_clairvoyant():
     torch.testing.assert_close(roll[:, -1]["next", "privileged", "expert_action"], expected)
 
 
+@pytest.mark.fast
 def test_bytes_per_packet():
     assert [bytes_per_packet(K) for K in (1, 2, 3, 4)] == [16, 40, 64, 88]
 
 
+@pytest.mark.fast
 def test_bad_channel_parameters():
     for kwargs, match in [
         ({"loss": 1.5}, "comms.loss=1.5"),
@@ -198,6 +208,7 @@ def test_bad_channel_parameters():
         rollout(CommsConfig(failed_agents=30), steps=1)
 
 
+@pytest.mark.fast
 def test_float16_messages_are_what_a_neighbour_receives():
     """comms.message_dtype=float16: each agent aggregates its neighbours' messages rounded to float16
     (saturated at its largest value), its own features untouched; float32 is the ideal channel."""

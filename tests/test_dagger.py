@@ -20,8 +20,6 @@ from flockrl.learn.imitation import ImitationLearner
 from flockrl.learn.mixture import BetaSchedule, MixturePolicy
 from tests.linear_env import GAIN, LinearSystemEnv, expert_module
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 
 def constant(value):
     return TensorDictModule(
@@ -56,6 +54,7 @@ class EarlyEndingEnv(LinearSystemEnv):
         return out
 
 
+@pytest.mark.fast
 def test_beta_schedule():
     s = BetaSchedule()
     torch.testing.assert_close([s.value(k) for k in range(3)], [0.993, 0.993**2, 0.993**3])
@@ -64,6 +63,7 @@ def test_beta_schedule():
         BetaSchedule(decay=1.5)
 
 
+@pytest.mark.fast
 def test_mixture_picks_per_env_with_probability_beta():
     mix = MixturePolicy(constant(1.0), constant(-1.0), beta=torch.full((4000,), 0.3), label_key="label")
     td = mix(TensorDict({"observation": torch.zeros(4000, 2)}, [4000]))
@@ -76,6 +76,7 @@ def test_mixture_picks_per_env_with_probability_beta():
     assert td["action"].flatten().tolist() == [1.0, -1.0, 1.0, -1.0]
 
 
+@pytest.mark.fast
 def test_dagger_collector_and_learner_learn_a_linear_system():
     env = LinearSystemEnv(num_envs=8, episode_length=40)
     learner = TensorDictModule(nn.Linear(2, 1, bias=False), in_keys=["observation"], out_keys=["action"])
@@ -105,6 +106,7 @@ def test_dagger_collector_and_learner_learn_a_linear_system():
     assert batch[EXPERT_ACTED].float().mean() < 0.5
 
 
+@pytest.mark.fast
 def test_collector_sees_the_learners_current_weights():
     env = LinearSystemEnv(num_envs=2, episode_length=5)
     net = nn.Linear(2, 1, bias=False)
@@ -124,6 +126,7 @@ def test_collector_sees_the_learners_current_weights():
     collector.shutdown()
 
 
+@pytest.mark.fast
 def test_episodes_that_end_early_fly_one_beta_each():
     """Rows hold pieces of several episodes; each trajectory has one beta, the schedule's value
     for its rank among the episodes begun (TorchRL numbers trajectories in the same order), and
@@ -149,6 +152,7 @@ def test_episodes_that_end_early_fly_one_beta_each():
         assert torch.equal(earlier[BETA][:, -1][same], later[BETA][:, 0][same])
 
 
+@pytest.mark.fast
 def test_total_episodes_counts_episodes_begun():
     collector = DAggerCollector(
         EarlyEndingEnv(num_envs=2), expert_module(), constant(0.0), episode_length=6, total_episodes=7
@@ -159,6 +163,7 @@ def test_total_episodes_counts_episodes_begun():
         len(collector)
 
 
+@pytest.mark.fast
 def test_the_learners_action_is_bounded_by_a_bounded_spec():
     def learner_actions(**kw):
         c = DAggerCollector(
@@ -182,6 +187,7 @@ def test_the_learners_action_is_bounded_by_a_bounded_spec():
         DAggerCollector(unbounded, expert_module(), constant(5.0), episode_length=4, bound_learner_action=True)
 
 
+@pytest.mark.fast
 def test_a_resume_continues_exactly():
     def collector():
         return DAggerCollector(
@@ -203,6 +209,7 @@ def test_a_resume_continues_exactly():
         resumed.load_state_dict({"episodes": 3, "carrier": {}})
 
 
+@pytest.mark.fast
 def test_a_torchrl_trainer_runs_dagger():
     """DAggerCollector is a TorchRL collector: torchrl.trainers.Trainer drives it, with TorchRL's
     replay-buffer hook and an imitation loss, and the learner learns the linear system."""
@@ -272,6 +279,7 @@ def test_the_reusable_components_import_without_hydra():
     assert out.strip() == "False"
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("make_env", ["early_ending", "flocking"])
 def test_the_generic_rollout_gives_torchrls_collector_batches(make_env):
     """EnvRollout (the generic path) yields what torchrl.collectors.Collector yields for the same

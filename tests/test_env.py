@@ -13,8 +13,6 @@ from flockrl.sim.env import FlockingEnv
 from flockrl.sim.flocking import velocity_variance
 from flockrl.sim.neighbours import DensePairs
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 
 def trajectory(roll):
     """The states x_0 .. x_T of a rollout ``[B, T]`` as ``[B, T + 1]``."""
@@ -27,6 +25,7 @@ def small_env(**kw):
     return FlockingEnv(**kw)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("B,N,K", [(1, 5, 1), (3, 12, 3), (2, 40, 4), (2, 300, 2)])
 def test_check_env_specs(B, N, K):
     env = FlockingEnv(num_envs=B, n_agents=N, aggregation=Aggregation(K=K), max_steps=10, seed=1)
@@ -36,6 +35,7 @@ def test_check_env_specs(B, N, K):
     assert env.backend == ("dense" if N <= 256 else "cell_list")
 
 
+@pytest.mark.fast
 def test_history_is_causal_recursion():
     """Slot k at step n is S_n S_(n-1) ... S_(n-k+1) x_(n-k), newest graph applied last."""
     env = small_env(num_envs=1, n_agents=15, aggregation=Aggregation(K=4), v_init=4.0)
@@ -56,6 +56,7 @@ def test_history_is_causal_recursion():
     assert (hist[0, :, 1:] == 0).all()
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("shift", ["mean", "sum"])
 @pytest.mark.parametrize("backend", ["dense", "cell_list"])
 def test_history_equals_decentralized_agents(shift, backend):
@@ -71,6 +72,7 @@ def test_history_equals_decentralized_agents(shift, backend):
     torch.testing.assert_close(got, reference, rtol=1e-4, atol=1e-4 * float(reference.abs().max()))
 
 
+@pytest.mark.fast
 def test_reward_is_minus_variance_and_done_at_max_steps():
     env = small_env(max_steps=7)
     roll = env.rollout(7, GlobalExpert(), break_when_any_done=False)
@@ -81,6 +83,7 @@ def test_reward_is_minus_variance_and_done_at_max_steps():
     assert (roll["next", "step_count"][:, -1] == 7).all()
 
 
+@pytest.mark.fast
 def test_dynamics_follow_the_command():
     env = small_env(dt=0.05)
     td = env.reset()
@@ -96,6 +99,7 @@ def test_dynamics_follow_the_command():
     torch.testing.assert_close(out["privileged", "velocity"], v + 0.05 * 100.0)
 
 
+@pytest.mark.fast
 def test_same_seed_same_rollout_bit_for_bit():
     rolls = []
     for _ in range(2):
@@ -111,6 +115,7 @@ def test_same_seed_same_rollout_bit_for_bit():
     assert (again == rolls[0]).all()
 
 
+@pytest.mark.fast
 def test_partial_reset_touches_only_the_reset_flocks():
     env = small_env(num_envs=4)
     td = env.rollout(5, GlobalExpert(), break_when_any_done=False)[..., -1]["next"].clone()
@@ -125,6 +130,7 @@ def test_partial_reset_touches_only_the_reset_flocks():
         assert (after[b]["agents", "history"][:, 1:] == 0).all()
 
 
+@pytest.mark.fast
 def test_reset_to_a_given_state():
     env = small_env()
     start = env.reset()
@@ -137,6 +143,7 @@ def test_reset_to_a_given_state():
     torch.testing.assert_close(x[..., :2], 0.5 * x0[..., :2])
 
 
+@pytest.mark.fast
 def test_rollout_and_collector_with_experts():
     env = small_env(max_steps=10)
     collector = Collector(env, LocalExpert(), frames_per_batch=2 * 20, total_frames=2 * 40)
@@ -158,6 +165,7 @@ def test_global_expert_beats_local_expert():
     assert costs["global"] < costs["local"]
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "kwargs,match",
     [
@@ -179,17 +187,20 @@ def test_bad_parameters_are_named(kwargs, match):
         FlockingEnv(**{"n_agents": 10, **kwargs})
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("kwargs,match", [({"K": 0}, "K=0"), ({"K": 2.5}, "K=2.5"), ({"shift": "max"}, "shift='max'")])
 def test_bad_aggregations_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         Aggregation(**kwargs)
 
 
+@pytest.mark.fast
 def test_unknown_scenario_lists_the_available_ones():
     with pytest.raises(ValueError, match="unknown scenario name 'nope'.*random_flock"):
         FlockingEnv("nope")
 
 
+@pytest.mark.fast
 def test_non_finite_action_and_unsampleable_start():
     env = small_env()
     td = env.reset()
@@ -229,6 +240,7 @@ def test_compiled_step_matches_eager(rho):
         torch.testing.assert_close(b[("next", *key)], a[("next", *key)], rtol=1e-4, atol=1e-5 * scale)
 
 
+@pytest.mark.fast
 def test_transforms_rewrite_observations_without_touching_the_dynamics():
     """The carried state lives under "state" (env.state_spec): a TorchRL transform stack that
     normalizes the history in place, drops an observation, counts steps and sums rewards leaves
@@ -260,6 +272,7 @@ def test_transforms_rewrite_observations_without_touching_the_dynamics():
     assert env.base_env.group_map == {"agents": [f"agent_{i}" for i in range(15)]}
 
 
+@pytest.mark.fast
 def test_state_is_declared_and_step_needs_it():
     env = small_env()
     assert set(env.state_spec["state", "agents"].keys()) == {"position", "velocity", "history"}

@@ -17,8 +17,6 @@ from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 from tests.flight_support import TOLERANCE, TRAINED, flown, mixed_error, replay, rollout, write_checkpoint
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 
 def _onnx_step(folder):
     controller = OnnxController(folder)
@@ -93,6 +91,7 @@ def test_every_architecture_and_scale_equals_the_batched_env(tmp_path, arch, sce
     assert mixed_error(replay(_c_step(tmp_path / "c", m["K"], m["max_neighbours"]), *args), expected) <= TOLERANCE
 
 
+@pytest.mark.fast
 def test_manifest_states_the_layouts_and_matches_the_graph(tmp_path):
     path = export(*flown(), tmp_path / "f32")
     m = json.loads(path.read_text())
@@ -115,6 +114,7 @@ def test_manifest_states_the_layouts_and_matches_the_graph(tmp_path):
     assert len(model.graph.node) <= 45 and {o.domain for o in model.opset_import} == {""}
 
 
+@pytest.mark.fast
 def test_the_model_ignores_what_its_masks_leave_out_and_applies_R_itself(tmp_path):
     export(*flown(), tmp_path)
     controller = OnnxController(tmp_path)
@@ -139,6 +139,7 @@ def test_the_model_ignores_what_its_masks_leave_out_and_applies_R_itself(tmp_pat
         np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.fast
 def test_inputs_keep_the_nearest_M_and_count_the_others():
     inputs = Inputs(K=2, max_neighbours=3, radius=1.0)
     positions = np.array([[0, 0], [0.9, 0], [0.1, 0], [0, 0.5], [0.3, 0.3], [2, 2]], np.float32)
@@ -147,6 +148,7 @@ def test_inputs_keep_the_nearest_M_and_count_the_others():
     np.testing.assert_array_equal(inputs.neighbour_position[0, 0], positions[2] - positions[0])  # r_j - r_i
 
 
+@pytest.mark.fast
 def test_c_file_is_self_contained(tmp_path):
     export(*flown(), tmp_path, format="c")
     source = (tmp_path / "controller.c").read_text()
@@ -156,6 +158,7 @@ def test_c_file_is_self_contained(tmp_path):
     csource.compile_shared(tmp_path / "controller.c")  # -std=c99 -Wall -Werror
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "kwargs,named",
     [

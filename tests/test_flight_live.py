@@ -17,8 +17,6 @@ from tensordict import TensorDict
 from flockrl.errors import BadInput
 from flockrl.flight.live import LiveView
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
 
@@ -49,6 +47,7 @@ async def _receive(view: LiveView, topics: list[str], show) -> dict[str, bytes]:
     raise AssertionError(f"only {sorted(got)} arrived")
 
 
+@pytest.mark.fast
 def test_a_websocket_client_receives_points_velocities_and_links():
     position = np.array([[0, 0], [0.5, 0], [3, 3]], np.float32)  # one link: 0-1
     velocity = np.array([[1, 0], [0, 1], [0, 0]], np.float32)
@@ -71,6 +70,7 @@ def test_a_websocket_client_receives_points_velocities_and_links():
     assert json.loads(got["/flockrl/metrics"])["step"] == 3
 
 
+@pytest.mark.fast
 def test_large_flocks_draw_every_kth_agent_and_frames_are_rate_limited():
     rng = np.random.default_rng(0)
     position = rng.uniform(0, 60, (2500, 2)).astype(np.float32)
@@ -84,6 +84,7 @@ def test_large_flocks_draw_every_kth_agent_and_frames_are_rate_limited():
         assert sent[0] and not any(sent[1:])
 
 
+@pytest.mark.fast
 def test_as_a_collector_postproc_it_shows_the_newest_step_and_passes_the_batch_on():
     batch = TensorDict(
         {

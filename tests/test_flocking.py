@@ -17,8 +17,6 @@ from flockrl.sim.flocking import (
 from flockrl.sim.neighbours import DensePairs
 from flockrl.sim.sampling import offending_agents, sample_flock_positions, uniform_disc
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 # r1 - r2 = (-0.5, 0): neighbours. r2 - r3 = (0, -0.9): neighbours. |r1 - r3| = 1.0296 > R = 1.
 POS = torch.tensor([[0.0, 0.0], [0.5, 0.0], [0.5, 0.9]])
 VEL = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]])  # mean velocity (0, 0)
@@ -30,6 +28,7 @@ def close(a, b):
     torch.testing.assert_close(a, torch.tensor(b, dtype=torch.float32), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("backend", ["dense", "cell_list"])
 def test_features_by_hand(backend):
     x = features(POS, VEL, radius=1.0, backend=backend)
@@ -37,6 +36,7 @@ def test_features_by_hand(backend):
     close(neighbour_count(POS, 1.0, backend), [1, 2, 1])
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("backend", ["dense", "cell_list"])
 def test_experts_by_hand(backend):
     # grad U(r_i, r_j) = -2 d/s^2 + 2 d/s. Pair 12: (12, 0) for agent 1; pair 23: (0, 2A - 2B) for agent 2.
@@ -47,6 +47,7 @@ def test_experts_by_hand(backend):
     close(global_expert(POS, VEL, 1.0, u_max=10.0, backend=backend), [[-10, 0], [10, -3 - g], [3, 3 + g]])
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("backend", ["dense", "cell_list"])
 def test_rho_separate_from_radius(backend):
     # rho = 0.7 < R: pair 23 (0.9 m) leaves both potentials but stays a neighbour for the velocity term.
@@ -64,6 +65,7 @@ def test_rho_separate_from_radius(backend):
     close(local_expert(POS, VEL, 1.0, rho=1.1, backend=backend), [[-13, 1], [12, -3 - g], [1, 2 + g]])
 
 
+@pytest.mark.fast
 def test_local_expert_is_linear_in_features():
     g = torch.Generator().manual_seed(3)
     pos = uniform_disc((4, 60), 2.8, g, "cpu")
@@ -73,6 +75,7 @@ def test_local_expert_is_linear_in_features():
     torch.testing.assert_close(local_expert(pos, vel, 1.0), expected)
 
 
+@pytest.mark.fast
 def test_global_velocity_term_is_through_the_mean():
     # Far-apart agents: no potential; u*_i = -sum_j (v_i - v_j) = -N (v_i - mean v).
     pos = torch.tensor([[0.0, 0.0], [5.0, 0.0], [0.0, 7.0], [9.0, 9.0]])
@@ -81,6 +84,7 @@ def test_global_velocity_term_is_through_the_mean():
     torch.testing.assert_close(global_expert(pos, vel, 1.0), explicit)
 
 
+@pytest.mark.fast
 def test_variance_and_dynamics():
     close(velocity_variance(VEL), 4 / 3)
     u = torch.tensor([[1.0, 2.0], [0.0, 0.0], [-4.0, 0.5]])
@@ -89,6 +93,7 @@ def test_variance_and_dynamics():
     torch.testing.assert_close(v, VEL + 0.1 * u)
 
 
+@pytest.mark.fast
 def test_leading_batch_dimensions():
     g = torch.Generator().manual_seed(1)
     pos = uniform_disc((2, 3, 40), 2.5, g, "cpu")
@@ -117,6 +122,7 @@ def test_backends_agree(n_agents):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4 * float(a.abs().max()))
 
 
+@pytest.mark.fast
 def test_cell_list_queries_are_the_rows_of_the_full_list():
     g = torch.Generator().manual_seed(0)
     pos = uniform_disc((3, 500), 5.0, g, "cpu")
@@ -157,6 +163,7 @@ def test_impossible_rule_is_a_clear_error():
         sample_flock_positions(1, 400, 0.5, 1.0, 0.1, "agent", torch.Generator().manual_seed(0), max_tries=50)
 
 
+@pytest.mark.fast
 def test_sampling_bad_arguments():
     with pytest.raises(ValueError, match="init_method='nope'"):
         sample_flock_positions(1, 10, 1.0, 1.0, method="nope")

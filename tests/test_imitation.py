@@ -13,8 +13,6 @@ from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.learn.imitation import FusedMLPUpdate, ImitationLearner, ImitationLoss, cosine_schedule
 from flockrl.learn.policy import AggregationGNN
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 
 def flock_batch(steps=300, n_agents=7, K=3, seed=1):
     """Stored steps of a small flock; the label is a fixed smooth function of the history."""
@@ -55,6 +53,7 @@ def test_fused_update_gives_the_plain_updates_weights(activation, schedule):
     assert all(float(s["step"]) == 500 for s in learner.optimizer.state.values())
 
 
+@pytest.mark.fast
 def test_the_fused_path_takes_only_chains_it_computes_exactly():
     for chain, fits in [
         (nn.Sequential(nn.Linear(4, 3), nn.Tanh(), nn.Linear(3, 1), nn.ReLU()), True),
@@ -91,6 +90,7 @@ def test_the_fused_path_takes_only_chains_it_computes_exactly():
     torch.testing.assert_close(trained[True], trained[False], rtol=0, atol=0)
 
 
+@pytest.mark.fast
 def test_obs_keys_default_to_the_policys_and_several_are_stored():
     class Sum(nn.Module):
         def __init__(self):
@@ -162,6 +162,7 @@ def test_state_dict_resumes_the_updates_exactly(fused, schedule):
         torch.testing.assert_close(resumed_policy.state_dict()[name], weight, rtol=0, atol=0)
 
 
+@pytest.mark.fast
 def test_learner_bad_input():
     policy = AggregationGNN(K=3)
     with pytest.raises(BadInput, match="obs_keys=.*or obs_key=.*not both"):
@@ -223,6 +224,7 @@ def test_the_fused_path_minimizes_every_loss_as_autograd_does(loss):
         torch.testing.assert_close(results[True][1][name], weight, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.fast
 def test_a_clipped_prediction_beyond_a_saturated_label_costs_nothing():
     loss = ImitationLoss("mse", bounds=(-1.0, 1.0))
     prediction = torch.tensor([3.0, 0.5, -2.0], requires_grad=True)

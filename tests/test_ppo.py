@@ -14,8 +14,6 @@ from flockrl.learn.policy import AggregationGNN
 from flockrl.learn.ppo import LOC, PPOLearner, make_critic
 from flockrl.sim.env import FlockingEnv
 
-pytestmark = pytest.mark.fast  # the library layer: make test-fast
-
 N, T = 8, 6
 
 
@@ -40,6 +38,7 @@ def env(reward="agent", num_envs=2):
     )
 
 
+@pytest.mark.fast
 def test_the_actor_reads_what_the_gnn_reads_and_the_critics_what_they_may():
     ippo, mappo = learner(), learner("global", centralised=True)
     assert ippo.actor.in_keys == [HISTORY] == mappo.actor.in_keys  # nothing privileged
