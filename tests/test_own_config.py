@@ -139,6 +139,28 @@ def test_an_option_the_app_or_its_algorithm_does_not_read_is_refused_naming_who_
     assert not (tmp_path / "run.json").exists()  # refused before any work
 
 
+@pytest.mark.parametrize(
+    "app, overrides, said",
+    [
+        (
+            "flockrl-train",
+            ["experiment=best", "algorithm=ippo"],
+            "experiment=best: trainer.lr=2e-4 is not allowed: algorithm=ippo does not read it",
+        ),
+        (
+            "flockrl-eval",
+            ["experiment=reference", "policy=local_expert"],
+            "experiment=reference: trainer.episodes=400 is not allowed: flockrl-eval does not read trainer.episodes",
+        ),
+    ],
+)
+def test_what_a_preset_sets_is_held_to_the_same_rule(app, overrides, said, tmp_path):
+    algorithm = next((o.split("=")[1] for o in overrides if o.startswith("algorithm=")), "dagger")
+    outcome = run_app(app, [*tiny(app, algorithm), *overrides], tmp_path)
+    errors = [line for line in outcome.stderr.splitlines() if line.startswith("flockrl: error:")]
+    assert outcome.code == 2 and len(errors) == 1 and said in errors[0], outcome.stderr
+
+
 def test_a_groups_name_is_the_option_hydra_chose(tmp_path):
     named = [p for p in CONF.glob("*/*.yaml") if p.parent.name in NAMED_GROUPS and "\nname:" in p.read_text()]
     assert not named  # no option file carries its name: Hydra's choice is the name

@@ -38,7 +38,7 @@ from flockrl.app.command_line import (
     follow_overrides,
     name_groups,
     reads_config_only,
-    refuse_unread,
+    refuse_unread_settings,
     typed,
 )
 from flockrl.errors import BadInput
@@ -95,7 +95,7 @@ def _app(task: str) -> None:
     if not config_only:
         store.refuse_broken(broken, sys.argv[1:])
     try:  # before Hydra composes: it would refuse another app's section with its own message
-        refuse_unread(task, typed(command_line_overrides(sys.argv[1:])))
+        refuse_unread_settings(task, command_line_overrides(sys.argv[1:]))
     except BadInput as err:
         print(f"flockrl: error: {err}", file=sys.stderr)
         sys.exit(2)

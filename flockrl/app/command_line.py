@@ -19,7 +19,7 @@ from hydra._internal.utils import get_args_parser
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app.config import APP_CONFIGS, FOLLOWS, SCHEMAS, unknown_keys
+from flockrl.app.config import APP_CONFIGS, FOLLOWS, SCHEMAS, flatten, unknown_keys
 from flockrl.errors import BadInput
 
 #: What each app runs (its module in flockrl.app, and its primary config in conf/).
@@ -144,6 +144,42 @@ def refuse_unread(task: str, overrides: list[tuple[str, str | None]], algorithm:
             )
 
 
+def refuse_unread_settings(task: str, overrides: list[str], algorithm: str | None = None) -> None:
+    """:func:`refuse_unread` over what a command line sets: its ``overrides``, and what each preset
+    it chooses (``experiment=NAME``) sets, said as that preset's."""
+    pairs = typed(overrides)
+    refuse_unread(task, pairs, algorithm)
+    for key, value in pairs:
+        if key == "experiment" and value not in (None, "null"):
+            try:
+                refuse_unread(task, preset_settings(value), algorithm)
+            except BadInput as err:
+                raise BadInput(f"experiment={value}: {err}") from None
+
+
+def preset_settings(name: str) -> list[tuple[str, str | None]]:
+    """What the preset ``conf/experiment/<name>.yaml`` sets, with the presets it builds on, as
+    ``(key, value)`` pairs (a group it overrides: ``(group, option)``; Hydra's own keys left out);
+    [] for no such preset (Hydra says so itself)."""
+    path = files("flockrl_conf").joinpath("experiment", f"{name}.yaml")
+    if not path.is_file():
+        return []
+    data = yaml.safe_load(path.read_text()) or {}
+    pairs = []
+    for entry in data.pop("defaults", []):
+        if isinstance(entry, str) and entry != "_self_":
+            pairs += preset_settings(entry)
+        elif isinstance(entry, dict):
+            pairs += [(group.removeprefix("override ").strip("/"), _text(option)) for group, option in entry.items()]
+    data.pop("hydra", None)
+    return pairs + [(key, _text(value)) for key, value in flatten(data).items()]
+
+
+def _text(value) -> str:
+    """A YAML value as the command line writes it (null, true, [0, 300])."""
+    return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+
+
 def is_read(task: str, key: str, value: str | None = None, algorithm: str | None = None) -> bool:
     """Whether :func:`refuse_unread` lets the app ``task`` (training by ``algorithm``) set ``key`` to
     ``value`` (None: to some value)."""
@@ -203,9 +239,9 @@ def compose_app(config_name: str, overrides: list[str] = ()) -> DictConfig:
 
 
 def check_command_line(cfg: DictConfig, task: str, overrides: list[str], choices: dict) -> None:
-    """Refuse what the app or its algorithm does not read (:func:`refuse_unread`), keys no schema
-    has and a boolean written loosely."""
-    refuse_unread(task, typed(overrides), choices.get("algorithm"))
+    """Refuse what the app or its algorithm does not read, set on the command line or by its
+    presets (:func:`refuse_unread_settings`), keys no schema has and a boolean written loosely."""
+    refuse_unread_settings(task, overrides, choices.get("algorithm"))
     unknown = unknown_keys(cfg)
     if unknown:
         key = unknown[0]
