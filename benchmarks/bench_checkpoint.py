@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from flockrl.app import checkpoint
+from flockrl.app.rundir import checkpoint
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.experts import GlobalExpert

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flockrl.app.checkpoint import policy_and_scenario
+from flockrl.app.rundir.trained import policy_and_scenario
 from flockrl.flight import csource
 from flockrl.flight.controller import OnnxController
 from flockrl.flight.export import export

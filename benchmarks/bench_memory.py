@@ -121,9 +121,9 @@ def make_checkpoint(path: Path) -> None:
     from hydra import initialize_config_module
     from omegaconf import OmegaConf
 
-    from flockrl.app import checkpoint
     from flockrl.app.command_line import compose_app
     from flockrl.app.factory import Run
+    from flockrl.app.rundir import checkpoint
     from flockrl.app.store import register_configs
 
     register_configs()

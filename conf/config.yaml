@@ -42,4 +42,4 @@ hydra:
     chdir: false
   callbacks:
     check_paths:  # hydra.run.dir and hydra.sweep.dir, before they are made: one line where they cannot be
-      _target_: flockrl.app.paths.CheckPaths
+      _target_: flockrl.app.rundir.callback.CheckPaths

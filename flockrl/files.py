@@ -3,9 +3,10 @@ written to, and read back only once their checksums check. Torch-free.
 
 **Writing.** :func:`write_atomically` writes a temporary file, syncs it and renames it into
 place: a failure at any point (a full disk, a failing fsync or rename, a kill) leaves the file
-as it was. Every system call of the write path goes through this module's :func:`write`,
-:func:`fsync` and :func:`replace`, one seam: the tests replace them to fail a call (ENOSPC, EIO)
-without ``LD_PRELOAD``. :class:`Output` is a file written through the same seam (the archive's).
+as it was, and ends in one line saying what is intact (:func:`cannot_write`). Every system call
+of the write path goes through this module's :func:`write`, :func:`fsync` and :func:`replace`,
+one seam: the tests replace them to fail a call (ENOSPC, EIO) without ``LD_PRELOAD``.
+:class:`Output` is a file written through the same seam (the archive's).
 
 **Paths.** :func:`writable` checks, before any work, that a file can be written where an option
 says (its folder exists or can be made, and is a folder one can write in), naming the option.
@@ -27,6 +28,7 @@ A file written by a flockrl that checked no files has no checksum: it is read un
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
@@ -40,6 +42,8 @@ from flockrl.errors import BadInput
 SEAL = "sha256"
 #: The kernel's pseudo file systems: their symbolic links are not followed.
 SPECIAL = ("/proc/", "/sys/", "/dev/")
+#: Errors of a disk that is full (or of a file that may not grow): freeing space helps.
+FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
 # ---------------------------------------------------------------------------- the seam
@@ -59,9 +63,25 @@ def replace(source: Path, target: Path) -> None:
     os.replace(source, target)
 
 
-def write_atomically(path: Path, data: bytes) -> None:
-    """``data`` into ``path`` through a synced temporary file renamed into place; on an
-    ``OSError`` the temporary file is removed and ``path`` is as it was."""
+def write_atomically(path: Path, data: bytes, intact: str = "") -> None:
+    """``data`` into ``path`` through a synced temporary file renamed into place.
+
+    Args:
+        path (Path): the file to write.
+        data (bytes): its whole content.
+        intact (str, optional): what a failure leaves intact, said after the error (the previous
+            checkpoint, say). Defaults to ``""``: nothing is said.
+
+    On an ``OSError`` the temporary file is removed, ``path`` is as it was, and the error is the
+    one line of :func:`cannot_write`.
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "run.json"
+        >>> write_atomically(path, b"{}")
+        >>> path.read_bytes()
+        b'{}'
+    """
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     try:
@@ -69,9 +89,16 @@ def write_atomically(path: Path, data: bytes) -> None:
             write(file, data)
             fsync(file)
         replace(tmp, path)
-    except OSError:
+    except OSError as error:
         tmp.unlink(missing_ok=True)
-        raise
+        raise cannot_write(path, error, intact) from None
+
+
+def cannot_write(path: Path, error: OSError, intact: str = "") -> BadInput:
+    """The one line a failed write of ``path`` ends in: why, what helps (space, where the disk is
+    full; else the disk itself) and, where given, what is ``intact``."""
+    advice = "free some space" if error.errno in FULL else "check the disk"
+    return BadInput(f"cannot write {path} ({why(error)}): {advice}" + (f"; {intact}" if intact else ""))
 
 
 def sync_directory(path: Path) -> None:

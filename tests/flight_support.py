@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flockrl.app import checkpoint as checkpoints
+from flockrl.app.rundir import trained
 from flockrl.flight.controller import Inputs
 from flockrl.keys import POSITION, VELOCITY
 from flockrl.learn.policy import AggregationGNN
@@ -22,7 +22,7 @@ TOLERANCE = 1e-5
 
 def flown(scenario: str | None = None, checkpoint: Path = TRAINED, **params):
     """The policy of ``checkpoint`` and the scenario to fly it in (see ``policy_and_scenario``)."""
-    return checkpoints.policy_and_scenario(checkpoint, scenario, **params)
+    return trained.policy_and_scenario(checkpoint, scenario, **params)
 
 
 def write_checkpoint(path: Path, policy: AggregationGNN, scenario: dict) -> Path:

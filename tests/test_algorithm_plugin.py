@@ -9,7 +9,7 @@ import textwrap
 import pytest
 import torch
 
-from flockrl.app import checkpoint
+from flockrl.app import rundir
 from tests.bad_inputs import run_app
 
 #: On-policy behaviour cloning: each round the GNN flies its own flocks, and one Adam step fits it
@@ -104,7 +104,7 @@ def test_a_toy_algorithm_plugin_trains_through_flockrl_train_and_resumes(toy_plu
     results = json.loads((out / "results.json").read_text())
     assert results["training"]["algorithm"] == "toy"
     assert set(results["controllers"]) == {"gnn", "local_expert", "global_expert"}
-    saved = torch.load(out / checkpoint.NAME, weights_only=True)
+    saved = torch.load(out / rundir.CHECKPOINT, weights_only=True)
     assert saved["episode"] == 6
     assert int(saved["learner"]["optimizer"]["state"][0]["step"]) == 3  # one Adam step a round, saved
     # A longer run continues from its checkpoint through the plugin's own state.

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from flockrl import files
-from flockrl.app import checkpoint, rundir
+from flockrl.app import rundir
 from tests.bad_inputs import run_app
 from tests.cli import BIN, run
 from tests.test_resume import assert_same_run
@@ -252,7 +252,7 @@ def test_a_scenario_plugin_that_fails_to_import_is_one_line_and_its_run_continue
                 load_plugin("broken")  # the library says the same
         finally:
             sys.path.remove(env["PYTHONPATH"])
-    assert rows(out) == done and checkpoint.NAME in os.listdir(out)  # nothing was touched
+    assert rows(out) == done and rundir.CHECKPOINT in os.listdir(out)  # nothing was touched
     (tmp_path / "site" / "broken_scenario.py").write_text(
         RING.replace("class Ring(Scenario)", "class Broken(Scenario)")
     )

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from flockrl import files
-from flockrl.app import checkpoint, rundir
+from flockrl.app import rundir
 from tests.bad_inputs import run_app
 from tests.test_resume import assert_same_run
 
@@ -93,18 +93,18 @@ def test_a_replay_file_replaced_by_another_sound_one_is_named_too(reference, tmp
 
 def test_a_damaged_checkpoint_is_named_and_the_previous_one_redoes_the_last_round_exactly(reference, tmp_path):
     out = unfinished(reference, tmp_path)
-    damage_inside(out / checkpoint.NAME)
-    assert torch.load(out / checkpoint.NAME, weights_only=True)["episode"] == 4  # torch.load alone reads it
-    previous = out / checkpoint.PREVIOUS
+    damage_inside(out / rundir.CHECKPOINT)
+    assert torch.load(out / rundir.CHECKPOINT, weights_only=True)["episode"] == 4  # torch.load alone reads it
+    previous = out / rundir.PREVIOUS_CHECKPOINT
     line = error_line(run_app("flockrl-train", RUN, out))
-    assert f"{out / checkpoint.NAME} is damaged (the CRC-32 of its record" in line
+    assert f"{out / rundir.CHECKPOINT} is damaged (the CRC-32 of its record" in line
     assert f"the previous checkpoint, {previous} at episode 3, is intact with its replay files" in line
-    assert f"(mv {previous} {out / checkpoint.NAME})" in line
+    assert f"(mv {previous} {out / rundir.CHECKPOINT})" in line
 
     evaluated = run_app("flockrl-eval", [*RUN[:4], f"checkpoint={out}", "eval.plots=false"], tmp_path / "eval")
     assert f"evaluate it with checkpoint={previous}" in error_line(evaluated)
 
-    previous.replace(out / checkpoint.NAME)  # what the line says to do
+    previous.replace(out / rundir.CHECKPOINT)  # what the line says to do
     outcome = run_app("flockrl-train", RUN, out)
     assert outcome.code == 0 and "from episode 3 of 4" in outcome.stdout, outcome.stderr
     assert_same_run(reference, out)  # the last round redone, to the bit
@@ -136,11 +136,11 @@ def test_every_file_a_run_reads_back_carries_a_checksum(reference):
     manifest = json.loads((reference / "run.json").read_text())
     assert files.unseal((reference / "run.json").read_text())[1] is True
     assert manifest["results"] == files.digest((reference / "results.json").read_bytes())
-    data = torch.load(reference / checkpoint.NAME, weights_only=True)
+    data = torch.load(reference / rundir.CHECKPOINT, weights_only=True)
     assert data["metrics"] == rundir.metrics_state(reference)
     for name, _, _, sha256 in data["replay"]["files"]:
         assert files.digest((reference / name).read_bytes()) == sha256
-    for path in [reference / checkpoint.NAME, *sorted((reference / "replay").iterdir())]:
+    for path in [reference / rundir.CHECKPOINT, *sorted((reference / "replay").iterdir())]:
         assert files.zip_damage(path.read_bytes()) is None
         with zipfile.ZipFile(path) as archive:
             assert all(info.CRC for info in archive.infolist() if info.file_size)
@@ -150,10 +150,10 @@ def test_a_file_an_older_flockrl_wrote_is_read_unverified(reference, tmp_path):
     out = unfinished(reference, tmp_path)
     manifest = json.loads((out / "run.json").read_text())
     (out / "run.json").write_text(json.dumps({"app": manifest["app"], "config": manifest["config"]}))  # no checksum
-    data = torch.load(out / checkpoint.NAME, weights_only=True)
+    data = torch.load(out / rundir.CHECKPOINT, weights_only=True)
     data["replay"]["files"] = [f[:3] for f in data["replay"]["files"]]  # format 4: no SHA-256 per replay file
     data["flockrl_checkpoint"] = 4
     del data["metrics"]
-    torch.save(data, out / checkpoint.NAME)
+    torch.save(data, out / rundir.CHECKPOINT)
     outcome = run_app("flockrl-train", RUN, out)
     assert outcome.code == 0 and "from episode 4 of 4" in outcome.stdout, outcome.stderr

@@ -121,7 +121,15 @@ def test_the_config_group_files_offer_the_options_the_library_knows():
 
 
 @pytest.mark.parametrize(
-    "module", ["flockrl.app.config", "flockrl.app.store", "flockrl.app.cli", "flockrl.app.protocol"]
+    "module",
+    [
+        "flockrl.app.config",
+        "flockrl.app.store",
+        "flockrl.app.cli",
+        "flockrl.app.protocol",
+        "flockrl.app.rundir",
+        "flockrl.app.rundir.callback",
+    ],
 )
 def test_the_config_side_imports_no_torch(module):
     code = f"import sys, {module}; print(sorted(m for m in ('torch', 'torchrl', 'tensordict') if m in sys.modules))"

@@ -17,7 +17,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flockrl.app import checkpoint, resume, rundir
+from flockrl.app import rundir
+from flockrl.app.rundir import checkpoint, resume
 from flockrl.archive import iter_episodes
 from flockrl.archive.check import file_info
 from flockrl.errors import BadInput
@@ -68,7 +69,7 @@ def episodes(run_dir: Path) -> dict[tuple[str, int], TensorDict]:
 
 def assert_same_run(a: Path, b: Path, first_row: int = 0) -> None:
     """Weights, metrics (but timings), archived episodes and results: bit for bit."""
-    wa, wb = (torch.load(d / checkpoint.NAME, weights_only=True)["policy"]["state_dict"] for d in (a, b))
+    wa, wb = (torch.load(d / rundir.CHECKPOINT, weights_only=True)["policy"]["state_dict"] for d in (a, b))
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert metrics(a)[first_row:] == metrics(b)
     ea, eb = episodes(a), episodes(b)
@@ -106,7 +107,7 @@ def wait_for_rows(proc: subprocess.Popen, out: Path, n: int, timeout: float = 30
 
 
 def checkpoint_episode(out: Path) -> int:
-    return torch.load(out / checkpoint.NAME, weights_only=True)["episode"]
+    return torch.load(out / rundir.CHECKPOINT, weights_only=True)["episode"]
 
 
 RAY = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install '.[ray]')")
@@ -194,7 +195,7 @@ def test_a_complete_run_rerun_does_nothing_and_a_changed_one_is_refused_or_conti
 
     outcome = run_app("flockrl-train", [*RUN, "trainer.episodes=32", "trainer.lr=1e-3"], run_dir)
     assert "from episode 30 of 32, applying trainer.episodes: 30 -> 32, trainer.lr: 5e-05 -> 0.001" in outcome.stdout
-    saved = torch.load(run_dir / checkpoint.NAME, weights_only=True)
+    saved = torch.load(run_dir / rundir.CHECKPOINT, weights_only=True)
     assert saved["episode"] == 32 and saved["learner"]["optimizer"]["param_groups"][0]["lr"] == 1e-3
     assert [r["episode"] for r in metrics(run_dir)] == list(range(1, 33))  # continued, nothing twice
     assert (run_dir / "archive.mcap").read_bytes() == first_segment  # untouched: the new episodes are beside it
@@ -211,7 +212,30 @@ def test_trainer_resume_branches_off_a_run_into_a_new_directory(reference, tmp_p
     assert outcome.code == 2 and "continues another run, but hydra.run.dir=" in outcome.stderr
 
 
-# --------------------------------------------------------------------- the checkpoint unit
+#: A round of one flock of 5 agents for 4 steps, by either algorithm (each with only its own options).
+ANY_ALGORITHM = ["env.compile=false", "threads=1", "scenario.n_agents=5", "scenario.max_steps=4"]
+ANY_ALGORITHM += ["trainer.episodes=1", "trainer.eval_episodes=1", "eval.episodes=1", "eval.baselines=[]"]
+ANY_ALGORITHM += ["eval.plots=false", "record.enabled=false"]
+ALGORITHMS = {
+    "dagger": ["algorithm=dagger", "trainer.updates_per_episode=1", "trainer.batch_size=2"],
+    "ippo": ["algorithm=ippo", "algorithm.minibatch_frames=4"],
+}
+
+
+@pytest.mark.parametrize("trained, asked", [("dagger", "ippo"), ("ippo", "dagger")])
+def test_a_run_continued_by_another_algorithm_is_refused_in_one_line_saying_so(trained, asked, tmp_path):
+    run_dir, branch = tmp_path / "run", tmp_path / "branch"
+    assert run_app("flockrl-train", [*ANY_ALGORITHM, *ALGORITHMS[trained]], run_dir).code == 0
+    said = (
+        f"{run_dir / rundir.CHECKPOINT} holds a run trained by algorithm={trained}: it cannot continue as "
+        f"algorithm={asked}; continue it with algorithm={trained}, or give a new hydra.run.dir to start an "
+        f"algorithm={asked} run"
+    )
+    for overrides, out in (([], run_dir), ([f"trainer.resume={run_dir}"], branch)):  # in place, and branched off
+        outcome = run_app("flockrl-train", [*ANY_ALGORITHM, *ALGORITHMS[asked], *overrides], out)
+        assert outcome.code == 2 and outcome.stderr == f"flockrl: error: {said}\n", outcome.stderr
+
+
 def learner(capacity: int = 25) -> ImitationLearner:
     policy = AggregationGNN(K=2, hidden=[4])
     return ImitationLearner(
@@ -288,7 +312,7 @@ def test_a_full_disk_says_what_is_intact(tmp_path):
     finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
         signal.signal(signal.SIGXFSZ, previous)
-    assert torch.load(tmp_path / checkpoint.NAME, weights_only=True)["episode"] == 1
+    assert torch.load(tmp_path / rundir.CHECKPOINT, weights_only=True)["episode"] == 1
     assert not (tmp_path / "checkpoint.pt.tmp").exists()
 
 
@@ -354,13 +378,13 @@ SMALL = [
 def test_a_run_of_the_previous_checkpoint_format_continues_exactly(tmp_path):
     continued = tmp_path / "continued"
     shutil.copytree(FORMAT_3_RUN, continued)
-    assert torch.load(continued / checkpoint.NAME, weights_only=True)["flockrl_checkpoint"] == 3
+    assert torch.load(continued / rundir.CHECKPOINT, weights_only=True)["flockrl_checkpoint"] == 3
     proc = run("flockrl-train", *SMALL, "trainer.episodes=6", f"hydra.run.dir={continued}")
     assert "continuing" in proc.stdout and "from episode 4 of 6" in proc.stdout
     uninterrupted = tmp_path / "uninterrupted"
     run("flockrl-train", *SMALL, "trainer.episodes=6", f"hydra.run.dir={uninterrupted}")
     wa, wb = (
-        torch.load(d / checkpoint.NAME, weights_only=True)["policy"]["state_dict"] for d in (uninterrupted, continued)
+        torch.load(d / rundir.CHECKPOINT, weights_only=True)["policy"]["state_dict"] for d in (uninterrupted, continued)
     )
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert metrics(uninterrupted) == metrics(continued)
@@ -374,14 +398,14 @@ FORMAT_4_RUN = Path(__file__).parent / "data" / "format4_run"
 def test_a_run_and_an_archive_written_before_the_privileged_group_continue_read_and_train(tmp_path):
     continued = tmp_path / "continued"
     shutil.copytree(FORMAT_4_RUN, continued)
-    assert torch.load(continued / checkpoint.NAME, weights_only=True)["flockrl_checkpoint"] == 4
+    assert torch.load(continued / rundir.CHECKPOINT, weights_only=True)["flockrl_checkpoint"] == 4
     args = [*SMALL[:-1], "record.topics=training", "trainer.episodes=6"]
     proc = run("flockrl-train", *args, f"hydra.run.dir={continued}")
     assert "continuing" in proc.stdout and "from episode 4 of 6" in proc.stdout
     uninterrupted = tmp_path / "uninterrupted"
     run("flockrl-train", *args, f"hydra.run.dir={uninterrupted}")
     wa, wb = (
-        torch.load(d / checkpoint.NAME, weights_only=True)["policy"]["state_dict"] for d in (uninterrupted, continued)
+        torch.load(d / rundir.CHECKPOINT, weights_only=True)["policy"]["state_dict"] for d in (uninterrupted, continued)
     )
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert metrics(uninterrupted) == metrics(continued)

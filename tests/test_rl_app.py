@@ -8,7 +8,7 @@ import signal
 import pytest
 import torch
 
-from flockrl.app import checkpoint
+from flockrl.app import rundir
 from tests.bad_inputs import run_app
 from tests.cli import run
 from tests.test_resume import RUN, assert_same_run, checkpoint_episode, rows, start, wait_for_rows
@@ -50,7 +50,7 @@ def test_an_rl_run_writes_what_a_dagger_run_writes_and_flockrl_eval_repeats_its_
     assert set(results["controllers"]) == {"gnn", "local_expert", "global_expert"}
     assert results["training"]["algorithm"] == algorithm[0].split("=")[1]
     assert len(results["controllers"]["gnn"]["costs"]) == 3
-    saved = torch.load(train / checkpoint.NAME, weights_only=True)
+    saved = torch.load(train / rundir.CHECKPOINT, weights_only=True)
     assert saved["episode"] == 8 and saved["policy"]["arch"]["input_norm"] == "symlog"
     # The checkpoint's policy is the deterministic controller: flockrl-eval flies it to the run's own costs.
     outcome = run_app("flockrl-eval", [f"checkpoint={train}", "env.compile=false", "threads=1"], evaluated)
@@ -67,7 +67,7 @@ def test_the_rl_run_learns_from_its_batches(tmp_path):
         assert (
             run_app("flockrl-train", [*SMALL, "algorithm=ippo", "record.enabled=false", f"seed={seed}"], out).code == 0
         )
-    wa, wb = (torch.load(d / checkpoint.NAME, weights_only=True)["policy"]["state_dict"] for d in (a, b))
+    wa, wb = (torch.load(d / rundir.CHECKPOINT, weights_only=True)["policy"]["state_dict"] for d in (a, b))
     assert any(not torch.equal(wa[k], wb[k]) for k in wa)
     rows_a = [json.loads(line) for line in (a / "metrics.jsonl").read_text().splitlines()]
     assert all(row["grad_norm"] > 0 and row["loss"] == row["loss"] for row in rows_a)
@@ -90,7 +90,7 @@ def test_an_rl_run_stopped_by_sigterm_continues_to_the_uninterrupted_run(tmp_pat
     proc = run("flockrl-train", *RUN, *RL, f"hydra.run.dir={stopped}")
     assert f"continuing {stopped / 'checkpoint.pt'} from episode {done} of 30" in proc.stdout
     assert_same_run(reference, stopped)
-    learner = [torch.load(d / checkpoint.NAME, weights_only=True)["learner"] for d in (reference, stopped)]
+    learner = [torch.load(d / rundir.CHECKPOINT, weights_only=True)["learner"] for d in (reference, stopped)]
     for part in ("actor", "critic"):  # the critic too, which the controller does not show
         assert all(torch.equal(learner[0][part][k], learner[1][part][k]) for k in learner[0][part])
 

@@ -13,9 +13,11 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app import checkpoint, loggers, memory, protocol, results, rundir
+from flockrl.app import loggers, memory, protocol, results, rundir
+from flockrl.app.command_line import APP_NAMES
 from flockrl.app.config import differences, listing
 from flockrl.app.factory import Run
+from flockrl.app.rundir import checkpoint, trained
 from flockrl.app.signals import Stop, StopSignals
 from flockrl.errors import BadInput
 from flockrl.learn.experts import EXPERTS
@@ -42,7 +44,7 @@ def configure(cfg: DictConfig, config_name: str, overrides: list[str], asked_pol
 
     from flockrl.app.command_line import compose_app
 
-    path = checkpoint.resolve(cfg.checkpoint, cfg.policy, asked_policy)
+    path = trained.resolve(cfg.checkpoint, cfg.policy, asked_policy)
     data = checkpoint.load(path)
     composed = OmegaConf.to_container(cfg, resolve=True)
     defaults = OmegaConf.to_container(compose_app(config_name), resolve=True)
@@ -80,7 +82,7 @@ def main(run: Run) -> dict:
             raise SystemExit(128 + stopped.signum) from None
 
 
-def start(directory: Path, config: dict, app: str = "eval", result: str = rundir.RESULTS) -> bool:
+def start(directory: Path, config: dict, app: str = "evaluate", result: str = rundir.RESULTS) -> bool:
     """Decide how flockrl-eval (or ``app``, another that writes its ``result`` once: flockrl-export,
     flockrl-fly) starts in ``directory``: True if that is done already (an interrupted one is redone)."""
     manifest, _ = rundir.look(directory, app)
@@ -91,7 +93,7 @@ def start(directory: Path, config: dict, app: str = "eval", result: str = rundir
     diffs = {k: v for k, v in diffs.items() if not any(k == p or k.startswith(p + ".") for p in IGNORES)}
     if diffs:
         raise BadInput(
-            f"hydra.run.dir={str(directory)!r} holds a flockrl-{app} run with another config ({listing(diffs)}): "
+            f"hydra.run.dir={str(directory)!r} holds a {APP_NAMES[app]} run with another config ({listing(diffs)}): "
             "give another hydra.run.dir"
         )
     return (directory / result).is_file()
@@ -108,5 +110,5 @@ def controller(run: Run) -> tuple[str, object]:
             "or evaluate an expert with policy=global_expert or policy=local_expert"
         )
     path, data = run.checkpoint
-    checkpoint.check_architecture(data["policy"]["arch"], p, path, run.asked)
-    return "gnn", checkpoint.policy_from(data, path).to(run.cfg.device)
+    trained.check_architecture(data["policy"]["arch"], p, path, run.asked)
+    return "gnn", trained.policy_from(data, path).to(run.cfg.device)

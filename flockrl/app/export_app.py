@@ -24,13 +24,13 @@ def main(run: Run) -> dict:
     from flockrl.flight.export import export  # onnx: the [fly] extra
 
     e = run.cfg.export
-    out = Path(e.out) if e.out else run.out / "model"
+    out = Path(e.out) if e.out else run.out / rundir.MODEL
     if e.out:  # where the model goes, before any work (the run directory was checked already)
         writable(out, "export.out", folder=True)
     with rundir.lock(run.out):
-        if start(run.out, run.config_dict(), app="export", result="export.json"):
+        if start(run.out, run.config_dict(), app="export", result=rundir.EXPORT):
             print(f"flockrl: {run.out} holds this export: nothing to do")
-            return rundir.read_results(run.out, "export.json")
+            return rundir.read_results(run.out, rundir.EXPORT)
         name, policy = controller(run)
         if name != "gnn":
             raise BadInput(
@@ -58,6 +58,6 @@ def main(run: Run) -> dict:
             run.out,
             json.dumps(summary, indent=1),
             "the model is written: run the same command again to write its summary",
-            "export.json",
+            rundir.EXPORT,
         )
         return summary

@@ -233,7 +233,7 @@ class Run:
         if not rec.enabled:
             yield None
             return
-        base = Path(rec.path) if rec.path else self.out / "archive.mcap"
+        base = Path(rec.path) if rec.path else self.out / rundir.ARCHIVE
         if base.is_dir():
             raise BadInput(
                 f"record.path={str(base)!r} is a directory: give the archive's file, e.g. {base}/archive.mcap"

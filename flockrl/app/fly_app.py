@@ -43,7 +43,7 @@ def main(run: Run) -> dict:
         source = {"checkpoint": str(path.resolve()), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
         record_path = None
         if run.cfg.record.enabled:
-            record_path, _ = rundir.archive_segment(out / "flight.mcap", continuing=bool(held))
+            record_path, _ = rundir.archive_segment(out / rundir.FLIGHT_ARCHIVE, continuing=bool(held))
         try:
             with run.viewer(live=f.live) as view:
                 flight = Flight(

@@ -32,7 +32,7 @@ import yaml
 from matplotlib.ticker import MaxNLocator
 
 from flockrl.app.plots import plt
-from flockrl.app.rundir import read_results
+from flockrl.app.rundir import RESULTS, read_results
 from flockrl.errors import BadInput
 from flockrl.files import find, writable
 
@@ -45,7 +45,7 @@ LEARNED_COLOURS = ["tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pin
 
 def load_jobs(root: Path) -> list[dict]:
     jobs = []
-    for result in find(root, "results.json"):  # symbolic links followed: a folder of linked runs is a folder of runs
+    for result in find(root, RESULTS):  # symbolic links followed: a folder of linked runs is a folder of runs
         overrides_file = result.parent / ".hydra" / "overrides.yaml"
         overrides = yaml.safe_load(overrides_file.read_text()) if overrides_file.is_file() else []
         params = {}

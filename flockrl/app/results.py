@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from flockrl import files
-from flockrl.app import checkpoint, plots, protocol, rundir, threads
+from flockrl.app import plots, protocol, rundir, threads
 from flockrl.errors import BadInput
 from flockrl.learn.evaluate import ControllerResult, evaluate, measure
 from flockrl.learn.experts import EXPERTS, Expert
@@ -123,7 +123,7 @@ def protocol_of(run) -> dict:
         path, data = run.checkpoint
         training = protocol.training(data["config"], str(path))
     elif run.cfg.policy.name == "gnn":  # flockrl-train's own
-        training = protocol.training(run.config_dict(), str(run.out / checkpoint.NAME))
+        training = protocol.training(run.config_dict(), str(run.out / rundir.CHECKPOINT))
     else:  # an expert alone
         training = None
     return {
@@ -167,7 +167,7 @@ def write(out: Path, summary: dict) -> None:
 def draw(out: Path, results: dict[str, ControllerResult], summary: dict, learned: str) -> None:
     """``plots/costs.png``, ``curves.png`` (the paper's Fig. 2a/2b) and ``snapshots.png`` (2c/2d)."""
     scenario, steps = summary["scenario"], summary["eval"]["steps"]
-    pdir = out / "plots"
+    pdir = out / rundir.PLOTS
     title = f"{scenario['name']}, N={scenario['n_agents']}, R={scenario['radius']}, {steps} steps"
     try:
         pdir.mkdir(exist_ok=True)
@@ -175,10 +175,8 @@ def draw(out: Path, results: dict[str, ControllerResult], summary: dict, learned
         plots.plot_curves(results, scenario.get("dt", 0.01), pdir / "curves.png")
         plots.plot_snapshots(results, [learned, "local_expert"], pdir / "snapshots.png")
     except OSError as error:
-        raise BadInput(
-            f"cannot write {pdir} ({files.why(error)}): free some space; nothing else is lost: run the same command "
-            "again to redo the final test"
-        ) from None
+        intact = "nothing else is lost: run the same command again to redo the final test"
+        raise files.cannot_write(pdir, error, intact) from None
 
 
 def print_table(summary: dict) -> None:

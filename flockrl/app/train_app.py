@@ -7,7 +7,7 @@ interface.
 
 Every round writes one line to ``metrics.jsonl`` (the algorithm's figures: DAgger's beta, loss,
 the expert's share, the training cost and buffer size, PPO's losses and the actor's spread; the
-timings; the quick evaluation's cost when one ran); a checkpoint (see :mod:`flockrl.app.resume`)
+timings; the quick evaluation's cost when one ran); a checkpoint (see :mod:`flockrl.app.rundir.resume`)
 is committed every ``trainer.checkpoint_every`` episodes, at the end, and when the run is asked
 to stop.
 
@@ -25,8 +25,9 @@ import sys
 
 from tqdm.auto import tqdm
 
-from flockrl.app import checkpoint, loggers, memory, results, resume, rundir
+from flockrl.app import loggers, memory, results, rundir
 from flockrl.app.factory import Run
+from flockrl.app.rundir import checkpoint, resume
 from flockrl.app.signals import Stop, StopSignals
 from flockrl.errors import BadInput
 from flockrl.keys import Aggregation
@@ -45,7 +46,7 @@ def main(run: Run) -> dict:
         try:
             return train(run, start, stop)
         except Stop as stopped:
-            where = resume.last_checkpoint(out)
+            where = checkpoint.last_checkpoint(out)
             print(
                 f"flockrl: stopped by {stopped.args[0]}; {where}; run the same command again to continue",
                 file=sys.stderr,
@@ -94,7 +95,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
                 figures = algorithm.learn(batch)
                 check_loss(algorithm, figures["loss"], episode)
                 if algorithm.stored is not None:  # on disk, for a resume to rebuild the replay buffer
-                    replay.append(episode, algorithm.stored, resume.last_checkpoint(out))
+                    replay.append(episode, algorithm.stored, checkpoint.last_checkpoint(out))
                 row = {"episode": episode, **figures, "collect_s": collect_s, "update_s": state.elapsed - update_start}
                 last = episode == total
                 if episode % t.eval_every < B or last:
@@ -122,7 +123,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
         if stop.received:
             raise Stop(stop.received)
         train_seconds = state.elapsed
-        print(f"trained in {train_seconds:.1f} s; checkpoint: {out / checkpoint.NAME}")
+        print(f"trained in {train_seconds:.1f} s; checkpoint: {out / rundir.CHECKPOINT}")
         summary = results.score(run, "gnn", algorithm.controller(), archive, view)
         loggers.log_evaluation(tracker, summary, step=collector.episodes)
     summary["train_seconds"] = train_seconds

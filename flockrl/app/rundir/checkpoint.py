@@ -1,5 +1,6 @@
 """Checkpoints: a trained policy (architecture, what it observes, weights), the resolved config
-and the training state a resume needs, as one unit; loading, checking and choosing them.
+and the training state a resume needs, as one unit; committing, loading and checking them. The
+policy it holds, and a checkpoint chosen by its architecture: :mod:`flockrl.app.rundir.trained`.
 
 A run directory's checkpoint is ``checkpoint.pt`` and the replay files it names:
 
@@ -26,7 +27,6 @@ one is named (:class:`Damaged`) with what is intact and how to go on (:func:`int
 
 from __future__ import annotations
 
-import errno
 import io
 import os
 from pathlib import Path
@@ -35,9 +35,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from flockrl import files
+from flockrl.app.rundir import CHECKPOINT, PREVIOUS_CHECKPOINT, REPLAY
 from flockrl.errors import BadInput
 from flockrl.keys import GROUP, PRIVILEGED, upgraded
-from flockrl.learn.policy import AggregationGNN
 
 #: The format this flockrl writes: 5, with checksums (each replay file's SHA-256, metrics.jsonl's
 #: length and SHA-256) and what an agent may not observe under "privileged". Formats 3 and 4 are
@@ -45,15 +45,6 @@ from flockrl.learn.policy import AggregationGNN
 FORMAT = 5
 #: Formats whose policy this flockrl reads (format 2 checkpoints evaluate, but do not resume).
 READABLE = (2, 3, 4, FORMAT)
-#: The architecture keys a checkpoint fixes, as the policy config names them, with the value an
-#: architecture that does not mention one has.
-ARCH_KEYS = {"K": None, "shift": None, "hidden": None, "activation": None, "input_norm": "none"}
-NAME = "checkpoint.pt"
-#: The checkpoint before the last, kept with its replay files: a damaged checkpoint.pt costs a round.
-PREVIOUS = "checkpoint.prev.pt"
-REPLAY = "replay"
-#: Errors of a disk that is full (or of a file that may not grow): freeing space helps.
-FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
 class Damaged(BadInput):
@@ -69,18 +60,6 @@ def serialized(data) -> bytes:
     buffer = io.BytesIO()
     torch.save(data, buffer)
     return buffer.getvalue()
-
-
-def write_atomically(blob: bytes, path: Path, last: str) -> None:
-    """``blob`` into ``path`` whole or not at all (:func:`flockrl.files.write_atomically`).
-
-    ``last`` says what a failure leaves intact (the previous checkpoint, or that there is none).
-    """
-    try:
-        files.write_atomically(path, blob)
-    except OSError as error:
-        advice = "free some space" if error.errno in FULL else "check the disk"
-        raise BadInput(f"cannot write {path} ({files.why(error)}): {advice}; {last}") from None
 
 
 def verified(path: Path, sha256: str | None = None) -> bytes:
@@ -135,7 +114,7 @@ class ReplayLog:
     ``total`` counts every step ever added; ``files`` lists ``(name, first, steps, sha256)`` of
     the rounds still needed (their ``first`` is the step count before them); ``committed`` names
     the files the last committed checkpoint needs, ``previous`` those of the one before it (kept
-    with it, see :data:`PREVIOUS`).
+    with it, see :data:`PREVIOUS_CHECKPOINT`).
     """
 
     def __init__(self, run_dir: Path, capacity: int):
@@ -160,7 +139,7 @@ class ReplayLog:
         (self.run_dir / REPLAY).mkdir(exist_ok=True)
         name = f"{REPLAY}/{episode:09d}.pt"
         blob = serialized(_plain(steps))
-        write_atomically(blob, self.run_dir / name, last)
+        files.write_atomically(self.run_dir / name, blob, last)
         self.files.append((name, self.total, steps.batch_size[0], files.digest(blob)))
         self.total += steps.batch_size[0]
         # The rounds entirely older than the buffer's window are no longer needed.
@@ -191,13 +170,13 @@ class ReplayLog:
                 blob = verified(path, sha256)
             except OSError as err:
                 raise BadInput(
-                    f"checkpoint {source / NAME} needs its replay file {path}, which cannot be read "
+                    f"checkpoint {source / CHECKPOINT} needs its replay file {path}, which cannot be read "
                     f"({files.why(err)}): the checkpoint is incomplete; copy the whole run directory"
                 ) from None
             rounds.append(_steps(read(path, blob=blob), count))
             if source.resolve() != self.run_dir.resolve():  # the same bytes: the same SHA-256
                 (self.run_dir / REPLAY).mkdir(exist_ok=True)
-                write_atomically(blob, self.run_dir / name, "no checkpoint of this run was written yet")
+                files.write_atomically(self.run_dir / name, blob, "no checkpoint of this run was written yet")
         if not rounds:
             return
         # The buffer is circular: the uninterrupted run's step g sits in slot g % capacity. The first
@@ -211,22 +190,22 @@ class ReplayLog:
 
 
 def save(run_dir: Path, data: dict, replay: ReplayLog, last: str) -> None:
-    """Commit ``data`` (a training state: see :class:`flockrl.app.resume.TrainingState`) as the
+    """Commit ``data`` (a training state: see :class:`flockrl.app.rundir.resume.TrainingState`) as the
     checkpoint of ``run_dir``, with the replay files ``replay`` names (see the module docstring);
-    the checkpoint it replaces stays as :data:`PREVIOUS`, with its replay files."""
-    path = run_dir / NAME
+    the checkpoint it replaces stays as :data:`PREVIOUS_CHECKPOINT`, with its replay files."""
+    path = run_dir / CHECKPOINT
     blob = serialized({"flockrl_checkpoint": FORMAT, **data, "replay": replay.state_dict()})
     if path.is_file():  # the checkpoint it replaces becomes the previous one (a hard link, else a copy)
-        previous = path.with_name(PREVIOUS)
-        link = path.with_name(PREVIOUS + ".tmp")
+        previous = path.with_name(PREVIOUS_CHECKPOINT)
+        link = path.with_name(PREVIOUS_CHECKPOINT + ".tmp")
         link.unlink(missing_ok=True)  # a killed commit's leftover
         try:
             os.link(path, link)
             files.replace(link, previous)
         except OSError:
             link.unlink(missing_ok=True)
-            write_atomically(path.read_bytes(), previous, last)
-    write_atomically(blob, path, last)
+            files.write_atomically(previous, path.read_bytes(), last)
+    files.write_atomically(path, blob, last)
     files.sync_directory(run_dir)
     replay.commit()
 
@@ -234,7 +213,7 @@ def save(run_dir: Path, data: dict, replay: ReplayLog, last: str) -> None:
 def path_of(path: str | Path) -> Path:
     """A checkpoint given as its file or as its run directory."""
     path = Path(path)
-    return path / NAME if path.is_dir() and (path / NAME).is_file() else path
+    return path / CHECKPOINT if path.is_dir() and (path / CHECKPOINT).is_file() else path
 
 
 def load(path: str | Path, option: str = "checkpoint") -> dict:
@@ -242,7 +221,9 @@ def load(path: str | Path, option: str = "checkpoint") -> dict:
     check; ``option`` names it in errors, which say what else is intact."""
     given, path = path, path_of(path)
     if not path.is_file():
-        raise BadInput(f"{option}={str(given)!r} does not exist: give a run directory of flockrl-train, or its {NAME}")
+        raise BadInput(
+            f"{option}={str(given)!r} does not exist: give a run directory of flockrl-train, or its {CHECKPOINT}"
+        )
     try:
         data = read(path)
     except Damaged as err:
@@ -252,7 +233,7 @@ def load(path: str | Path, option: str = "checkpoint") -> dict:
     if not isinstance(data, dict) or data.get("flockrl_checkpoint") not in READABLE or "policy" not in data:
         raise BadInput(
             f"{option}={str(given)!r}: {path} is not a flockrl checkpoint of format {FORMAT} (an older flockrl "
-            f"wrote it, or it is not a checkpoint): give a {NAME} this flockrl-train wrote"
+            f"wrote it, or it is not a checkpoint): give a {CHECKPOINT} this flockrl-train wrote"
         )
     return data
 
@@ -273,9 +254,9 @@ def damage(path: Path, data: dict) -> Damaged | None:
 def intact(path: Path, option: str) -> str:
     """What to do when the checkpoint ``path`` (or a replay file it needs) is damaged: continue
     from the previous checkpoint where it and its replay files check, else start again."""
-    previous = path.with_name(PREVIOUS)
+    previous = path.with_name(PREVIOUS_CHECKPOINT)
     try:
-        data = read(previous) if previous.is_file() and path.name == NAME else None
+        data = read(previous) if previous.is_file() and path.name == CHECKPOINT else None
     except (Damaged, OSError):
         data = None
     if data is not None and damage(previous, data) is None:
@@ -293,68 +274,13 @@ def intact(path: Path, option: str) -> str:
     return "no other checkpoint of this run is intact: give a new hydra.run.dir to start again"
 
 
-def policy_from(data: dict, path) -> AggregationGNN:
-    """The trained policy of a loaded checkpoint."""
-    policy = AggregationGNN(**data["policy"]["arch"])
+def last_checkpoint(out: Path) -> str:
+    """What a failure or a stop of the run in ``out`` leaves: its last committed checkpoint, said truthfully."""
+    path = out / CHECKPOINT
+    if not path.is_file():
+        return "no checkpoint of this run was written yet"
     try:
-        policy.load_state_dict(data["policy"]["state_dict"])
-    except RuntimeError as err:
-        raise BadInput(
-            f"checkpoint={str(path)!r}: its weights do not fit its architecture {data['policy']['arch']}: {err}"
-        ) from None
-    return policy
-
-
-def policy_and_scenario(path: str | Path, scenario: str | None = None, **params):
-    """The trained policy of the checkpoint at ``path`` and the scenario it was trained on (or
-    ``scenario``, by name, with its own defaults), ``params`` changed (``n_agents=10``)."""
-    from flockrl.sim.scenario import make_scenario
-
-    data = load(path)
-    trained = dict((data.get("config") or {}).get("scenario") or {})
-    name = scenario or trained.get("name")
-    if name is None:
-        raise BadInput(f"checkpoint={str(path)!r} records no scenario: give the scenario to fly it in")
-    base = {k: v for k, v in trained.items() if k != "name"} if name == trained.get("name") else {}
-    return policy_from(data, path), make_scenario(name, **(base | params))
-
-
-def _asked(policy_cfg, key: str):
-    value = getattr(policy_cfg, key)
-    return list(value) if key == "hidden" else value
-
-
-def check_architecture(arch: dict, policy_cfg, path, asked: set[str]) -> None:
-    """A checkpoint fixes K, shift, hidden, activation and input_norm: refuse a config that asks for others."""
-    for key, default in ARCH_KEYS.items():
-        want, held = _asked(policy_cfg, key), arch.get(key, default)
-        if key in asked and want != held:
-            raise BadInput(
-                f"checkpoint={str(path)!r} was trained with policy.{key}={held!r} but "
-                f"policy.{key}={want!r} was asked: drop the policy.{key} override or use a "
-                f"checkpoint trained with policy.{key}={want!r}"
-            )
-
-
-def resolve(path: str, policy_cfg, asked: set[str]) -> Path:
-    """``checkpoint`` is a file, a run directory, or a directory of runs: then the one trained
-    with the asked policy keys (``policy.K=3``, say) is used, and any other choice is an error
-    that lists them."""
-    path = Path(path)
-    if not path.is_dir():
-        return path
-    found = files.find(path, NAME)  # symbolic links followed: a folder of linked runs is a folder of runs
-    archs = {f: load(f)["policy"]["arch"] for f in found}
-
-    def matches(arch: dict) -> bool:
-        return all(_asked(policy_cfg, k) == arch.get(k, ARCH_KEYS[k]) for k in asked & set(ARCH_KEYS))
-
-    chosen = [f for f, arch in archs.items() if matches(arch)]
-    if len(chosen) != 1:
-        listing = "; ".join(f"{f.parent.relative_to(path)}: {archs[f]}" for f in found) or "none"
-        want = ", ".join(f"policy.{k}={_asked(policy_cfg, k)}" for k in sorted(asked)) or "no policy key"
-        raise BadInput(
-            f"checkpoint={str(path)!r} is a directory with {len(chosen)} checkpoints matching {want} "
-            f"(it holds: {listing}): ask the policy keys that pick one run, or give a {NAME}"
-        )
-    return chosen[0]
+        episode = torch.load(path, map_location="cpu", weights_only=True)["episode"]
+    except Exception:  # noqa: BLE001 - what it says then is only that the file is there
+        return f"the last checkpoint is {path}"
+    return f"the last complete checkpoint, {path} at episode {episode}, is intact"

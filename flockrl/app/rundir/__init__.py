@@ -1,14 +1,33 @@
-"""A run directory: what a run writes there and whether a directory holds one; its manifest
-(``run.json``: the app and the config in effect) and lock; and the
-files a continued run carries on (``metrics.jsonl`` cut back to its checkpoint, the archive's
-next segment).
+"""A run directory (``hydra.run.dir``): every file a flockrl run writes there, each named once
+here; which app's run it holds (its manifest ``run.json``), its lock and its result file, sealed;
+and what a continued run carries on (``metrics.jsonl`` cut back to its checkpoint, the archive's
+next segment). Torch-free: the apps read it before anything heavy loads.
 
-Besides Hydra's ``.hydra/`` and log, a run writes ``run.json``, ``metrics.jsonl``,
-``results.json``, ``plots/``, its archive (``archive.mcap``, then ``archive_001.mcap``, ... for
-each continuation) and, for flockrl-train, its checkpoint (``checkpoint.pt`` and ``replay/``,
-see :mod:`flockrl.app.checkpoint`). A run never overwrites what another wrote: how flockrl-train
-continues in a directory is :mod:`flockrl.app.resume`'s, how flockrl-eval redoes or finds its
-evaluation :mod:`flockrl.app.eval_app`'s.
+Besides Hydra's config folder and log (:func:`hydra_files`), a run writes
+
+* :data:`MANIFEST` (``run.json``): the app, the config in effect and the SHA-256 of its result
+  file, itself sealed with its own SHA-256 (:func:`write_manifest`, :func:`read_manifest`);
+* its result, once: :data:`RESULTS` (flockrl-train, flockrl-eval), :data:`EXPORT` (flockrl-export,
+  beside its :data:`MODEL`) or :data:`FLIGHT` (flockrl-fly, beside its :data:`ROBOTS`' logs)
+  (:func:`write_results`, :func:`read_results`), and :data:`PLOTS`;
+* for flockrl-train, :data:`METRICS` (a line a round, :func:`continue_metrics`) and its
+  checkpoint, :data:`CHECKPOINT` with its :data:`REPLAY` files and the one before it,
+  :data:`PREVIOUS_CHECKPOINT` (:mod:`flockrl.app.rundir.checkpoint`; the policy it holds:
+  :mod:`~flockrl.app.rundir.trained`; how a run continues from it:
+  :mod:`~flockrl.app.rundir.resume`);
+* its archive, :data:`ARCHIVE` (a flight's :data:`FLIGHT_ARCHIVE`), then ``archive_001.mcap``, ...
+  for each continuation (:func:`archive_segment`).
+
+A run never overwrites what another wrote: one at a time holds a directory (:func:`lock`), a
+directory's manifest says whose run it holds (:func:`look`), and a directory without one that
+holds anything but Hydra's files is refused (:func:`refuse_unclaimed`; before Hydra writes into
+it: :mod:`flockrl.app.rundir.callback`). How flockrl-eval redoes or finds its evaluation is
+:mod:`flockrl.app.eval_app`'s.
+
+Examples:
+    >>> from flockrl.app import rundir
+    >>> rundir.MANIFEST, rundir.METRICS, rundir.CHECKPOINT
+    ('run.json', 'metrics.jsonl', 'checkpoint.pt')
 """
 
 from __future__ import annotations
@@ -22,30 +41,43 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from flockrl import files
-from flockrl.app import checkpoint
+from flockrl.app.command_line import APP_NAMES
 from flockrl.errors import BadInput
 from flockrl.options import LOGGERS
 
 MANIFEST = "run.json"
 METRICS = "metrics.jsonl"
 RESULTS = "results.json"
+EXPORT = "export.json"
 FLIGHT = "flight.json"
+PLOTS = "plots"
+MODEL = "model"
+ROBOTS = "robots"
+CHECKPOINT = "checkpoint.pt"
+#: The checkpoint before the last, kept with its replay files: a damaged checkpoint.pt costs a round.
+PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
+REPLAY = "replay"
+ARCHIVE = "archive.mcap"
+FLIGHT_ARCHIVE = "flight.mcap"
 LOCK = ".flockrl.lock"
 #: What a run writes (besides its archive): any of them marks a directory as holding a run.
-OUTPUTS = (
-    MANIFEST,
-    METRICS,
-    RESULTS,
-    "plots",
-    checkpoint.NAME,
-    checkpoint.REPLAY,
-    FLIGHT,
-    "export.json",
-    "model",
-    "robots",
-)
+OUTPUTS = (MANIFEST, METRICS, RESULTS, PLOTS, CHECKPOINT, REPLAY, FLIGHT, EXPORT, MODEL, ROBOTS)
 #: What else a run may leave in its directory: the previous checkpoint, the lock, the trackers' folders.
-LEFT = (checkpoint.PREVIOUS, LOCK, *LOGGERS)
+LEFT = (PREVIOUS_CHECKPOINT, LOCK, *LOGGERS)
+
+
+def hydra_files(hydra=None) -> set[str]:
+    """What Hydra writes into a job's directory before the job begins: its config folder and the
+    job's log; ``hydra``: the job's Hydra config (by default this job's; not under Hydra: the
+    config folder)."""
+    if hydra is None:
+        try:
+            from hydra.core.hydra_config import HydraConfig
+
+            hydra = HydraConfig.get()
+        except (ImportError, ValueError):  # not under Hydra
+            return {".hydra"}
+    return {hydra.output_subdir or ".hydra", f"{hydra.job.name}.log"}
 
 
 def outputs(directory: Path) -> list[str]:
@@ -54,21 +86,10 @@ def outputs(directory: Path) -> list[str]:
     return found + sorted(p.name for p in directory.glob("*.mcap"))
 
 
-def _hydras() -> set[str]:
-    """What Hydra wrote into this job's directory before the job began: its config folder, the job's log."""
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        hydra = HydraConfig.get()
-    except (ImportError, ValueError):  # not under Hydra
-        return {".hydra"}
-    return {hydra.output_subdir or ".hydra", f"{hydra.job.name}.log"}
-
-
 def foreign(directory: Path, hydras: set[str] | None = None) -> list[str]:
     """What ``directory`` holds that no flockrl run nor Hydra (``hydras``: what it writes for the
     job; by default this job's) wrote there."""
-    ours = set(OUTPUTS) | set(LEFT) | (_hydras() if hydras is None else hydras)
+    ours = set(OUTPUTS) | set(LEFT) | (hydra_files() if hydras is None else hydras)
     ours |= {f"{name}.tmp" for name in ours}  # a killed write's leftovers
     held = sorted(p.name for p in directory.iterdir()) if directory.is_dir() else []
     return [name for name in held if name not in ours and not name.endswith((".mcap", ".mcap.tmp"))]
@@ -95,13 +116,20 @@ def read_manifest(directory: Path) -> dict | None:
     return manifest
 
 
-def write_manifest(directory: Path, app: str, config: dict, results: str | None = None) -> None:
-    """``run.json``: the app, the config in effect and the SHA-256 of ``results.json`` once written."""
-    content = {"app": app, "config": config} | ({"results": results} if results is not None else {})
-    try:
-        files.write_atomically(directory / MANIFEST, files.seal(content).encode())
-    except OSError as error:
-        raise BadInput(f"cannot write {directory / MANIFEST} ({files.why(error)}): free some space") from None
+def _recorded(app: str) -> str:
+    """How ``run.json`` names ``app`` (a key of :data:`~flockrl.app.command_line.APP_NAMES`:
+    "train", "evaluate", "export", "fly"): its command less ``flockrl-``, "eval" for flockrl-eval."""
+    return APP_NAMES[app].removeprefix("flockrl-")
+
+
+def _seal_manifest(directory: Path, content: dict) -> None:
+    files.write_atomically(directory / MANIFEST, files.seal(content).encode())
+
+
+def write_manifest(directory: Path, app: str, config: dict) -> None:
+    """``run.json`` of a run of ``app`` ("train", "evaluate", "export", "fly") with the config in
+    effect; :func:`write_results` adds the SHA-256 of its result file once written."""
+    _seal_manifest(directory, {"app": _recorded(app), "config": config})
 
 
 def write_results(directory: Path, text: str, intact: str, name: str = RESULTS) -> None:
@@ -110,13 +138,10 @@ def write_results(directory: Path, text: str, intact: str, name: str = RESULTS) 
     written, so that no instant holds a stale one); ``intact`` says what a failure leaves."""
     manifest = read_manifest(directory)
     if manifest is not None and "results" in manifest:
-        write_manifest(directory, manifest["app"], manifest["config"])
-    try:
-        files.write_atomically(directory / name, text.encode())
-    except OSError as error:
-        raise BadInput(f"cannot write {directory / name} ({files.why(error)}): free some space; {intact}") from None
+        _seal_manifest(directory, {k: v for k, v in manifest.items() if k != "results"})
+    files.write_atomically(directory / name, text.encode(), intact)
     if manifest is not None:
-        write_manifest(directory, manifest["app"], manifest["config"], files.digest(text.encode()))
+        _seal_manifest(directory, manifest | {"results": files.digest(text.encode())})
 
 
 def seal_results(directory: Path, name: str, intact: str) -> None:
@@ -166,28 +191,24 @@ def lock(directory: Path) -> Iterator[None]:
         yield
 
 
-APP_NAMES = {"train": "flockrl-train", "eval": "flockrl-eval", "export": "flockrl-export", "fly": "flockrl-fly"}
-VERBS = {"train": "train", "eval": "evaluate", "export": "export", "fly": "fly"}
-
-
 def look(directory: Path, app: str) -> tuple[dict | None, list[str]]:
-    """What ``directory`` holds for ``app`` ("train", "eval", "export", "fly"): its manifest (None:
-    no run yet) and the run outputs there; another app's run, or files without a manifest (run
-    outputs or anything else but what Hydra wrote for this job), are refused."""
+    """What ``directory`` holds for ``app`` ("train", "evaluate", "export", "fly"): its manifest
+    (None: no run yet) and the run outputs there; another app's run, or files without a manifest
+    (run outputs or anything else but what Hydra wrote for this job), are refused."""
     manifest, found = read_manifest(directory), outputs(directory)
     if manifest is None:
         refuse_unclaimed(directory, app)
-    if manifest is not None and manifest["app"] != app:
+    if manifest is not None and manifest["app"] != _recorded(app):
         raise BadInput(
-            f"hydra.run.dir={str(directory)!r} holds a flockrl-{manifest['app']} run: {VERBS[app]} into another "
-            "hydra.run.dir"
+            f"hydra.run.dir={str(directory)!r} holds a flockrl-{manifest['app']} run: {app} into another hydra.run.dir"
         )
     return manifest, found
 
 
 def refuse_unclaimed(directory: Path, app: str, hydras: set[str] | None = None) -> None:
     """A directory without a manifest that holds anything (run outputs, or any file but what Hydra
-    writes for the job) is not written into: it is refused with what it holds."""
+    writes for the job: ``hydras``, by default this job's) is not written into: it is refused with
+    what it holds."""
     found = outputs(directory)
     held = found + [name for name in foreign(directory, hydras) if name not in found]
     if held and not (directory / MANIFEST).is_file():
@@ -238,16 +259,13 @@ def continue_metrics(directory: Path, episode: int, length: int | None = None) -
             if line.endswith(b"\n") and row.get("episode", 0) <= episode:
                 kept += line
     if kept != data:
-        try:
-            files.write_atomically(path, kept)
-        except OSError as error:
-            raise BadInput(f"cannot write {path} ({files.why(error)}): free some space") from None
+        files.write_atomically(path, kept)
 
 
 def archive_segment(base: Path, continuing: bool) -> tuple[Path, dict[str, int]]:
     """The file a run records into, and per source the last episode earlier segments hold.
 
-    ``base`` is the run's archive (``archive.mcap``). A continuing run writes the next segment
+    ``base`` is the run's archive (:data:`ARCHIVE`). A continuing run writes the next segment
     beside it (``archive_001.mcap``, ...) and leaves out the episodes an earlier segment holds
     complete (a killed run's round in flight, redone to the bit).
     """

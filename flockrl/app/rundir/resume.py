@@ -19,8 +19,9 @@ from pathlib import Path
 import torch
 
 from flockrl import files
-from flockrl.app import checkpoint, rundir
+from flockrl.app import rundir
 from flockrl.app.config import differences, listing
+from flockrl.app.rundir import checkpoint, trained
 from flockrl.errors import BadInput
 from flockrl.keys import upgraded
 
@@ -81,7 +82,7 @@ def start_training(directory: Path, config: dict) -> Continuation:
     refuse what it cannot do there. Writes the manifest of the run it starts or continues."""
     manifest, found = rundir.look(directory, "train")
     resume = config["trainer"]["resume"]
-    own = directory / checkpoint.NAME
+    own = directory / rundir.CHECKPOINT
     branch = resume is not None and checkpoint.path_of(resume).parent.resolve() != directory.resolve()
     if branch and manifest is not None and manifest["config"]["trainer"]["resume"] != resume:
         raise BadInput(
@@ -113,6 +114,12 @@ def start_training(directory: Path, config: dict) -> Continuation:
 def _check_continuation(path: Path, data: dict, config: dict) -> dict:
     """Refuse a continuation whose config changes what cannot change; return what it changes."""
     diffs = differences(data["config"], config)
+    if "algorithm.name" in diffs:  # every option of the one differs from the other's: no list of them
+        was, asked = diffs["algorithm.name"]
+        raise BadInput(
+            f"{path} holds a run trained by algorithm={was}: it cannot continue as algorithm={asked}; continue it "
+            f"with algorithm={was}, or give a new hydra.run.dir to start an algorithm={asked} run"
+        )
     fixed = {k: v for k, v in diffs.items() if not _under(k, MAY_CHANGE)}
     if fixed:
         raise BadInput(
@@ -197,18 +204,6 @@ def _collector_state_of_format_3(state: dict) -> dict:
     }
 
 
-def last_checkpoint(out: Path) -> str:
-    """What a failure or a stop leaves: the last committed checkpoint, said truthfully."""
-    path = out / checkpoint.NAME
-    if not path.is_file():
-        return "no checkpoint of this run was written yet"
-    try:
-        episode = torch.load(path, map_location="cpu", weights_only=True)["episode"]
-    except Exception:  # noqa: BLE001 - what it says then is only that the file is there
-        return f"the last checkpoint is {path}"
-    return f"the last complete checkpoint, {path} at episode {episode}, is intact"
-
-
 class TrainingState:
     """A training run's state, as its checkpoints hold it: the ``algorithm`` (its controller, its own
     state and its collector's) and the ``replay`` log of the run in ``out`` with the resolved
@@ -229,14 +224,14 @@ class TrainingState:
         kind, now = data["config"]["collector"]["name"], self.config["collector"]["name"]
         if kind != now:
             raise BadInput(f"the checkpoint {source} continues a collector={kind} run, not collector={now}")
-        self.algorithm.load_state_dict(data["learner"], checkpoint.policy_from(data, source).state_dict())
+        self.algorithm.load_state_dict(data["learner"], trained.policy_from(data, source).state_dict())
         self.algorithm.collector.load_state_dict(data["collector"])
         self.replay.load(data["replay"], source, self.algorithm.replay)
         torch.set_rng_state(data["torch_rng"])
         self.clock = time.perf_counter() - data["elapsed_s"]
 
     def save(self) -> None:
-        """Commit the checkpoint of the run at the collector's episode (see flockrl.app.checkpoint)."""
+        """Commit the checkpoint of the run at the collector's episode (see flockrl.app.rundir.checkpoint)."""
         policy = self.algorithm.controller()
         data = {
             "policy": {"arch": policy.config(), "state_dict": policy.state_dict()},
@@ -248,7 +243,7 @@ class TrainingState:
             "elapsed_s": self.elapsed,
             "metrics": rundir.metrics_state(self.out),
         }
-        checkpoint.save(self.out, data, self.replay, last_checkpoint(self.out))
+        checkpoint.save(self.out, data, self.replay, checkpoint.last_checkpoint(self.out))
 
 
 def write_row(out, metrics, row: dict) -> None:
@@ -257,7 +252,5 @@ def write_row(out, metrics, row: dict) -> None:
         files.write(metrics, (json.dumps(row, allow_nan=False) + "\n").encode())
         metrics.flush()
     except OSError as error:
-        raise BadInput(
-            f"cannot write {out / rundir.METRICS} ({files.why(error)}): free some space; {last_checkpoint(out)}"
-            "; run the same command again to continue"
-        ) from None
+        intact = f"{checkpoint.last_checkpoint(out)}; run the same command again to continue"
+        raise files.cannot_write(out / rundir.METRICS, error, intact) from None

@@ -16,6 +16,8 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
+from flockrl.app import rundir
+from flockrl.app.command_line import APP_NAMES
 from flockrl.errors import BadInput
 from flockrl.files import writable
 
@@ -30,18 +32,18 @@ def check(path: str, option: str) -> None:
 
 
 class CheckPaths(Callback):
-    """``hydra.run.dir`` (a run) and ``hydra.sweep.dir`` (a sweep), before Hydra makes them."""
+    """``hydra.run.dir`` (a run) and ``hydra.sweep.dir`` (a sweep), before Hydra makes them.
+
+    conf/config.yaml names it under ``hydra.callbacks``; every app's run is checked so.
+    """
 
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
         path = str(config.hydra.run.dir)
         check(path, "hydra.run.dir")
-        from flockrl.app import rundir
-
-        app = {name: app for app, name in rundir.APP_NAMES.items()}.get(str(config.hydra.job.name))
+        app = {name: app for app, name in APP_NAMES.items()}.get(str(config.hydra.job.name))
         if app is not None:  # another program's files: refused before Hydra writes its own beside them
             try:
-                hydras = {config.hydra.output_subdir or ".hydra", f"{config.hydra.job.name}.log"}
-                rundir.refuse_unclaimed(Path(path), app, hydras)
+                rundir.refuse_unclaimed(Path(path), app, rundir.hydra_files(config.hydra))
             except BadInput as err:
                 print(f"flockrl: error: {err}", file=sys.stderr)
                 sys.exit(2)
