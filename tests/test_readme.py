@@ -16,7 +16,8 @@ import yaml
 from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.override_parser.overrides_parser import OverridesParser
 
-from tests.bad_inputs import run_app, tiny_archive
+from tests.bad_inputs import run_app
+from tests.cli import run
 
 README = (Path(__file__).parents[1] / "README.md").read_text()
 #: A command line: ``flockrl-...`` up to a comment (``eval "$(flockrl-train -sc install=bash)"``: the inner one).
@@ -55,9 +56,12 @@ COMMANDS = command_lines()
 
 
 @pytest.fixture(scope="module")
-def run_folder(tmp_path_factory) -> Path:
-    """A folder holding one tiny trained run, ``run_folder / "run"`` (its checkpoint and archive)."""
-    return tiny_archive(tmp_path_factory.mktemp("readme") / "run").parent.parent
+def run_folder(tiny_run, tmp_path_factory) -> Path:
+    """A folder holding one tiny trained run, ``run_folder / "run"`` (its checkpoint and archive):
+    a copy of the session's tiny run."""
+    folder = tmp_path_factory.mktemp("readme")
+    shutil.copytree(tiny_run, folder / "run")
+    return folder
 
 
 def placed(command: str, run: Path, tmp: Path) -> list[str]:
@@ -86,17 +90,6 @@ def sweep_jobs(app: str, overrides: list[str], tmp: Path) -> list[list[str]]:
     preset = [f"{key}={value}" for key, value in (params or {}).items()]
     (jobs,) = BasicSweeper.split_arguments(OverridesParser.create().parse_overrides(preset) + parsed, None)
     return [jobs[0], jobs[-1]] if len(jobs) > 1 else jobs
-
-
-def call(main, argv: list[str]) -> tuple[int, str]:
-    """A console script's ``main(argv)`` in this process: its exit status and what it printed."""
-    out, code = io.StringIO(), 0
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
-            main(argv)
-    except SystemExit as stop:
-        code = stop.code if isinstance(stop.code, int) else 1
-    return code, out.getvalue()
 
 
 def hydra_jobs(app: str, words: list[str], tmp: Path) -> list[tuple[str, list[str]]]:
@@ -146,18 +139,10 @@ def test_the_cheap_command_line_runs(command, run_folder, tmp_path, monkeypatch)
     shutil.copytree(run_folder, runs)  # a report writes beside the runs
     app, *words = placed(command, runs / "run", tmp_path)
     monkeypatch.chdir(tmp_path)  # flockrl-reproduce's outputs/experiments
-    if app in HYDRA_APPS:
-        given = [] if "--help" in words or "-sc" in words else [f"hydra.run.dir={tmp_path / 'job'}"]
-        outcome = run_app(app, [*words, *given], tmp_path / "job")
-        code, said = outcome.code, outcome.stdout + outcome.stderr
-    else:
-        from flockrl.app import report, reproduce
-        from flockrl.archive import cli as archive
-
-        code, said = call(
-            {"flockrl-report": report, "flockrl-archive": archive, "flockrl-reproduce": reproduce}[app].main, words
-        )
-    assert code == 0, f"{command}:\n{said[-3000:]}"
+    reads_config = "--help" in words or "-sc" in words
+    given = [f"hydra.run.dir={tmp_path / 'job'}"] if app in HYDRA_APPS and not reads_config else []
+    proc = run(app, *words, *given, ok=False)
+    assert proc.returncode == 0, f"{command}:\n{(proc.stdout + proc.stderr)[-3000:]}"
 
 
 #: How each ```python block of the README runs here, by a line it holds: the names it leaves to the
