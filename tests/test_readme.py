@@ -16,7 +16,6 @@ import yaml
 from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.override_parser.overrides_parser import OverridesParser
 
-from tests.bad_inputs import run_app
 from tests.cli import run
 
 README = (Path(__file__).parents[1] / "README.md").read_text()
@@ -55,28 +54,19 @@ def command_lines() -> list[str]:
 COMMANDS = command_lines()
 
 
-@pytest.fixture(scope="module")
-def run_folder(tiny_run, tmp_path_factory) -> Path:
-    """A folder holding one tiny trained run, ``run_folder / "run"`` (its checkpoint and archive):
-    a copy of the session's tiny run."""
-    folder = tmp_path_factory.mktemp("readme")
-    shutil.copytree(tiny_run, folder / "run")
-    return folder
-
-
-def placed(command: str, run: Path, tmp: Path) -> list[str]:
-    """The command line's words, its placeholders put: a run is the tiny one, a folder of runs
-    holds it, an archive is its archive, an output file lies in ``tmp``."""
-    archive = str(run / "archive.mcap")
+def placed(command: str, trained: Path, tmp: Path) -> list[str]:
+    """The command line's words, its placeholders put: a run is ``trained``, a folder of runs the
+    folder holding it, an archive its archive, an output file lies in ``tmp``."""
+    archive = str(trained / "archive.mcap")
     for placeholder, value in {
-        "outputs/runs/<time>": str(run),
+        "outputs/runs/<time>": str(trained),
         "outputs/flights/<time>/flight.mcap": archive,
-        "outputs/multirun/<time>": str(run.parent),
-        "outputs/experiments/reference_recipes": str(run.parent),
-        "checkpoint=...": f"checkpoint={run}",
+        "outputs/multirun/<time>": str(trained.parent),
+        "outputs/experiments/reference_recipes": str(trained.parent),
+        "checkpoint=...": f"checkpoint={trained}",
     }.items():
         command = command.replace(placeholder, value)
-    command = re.sub(r"\bRUN\b", str(run), re.sub(r"\bPATH\b", archive, command))
+    command = re.sub(r"\bRUN\b", str(trained), re.sub(r"\bPATH\b", archive, command))
     return [str(tmp / w) if w.endswith((".gif", ".mp4")) else w for w in shlex.split(command)]
 
 
@@ -85,8 +75,8 @@ def sweep_jobs(app: str, overrides: list[str], tmp: Path) -> list[list[str]]:
     command line's sweeps and the preset's ``hydra.sweeper.params``."""
     parsed = OverridesParser.create().parse_overrides(overrides)
     fixed = [o.input_line for o in parsed if not o.is_sweep_override()]
-    shown = run_app(app, [*fixed, "--cfg", "hydra", "--package", "hydra.sweeper.params"], tmp)
-    params = yaml.safe_load(shown.stdout) if shown.code == 0 else None
+    shown = run(app, *fixed, "--cfg", "hydra", "--package", "hydra.sweeper.params", ok=False)
+    params = yaml.safe_load(shown.stdout) if shown.returncode == 0 else None
     preset = [f"{key}={value}" for key, value in (params or {}).items()]
     (jobs,) = BasicSweeper.split_arguments(OverridesParser.create().parse_overrides(preset) + parsed, None)
     return [jobs[0], jobs[-1]] if len(jobs) > 1 else jobs
@@ -108,8 +98,8 @@ def hydra_jobs(app: str, words: list[str], tmp: Path) -> list[tuple[str, list[st
 
 
 @pytest.mark.parametrize("command", [c for c in COMMANDS if not c.startswith(CONFIG_FREE)])
-def test_the_command_line_composes(command, run_folder, tmp_path):
-    app, *words = placed(command, run_folder / "run", tmp_path)
+def test_the_command_line_composes(command, tiny_run, tmp_path):
+    app, *words = placed(command, tiny_run, tmp_path)
     for launcher, plugin in LAUNCHER_PLUGINS.items():
         if f"hydra/launcher={launcher}" in words and importlib.util.find_spec(plugin) is None:
             pytest.skip(f"hydra/launcher={launcher} needs {plugin}, an extra that is not installed here")
@@ -121,8 +111,7 @@ def test_the_command_line_composes(command, run_folder, tmp_path):
             for a, job in hydra_jobs(app, words, tmp_path)
         ]
     for job_app, job in jobs:
-        outcome = run_app(job_app, job, tmp_path / "job")
-        assert outcome.code == 0, f"{job_app} {' '.join(job)}:\n{outcome.stderr[-3000:]}"
+        run(job_app, *job)
 
 
 def _cheap(command: str) -> bool:
@@ -134,15 +123,12 @@ def _cheap(command: str) -> bool:
 
 
 @pytest.mark.parametrize("command", [c for c in COMMANDS if _cheap(c)])
-def test_the_cheap_command_line_runs(command, run_folder, tmp_path, monkeypatch):
-    runs = tmp_path / "runs"
-    shutil.copytree(run_folder, runs)  # a report writes beside the runs
-    app, *words = placed(command, runs / "run", tmp_path)
-    monkeypatch.chdir(tmp_path)  # flockrl-reproduce's outputs/experiments
+def test_the_cheap_command_line_runs(command, tiny_run, tmp_path):
+    shutil.copytree(tiny_run, tmp_path / "runs" / "run")  # a report writes beside the runs
+    app, *words = placed(command, tmp_path / "runs" / "run", tmp_path)
     reads_config = "--help" in words or "-sc" in words
     given = [f"hydra.run.dir={tmp_path / 'job'}"] if app in HYDRA_APPS and not reads_config else []
-    proc = run(app, *words, *given, ok=False)
-    assert proc.returncode == 0, f"{command}:\n{(proc.stdout + proc.stderr)[-3000:]}"
+    run(app, *words, *given, cwd=tmp_path)  # flockrl-reproduce's outputs/experiments lands there
 
 
 #: How each ```python block of the README runs here, by a line it holds: the names it leaves to the
@@ -217,7 +203,7 @@ def _how(block: str):
 
 
 @pytest.mark.parametrize("block", blocks("python"), ids=lambda b: b.splitlines()[0][:60])
-def test_the_python_block_runs(block, run_folder, tmp_path, monkeypatch):
+def test_the_python_block_runs(block, tiny_run, tmp_path, monkeypatch):
     how = _how(block)
     if isinstance(how, str):
         pytest.skip(how)
@@ -227,4 +213,4 @@ def test_the_python_block_runs(block, run_folder, tmp_path, monkeypatch):
         block = block.replace(text, small)
     monkeypatch.chdir(tmp_path)  # whatever a block writes lands here
     with contextlib.redirect_stdout(io.StringIO()):
-        exec(compile(defined + block, "README.md", "exec"), {"run": run_folder / "run", "tmp": tmp_path})
+        exec(compile(defined + block, "README.md", "exec"), {"run": tiny_run, "tmp": tmp_path})
