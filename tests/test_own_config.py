@@ -203,6 +203,19 @@ def test_a_presets_derived_snapshot_steps_follow_the_users_episode_length(tmp_pa
     assert composed("train", ["experiment=reference"]).eval.snapshot_steps == [0, 300]
 
 
+def test_a_presets_test_only_scenario_changes_follow_the_users_scenario(tmp_path):
+    """experiment=quadrotor tests on vehicle=quadrotor (a parameter of its quadrotor_lite); with
+    scenario=random_flock chosen by the user, the test has no such change to make."""
+    outcome = run_app("flockrl-train", [*TINY, "experiment=quadrotor", "scenario=random_flock"], tmp_path)
+    assert outcome.code == 0, outcome.stderr
+    config = json.loads((tmp_path / "run.json").read_text())["config"]
+    assert (config["scenario"]["name"], config["eval"]["scenario"], config["record"]["name"]) == (
+        "random_flock",
+        {},
+        "sweep",
+    )
+
+
 def test_the_readmes_fault_injection_command_line_composes(tmp_path):
     """README: ``flockrl-fly checkpoint=RUN fly.kill_at={3:40} fly.restart_at={3:80}`` (Hydra once
     refused the key 3 of a closed dict); a fly run is slow: its config is what is checked."""
