@@ -316,9 +316,10 @@ class EvalAppConfig(CheckpointAppConfig):
 class ExportAppConfig(CheckpointAppConfig):
     """flockrl-export's config (conf/export.yaml): a checkpoint's GNN as a standalone controller."""
 
-    # The controller's architecture and its test scenario (the manifest's radius, dt, u_max), the
-    # messages' floats: no test flocks, no radio, no archive, tracker or viewer.
-    READS = ("scenario", "policy", "comms.message_dtype", "eval.scenario", "eval.steps", "checkpoint", "export")
+    # The controller's architecture, its test scenario (R, the command scale and u_max go into the
+    # model) and the messages' floats: no test flocks or episode length, no radio, no archive,
+    # tracker or viewer.
+    READS = ("scenario", "policy", "comms.message_dtype", "eval.scenario", "checkpoint", "export")
     READS += ("seed", "device", "threads")
 
     export: ExportConfig = MISSING  # the controller as ONNX or C
