@@ -1,9 +1,14 @@
-"""The config of flockrl-train and flockrl-eval (:class:`AppConfig`): types and meanings here,
-values in YAML; and the one validator of the settings that must agree with each other.
+"""The config of each app (:data:`APP_CONFIGS`: :class:`TrainAppConfig`, :class:`EvalAppConfig`,
+:class:`ExportAppConfig`, :class:`FlyAppConfig`, each :class:`AppConfig`'s sections and its own):
+types and meanings here, values in YAML; and the one validator of the settings that must agree
+with each other.
 
-Every option's value lives in exactly one place: the YAML files under ``conf/`` (the primary
-``conf/config.yaml`` and one file per group option), read through these dataclasses, so a wrong
-key or type fails at start with Hydra's message. The comment after each field is its
+Every option's value lives in exactly one place: the YAML files under ``conf/`` (what every app
+composes in ``conf/config.yaml``, each app's own sections in its primary config, ``train.yaml``
+and so on, and one file per group option), read through these dataclasses, so a wrong key or
+type fails at start with Hydra's message. An app composes only its own sections, and says in
+``READS`` what it reads of them where that is not all (flockrl.app.command_line refuses the
+rest). The comment after each field is its
 description; each dataclass (the groups' are in :mod:`flockrl.app.groups`) checks its own fields
 when it is made (``__post_init__``), against the allowed values of :mod:`flockrl.options`.
 :meth:`AppConfig.validate` holds every rule that compares settings and computes, once, the

@@ -1,12 +1,15 @@
-"""``flockrl-train --help`` and ``flockrl-eval --help``: every option, grouped by config group,
-with its current value (the command line's overrides applied) and its description.
+"""Each app's ``--help``: the config groups and every option the app (and the algorithm chosen)
+reads, by :func:`flockrl.app.command_line.is_read`, grouped by config group, with its current
+value (the command line's overrides applied) and its description; a group's ``name`` is no
+option (the option chosen is its name).
 
 A field's description is its ``metadata["doc"]`` where it has one, else the comment after it
 in the source of the nearest class (in the method resolution order) that declares it with a
 comment: ``radius: float = 1.0  # R: communication and sensing radius (m)``. A group's
-description is its option's dataclass docstring. The options list is the resolver
-``${flockrl.options:}`` of the help template (``conf/hydra/help/flockrl.yaml``), so Hydra's
-own help machinery ($APP_CONFIG_GROUPS, ``hydra.help.*`` overrides) keeps working.
+description is its option's dataclass docstring. The groups and the options are the resolvers
+``${flockrl.groups:}`` and ``${flockrl.options:}`` of the help template
+(``conf/hydra/help/flockrl.yaml``), so Hydra's own help machinery (``hydra.help.*`` overrides)
+keeps working.
 
 Torch-free: --help reads only the config.
 """

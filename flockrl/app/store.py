@@ -1,6 +1,6 @@
-"""What Hydra's ConfigStore holds for the apps: every schema, by its class name, and every
-installed scenario plugin's ``Config`` as ``scenario/<name>``; and the resolver the ``--help``
-template calls.
+"""What Hydra's ConfigStore holds for the apps: every schema, by its class name (each app's
+config with its dict options open to new keys), and every installed scenario plugin's
+``Config`` as ``scenario/<name>``; and the resolvers the ``--help`` template calls.
 
 A scenario plugin that fails to import is reported on stderr and stored as a bare node, so that
 the other scenarios keep working and choosing the broken one fails with its error. Torch-free:
