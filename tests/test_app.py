@@ -147,7 +147,8 @@ def test_multirun_and_report(tmp_path):
 
 def test_reproduce_runs_an_experiment_with_overrides_and_writes_the_summary(tmp_path):
     # The trainer.* and collector.* overrides reach the trainings, not the evaluation (it refuses them).
-    run("flockrl-reproduce", "baseline", "comms_loss", "--launcher", "", *TINY, "policy.K=1,2", cwd=tmp_path)
+    tiny = tiny_preset("scenario.n_agents=20", "trainer.episodes=2", "collector.num_envs=2")  # one round of 4 steps
+    run("flockrl-reproduce", "baseline", "comms_loss", "--launcher", "", *tiny, "policy.K=1,2", cwd=tmp_path)
     root = tmp_path / "outputs" / "experiments"
     assert len(list((root / "baseline").glob("*/results.json"))) == 2
     assert len(list((root / "comms_loss").glob("*/results.json"))) == 8  # K = 1, 2 x 4 loss rates

@@ -8,7 +8,6 @@ import errno
 import importlib.util
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -216,8 +215,7 @@ def broken_plugin(root: Path, source: str) -> dict:
 RING = (Path(__file__).parents[1] / "plugins" / "flockrl-ring" / "flockrl_ring.py").read_text()
 
 
-def test_a_scenario_plugin_that_fails_to_import_is_one_line_and_its_run_continues_once_fixed(tmp_path):
-    # The apps run as processes: the plugin is installed by PYTHONPATH, read as an interpreter starts.
+def test_a_scenario_plugin_that_fails_to_import_is_one_line_and_its_run_continues_once_fixed(tmp_path, monkeypatch):
     env = broken_plugin(tmp_path / "site", RING.replace("class Ring(Scenario)", "class Broken(Scenario)"))
     args = ["scenario=broken", *RUN[1:4], "trainer.episodes=6", "trainer.updates_per_episode=2", "eval.plots=false"]
     out = tmp_path / "run"
@@ -229,33 +227,36 @@ def test_a_scenario_plugin_that_fails_to_import_is_one_line_and_its_run_continue
     proc.send_signal(signal.SIGTERM)
     proc.communicate(timeout=600)
     done = rows(out)
-    for failure in ("raise RuntimeError('the plugin is broken')\n", "def broken(:\n", "import no_such_module\n"):
-        (tmp_path / "site" / "broken_scenario.py").write_text(failure)
-        failed = run("flockrl-train", *args, "threads=1", f"hydra.run.dir={out}", env=env, ok=False, process=True)
-        said = lines(failed.stderr)
-        assert failed.returncode == 2 and len(said) == 1 and "Traceback" not in failed.stderr, failed.stderr
-        assert said[0].startswith(
-            "flockrl: error: scenario plugin 'broken' (entry point 'broken_scenario:Broken' in group "
-            "'flockrl.scenarios') failed to import: "
-        )
-        other = run("flockrl-eval", "policy=local_expert", *RUN[1:4], "eval.episodes=1", "eval.baselines=[]",
-                    f"hydra.run.dir={tmp_path / f'other{len(failure)}'}", env=env, process=True)  # fmt: skip
-        assert lines(other.stderr) == [said[0].replace("flockrl: error: ", "flockrl: ")]  # the others work, said once
-        from flockrl.errors import PluginError
-        from flockrl.sim.plugins import load_plugin
+    # The apps below run in this process, the plugin installed here as PYTHONPATH installs it for a process.
+    monkeypatch.syspath_prepend(env["PYTHONPATH"])
+    cache = {"FLOCKRL_CACHE_DIR": env["FLOCKRL_CACHE_DIR"]}
 
-        sys.path.insert(0, env["PYTHONPATH"])
-        try:
-            importlib.invalidate_caches()
-            sys.modules.pop("broken_scenario", None)
+    def install(source: str) -> None:  # the plugin's new source, imported afresh by the next app
+        (tmp_path / "site" / "broken_scenario.py").write_text(source)
+        sys.modules.pop("broken_scenario", None)
+        importlib.invalidate_caches()
+
+    from flockrl.errors import PluginError
+    from flockrl.sim.plugins import load_plugin
+
+    try:
+        for failure in ("raise RuntimeError('the plugin is broken')\n", "def broken(:\n", "import no_such_module\n"):
+            install(failure)
+            failed = run("flockrl-train", *args, "threads=1", f"hydra.run.dir={out}", env=cache, ok=False)
+            said = lines(failed.stderr)
+            assert failed.returncode == 2 and len(said) == 1 and "Traceback" not in failed.stderr, failed.stderr
+            assert said[0].startswith(
+                "flockrl: error: scenario plugin 'broken' (entry point 'broken_scenario:Broken' in group "
+                "'flockrl.scenarios') failed to import: "
+            )
+            other = run("flockrl-eval", "policy=local_expert", *RUN[1:4], "eval.episodes=1", "eval.baselines=[]",
+                        f"hydra.run.dir={tmp_path / f'other{len(failure)}'}", env=cache)  # fmt: skip
+            assert lines(other.stderr) == [said[0].replace("flockrl: error: ", "flockrl: ")]  # the others work, once
             with pytest.raises(PluginError, match="scenario plugin 'broken' .* failed to import"):
                 load_plugin("broken")  # the library says the same
-        finally:
-            sys.path.remove(env["PYTHONPATH"])
-    assert rows(out) == done and rundir.CHECKPOINT in os.listdir(out)  # nothing was touched
-    (tmp_path / "site" / "broken_scenario.py").write_text(
-        RING.replace("class Ring(Scenario)", "class Broken(Scenario)")
-    )
-    fixed = run("flockrl-train", *args, "threads=1", f"hydra.run.dir={out}", env=env, process=True)
-    assert f"from episode {done} of 6" in fixed.stdout and (out / "results.json").is_file()
-    shutil.rmtree(tmp_path / "site" / "cache", ignore_errors=True)
+        assert rows(out) == done and rundir.CHECKPOINT in os.listdir(out)  # nothing was touched
+        install(RING.replace("class Ring(Scenario)", "class Broken(Scenario)"))
+        fixed = run("flockrl-train", *args, "threads=1", f"hydra.run.dir={out}", env=cache)
+        assert f"from episode {done} of 6" in fixed.stdout and (out / "results.json").is_file()
+    finally:
+        sys.modules.pop("broken_scenario", None)

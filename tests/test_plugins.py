@@ -1,7 +1,7 @@
 """The plugin route: a third-party package adds a scenario; a broken plugin hurts only itself.
 
-The console scripts run as processes here: a plugin is installed (pip's editable install, a
-dist-info on PYTHONPATH) for the interpreters that start after it, as for a user."""
+pip's editable install of a plugin is seen by the interpreters that start after it (its .pth):
+that test runs the console scripts as processes, as a user does."""
 
 import json
 from pathlib import Path
@@ -47,13 +47,13 @@ def test_installed_plugin_is_listed_and_trains(ring_installed, tmp_path):
     assert bad.returncode != 0 and "radius_of_ring" in bad.stderr
 
 
-def test_a_broken_plugin_is_named_and_does_not_break_the_others(tmp_path):
+def test_a_broken_plugin_is_named_and_does_not_break_the_others(tmp_path, monkeypatch):
     dist = tmp_path / "broken_plugin-0.0.dist-info"
     dist.mkdir()
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-plugin\nVersion: 0.0\n")
     (dist / "entry_points.txt").write_text("[flockrl.scenarios]\nbroken = no_such_module:Broken\n")
-    env = {"PYTHONPATH": str(tmp_path)}
-    helped = run("flockrl-train", "--help", env=env, process=True)
+    monkeypatch.syspath_prepend(str(tmp_path))  # installed for the apps run in this process
+    helped = run("flockrl-train", "--help")
     assert helped.returncode == 0 and "broken, grid_radial, leaders" in helped.stdout
     assert "scenario plugin 'broken' (entry point 'no_such_module:Broken'" in helped.stderr
     ok = run(
@@ -65,13 +65,9 @@ def test_a_broken_plugin_is_named_and_does_not_break_the_others(tmp_path):
         "scenario.max_steps=5",
         "scenario.n_agents=10",
         f"hydra.run.dir={tmp_path / 'ok'}",
-        env=env,
-        process=True,
     )
     assert ok.returncode == 0, ok.stderr[-2000:]
-    proc = run(
-        "flockrl-eval", "scenario=broken", "policy=global_expert", "env.compile=false", env=env, ok=False, process=True
-    )
+    proc = run("flockrl-eval", "scenario=broken", "policy=global_expert", "env.compile=false", ok=False)
     assert proc.returncode == 2
     assert (
         "scenario plugin 'broken' (entry point 'no_such_module:Broken' in group 'flockrl.scenarios') "
