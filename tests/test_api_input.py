@@ -159,7 +159,7 @@ def _pairs():
     from flockrl.learn.fused import ImitationLoss
     from tests.api_inputs import env, learner, written
 
-    trainer = _yaml("config.yaml")["trainer"]
+    trainer = _yaml("train.yaml")["trainer"]  # flockrl-train's own config holds the trainer
     gnn, dagger, record = _yaml("policy/gnn.yaml"), _yaml("collector/dagger.yaml"), _yaml("record/all.yaml")
     return [
         (TrainerConfig, trainer, "lr", lambda v: learner(lr=v)),
