@@ -89,8 +89,8 @@ def reference(tmp_path_factory):
     return out
 
 
-def start(out: Path, *args) -> subprocess.Popen:
-    command = [str(BIN / "flockrl-train"), *RUN, *args, f"hydra.run.dir={out}"]
+def start(out: Path, *args, base: list[str] = RUN) -> subprocess.Popen:
+    command = [str(BIN / "flockrl-train"), *base, *args, f"hydra.run.dir={out}"]
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -75,19 +75,21 @@ def test_the_rl_run_learns_from_its_batches(tmp_path):
 
 #: test_resume's thirty rounds of one flock, learned by IPPO instead.
 RL = ["algorithm=ippo", "policy.input_norm=symlog", "algorithm.minibatch_frames=5"]
+#: test_resume's run without DAgger's learner options, which PPO does not read (and refuses).
+PPO_RUN = [o for o in RUN if not o.startswith(("trainer.updates_per_episode", "trainer.batch_size", "trainer.buffer"))]
 
 
 def test_an_rl_run_stopped_by_sigterm_continues_to_the_uninterrupted_run(tmp_path):
     reference, stopped = tmp_path / "reference", tmp_path / "stopped"
-    run("flockrl-train", *RUN, *RL, f"hydra.run.dir={reference}")
-    proc = start(stopped, *RL)
+    run("flockrl-train", *PPO_RUN, *RL, f"hydra.run.dir={reference}")
+    proc = start(stopped, *RL, base=PPO_RUN)
     wait_for_rows(proc, stopped, 4)
     proc.send_signal(signal.SIGTERM)
     _, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 128 + signal.SIGTERM, stderr[-2000:]
     done = rows(stopped)
     assert 4 <= done < 30 and checkpoint_episode(stopped) == done
-    proc = run("flockrl-train", *RUN, *RL, f"hydra.run.dir={stopped}")
+    proc = run("flockrl-train", *PPO_RUN, *RL, f"hydra.run.dir={stopped}")
     assert f"continuing {stopped / 'checkpoint.pt'} from episode {done} of 30" in proc.stdout
     assert_same_run(reference, stopped)
     learner = [torch.load(d / rundir.CHECKPOINT, weights_only=True)["learner"] for d in (reference, stopped)]
