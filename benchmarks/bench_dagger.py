@@ -1,6 +1,6 @@
 """Wall time per DAgger episode for the original code's protocol (N = 100, K = 3, 1000-step
 episodes, 200 Adam updates of 20 steps x all agents per episode), quiet and under load, with
-today's thread settings beside the default thread policy (flockrl.app.threads).
+today's thread settings beside the default thread policy (flockrl.app.machine.threads).
 
     python benchmarks/bench_dagger.py [--repeats 2] [--rounds 2] [--quick]
 
@@ -29,7 +29,7 @@ import subprocess
 import sys
 import time
 
-from flockrl.app import threads
+from flockrl.app.machine import threads
 
 STEPS, UPDATES, EPISODES, EVAL_EPISODES = 1000, 200, 400, 20
 SETTINGS = {"threads=2": "2", "threads=1": "1", "policy": "policy"}  # name -> the worker's --threads

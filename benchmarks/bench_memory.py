@@ -1,4 +1,5 @@
-"""Peak memory and time against the flock size, each case in a fresh process, beside flockrl.app.memory's estimate.
+"""Peak memory and time against the flock size, each case in a fresh process, beside
+flockrl.app.machine.memory's estimate.
 
 Cases (each run as its own child process; its peak RSS is the kernel's ru_maxrss of that child):
 
@@ -89,14 +90,14 @@ def child_step(n_agents: int, disc: float | None, steps: int, threads: int) -> N
 
 # ------------------------------------------------------------------------------ estimates
 def app_estimate(overrides: list[str], app: str, K: int) -> float:
-    """flockrl.app.memory's estimate (GB) of the app under these overrides."""
+    """flockrl.app.machine.memory's estimate (GB) of the app under these overrides."""
     from hydra import initialize_config_module
     from omegaconf import OmegaConf
 
-    from flockrl.app.command_line import compose_app
+    from flockrl.app.config.command_line import compose_app
+    from flockrl.app.config.config_store import register_configs
     from flockrl.app.factory import Run
-    from flockrl.app.memory import GB, run_estimate
-    from flockrl.app.store import register_configs
+    from flockrl.app.machine.memory import GB, run_estimate
 
     register_configs()
     with initialize_config_module("flockrl_conf", version_base="1.3"):
@@ -105,7 +106,7 @@ def app_estimate(overrides: list[str], app: str, K: int) -> float:
 
 
 def step_estimate(n_agents: int, disc: float | None) -> float:
-    from flockrl.app.memory import CANDIDATE_BYTES, GB, env_bytes, pairs_per_agent
+    from flockrl.app.machine.memory import CANDIDATE_BYTES, GB, env_bytes, pairs_per_agent
     from flockrl.sim.neighbours import DENSE_MAX_AGENTS
     from flockrl.sim.scenario import make_scenario
 
@@ -121,10 +122,10 @@ def make_checkpoint(path: Path) -> None:
     from hydra import initialize_config_module
     from omegaconf import OmegaConf
 
-    from flockrl.app.command_line import compose_app
+    from flockrl.app.config.command_line import compose_app
+    from flockrl.app.config.config_store import register_configs
     from flockrl.app.factory import Run
     from flockrl.app.rundir import checkpoint
-    from flockrl.app.store import register_configs
 
     register_configs()
     with initialize_config_module("flockrl_conf", version_base="1.3"):
@@ -153,7 +154,7 @@ def main():
 
     import torch
 
-    from flockrl.app.memory import GB, available_bytes, buffer_bytes
+    from flockrl.app.machine.memory import GB, available_bytes, buffer_bytes
 
     threads = a.threads or torch.get_num_threads()
     cases, wanted = a.cases.split(","), a.density.split(",")

@@ -19,7 +19,7 @@ import time
 import torch
 from tensordict import TensorDict
 
-from flockrl.app import threads
+from flockrl.app.machine import threads
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.learn.imitation import ImitationLearner
 from flockrl.learn.policy import AggregationGNN

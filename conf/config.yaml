@@ -1,6 +1,6 @@
 # What every app composes: its primary config (train.yaml, eval.yaml, export.yaml, fly.yaml) adds
 # the app's own sections and schema. Types and descriptions are the dataclass schemas in
-# flockrl/app/config.py (each app's --help lists the options it reads); scenarios come from the
+# flockrl/app/config/__init__.py (each app's --help lists the options it reads); scenarios come from the
 # installed scenario plugins, with their own defaults.
 defaults:
   - scenario: random_flock

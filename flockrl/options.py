@@ -25,7 +25,7 @@ NEIGHBOUR_BACKENDS = ("auto", "dense", "cell_list")
 INIT_METHODS = ("auto", "flock", "agent")
 #: What failed agents do (flockrl.sim.comms): stop transmitting, or also stop obeying.
 FAILURES = ("silent", "crash")
-#: The experiment trackers (flockrl.app.loggers).
+#: The experiment trackers (flockrl.app.results.loggers).
 LOGGERS = ("none", "csv", "tensorboard", "wandb", "mlflow")
 #: What the archive records (flockrl.archive): the training data and the Foxglove view, or the training data.
 RECORD_TOPICS = ("all", "training")

@@ -1,4 +1,4 @@
-"""Every rule a value must follow, written once: the config's dataclasses (``flockrl/app/groups.py``,
+"""Every rule a value must follow, written once: the config's dataclasses (``flockrl/app/config/schemas.py``,
 ``config.py``) check their options against these, and the library's constructors and methods
 their arguments, so ``trainer.lr=inf`` on the command line and ``ImitationLearner(lr=inf)`` are
 refused alike, in the same words, each naming its own option or argument. Torch-free.

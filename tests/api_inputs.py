@@ -295,8 +295,8 @@ def _scenario_config(scenario: str, **kwargs):
 
 def _params() -> list[Param]:
     from flockrl import Aggregation, BetaSchedule, CommsConfig, GlobalExpert, LocalExpert, make_scenario
-    from flockrl.learn.fused import ImitationLoss
     from flockrl.learn.imitation import cosine_schedule
+    from flockrl.learn.imitation_loss import ImitationLoss
 
     p = []
     # --- FlockingEnv and the scenario's parameters through it

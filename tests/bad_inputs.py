@@ -34,7 +34,7 @@ TINY = tiny_preset(
 def tiny(app: str, algorithm: str | None = None) -> list[str]:
     """The tiny job of ``app`` (training by ``algorithm``): TINY less what they do not read
     (flockrl-eval: the training's options; flockrl-export: the test flocks too; PPO: DAgger's learner)."""
-    from flockrl.app.command_line import APP_NAMES, is_read
+    from flockrl.app.config.command_line import APP_NAMES, is_read
 
     task = next(t for t, name in APP_NAMES.items() if name == app)
     return [o for o in TINY if is_read(task, *o.split("=", 1), algorithm=algorithm)]

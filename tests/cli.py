@@ -31,7 +31,7 @@ SCRIPTS = {
     e.name: e.value for e in importlib.metadata.distribution("flockrl").entry_points if e.group == "console_scripts"
 }
 #: The signals an app or a library it uses may take over (stop signals, Slurm's, resource limits').
-#: The config groups the plugins' options are stored in (flockrl.app.store), each app run again.
+#: The config groups the plugins' options are stored in (flockrl.app.config.config_store), each app run again.
 PLUGIN_GROUPS = ("scenario", "algorithm")
 SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2, signal.SIGXFSZ, signal.SIGALRM)
 
@@ -98,7 +98,7 @@ def _app_globals_restored(argv: list[str], env: dict | None, cwd):
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.hydra_config import HydraConfig
 
-    from flockrl.app import threads
+    from flockrl.app.machine import threads
 
     saved_argv, saved_env, saved_cwd = sys.argv, dict(os.environ), os.getcwd()
     saved_threads, saved_policy = torch.get_num_threads(), threads._policy

@@ -20,7 +20,7 @@ TOY = textwrap.dedent(
 
     import torch
 
-    from flockrl.app.algorithm_groups import AlgorithmConfig
+    from flockrl.app.config.algorithm_schemas import AlgorithmConfig
     from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
     from flockrl.learn.algorithm import Algorithm
     from flockrl.learn.onpolicy import PolicyCollector

@@ -86,8 +86,8 @@ def _public():
     from flockrl import archive
     from flockrl.archive.render import render_episode
     from flockrl.learn.evaluate import measure
-    from flockrl.learn.fused import ImitationLoss
     from flockrl.learn.imitation import cosine_schedule
+    from flockrl.learn.imitation_loss import ImitationLoss
     from flockrl.learn.offline import OfflineCollector
     from flockrl.sim.scenario import make_scenario
 
@@ -155,8 +155,8 @@ def _refused(make) -> bool:
 def _pairs():
     """(config dataclass, its values, option, library call of the same value)."""
     from flockrl import AggregationGNN, BetaSchedule
-    from flockrl.app.groups import DAggerConfig, GNNConfig, RecordConfig, TrainerConfig
-    from flockrl.learn.fused import ImitationLoss
+    from flockrl.app.config.schemas import DAggerConfig, GNNConfig, RecordConfig, TrainerConfig
+    from flockrl.learn.imitation_loss import ImitationLoss
     from tests.api_inputs import env, learner, written
 
     trainer = _yaml("train.yaml")["trainer"]  # flockrl-train's own config holds the trainer

@@ -234,9 +234,9 @@ def test_every_experiment_preset_composes_into_a_valid_config(preset):
     from hydra import initialize_config_module
     from omegaconf import OmegaConf
 
-    from flockrl.app.command_line import compose_app
-    from flockrl.app.reproduce import EXPERIMENTS
-    from flockrl.app.store import register_configs
+    from flockrl.app.config.command_line import compose_app
+    from flockrl.app.config.config_store import register_configs
+    from flockrl.app.results.reproduce import EXPERIMENTS
 
     app = next((e.app for e in EXPERIMENTS if e.name == preset), "flockrl-train")
     register_configs()

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from flockrl.app import rundir
-from flockrl.app.results import strict
+from flockrl.app.results.final_test import strict
 from flockrl.archive import ArchiveWriter, Recorder
 from flockrl.errors import BadInput
 from flockrl.keys import EXPERT_ACTION, Aggregation

@@ -8,7 +8,7 @@ import textwrap
 
 import pytest
 
-from flockrl.app.command_line import reads_config_only
+from flockrl.app.config.command_line import reads_config_only
 from tests.cli import run
 from tests.tiny import tiny_preset
 
@@ -194,7 +194,7 @@ def test_training_is_tracked_and_logged_under_the_apps_name(tmp_path, logger, re
     run("flockrl-train", *TINY, f"logger={logger}", f"hydra.run.dir={tmp_path}")
     assert not (tmp_path / "cli.log").exists()
     assert (
-        f"[flockrl.app.loggers][INFO] - logger={logger}: {tmp_path / logger}"
+        f"[flockrl.app.results.loggers][INFO] - logger={logger}: {tmp_path / logger}"
         in (tmp_path / "flockrl-train.log").read_text()
     )
     scalars = read(tmp_path)

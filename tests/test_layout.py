@@ -124,9 +124,9 @@ def test_the_config_group_files_offer_the_options_the_library_knows():
     "module",
     [
         "flockrl.app.config",
-        "flockrl.app.store",
+        "flockrl.app.config.config_store",
         "flockrl.app.cli",
-        "flockrl.app.protocol",
+        "flockrl.app.results.protocol",
         "flockrl.app.rundir",
         "flockrl.app.rundir.callback",
     ],

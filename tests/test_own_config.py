@@ -12,8 +12,8 @@ import pytest
 from hydra import initialize_config_module
 from omegaconf import OmegaConf
 
-from flockrl.app.command_line import NAMED_GROUPS, compose_app
-from flockrl.app.store import register_configs
+from flockrl.app.config.command_line import NAMED_GROUPS, compose_app
+from flockrl.app.config.config_store import register_configs
 from tests.bad_inputs import GNN, TINY, run_app, tiny
 
 CONF = Path(__file__).parents[1] / "conf"

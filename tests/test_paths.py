@@ -81,6 +81,6 @@ def test_a_folder_of_symlinked_runs_is_searched(tiny_run, tmp_path):
     outcome = run_app("flockrl-eval", [*TINY_EVAL, f"checkpoint={runs}", "policy.K=3"], tmp_path / "eval")
     assert outcome.code == 0, outcome.stderr
     assert [int(e["episode"][0]) for e in iter_episodes(runs, source="dagger")] == [0, 1]
-    from flockrl.app.report import report
+    from flockrl.app.results.report import report
 
     assert report(runs, figure_view=False)["jobs"] == 1

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from flockrl.app import protocol
+from flockrl.app.results import protocol
 from tests.cli import run
 
 #: A run of the original code's protocol (1000-step episodes), small in everything else.

@@ -86,7 +86,7 @@ def hydra_jobs(app: str, words: list[str], tmp: Path) -> list[tuple[str, list[st
     """The Hydra jobs a command line starts, each as (app, overrides): one, a multirun's first and
     last, or for flockrl-reproduce each experiment's preset with the overrides it passes on."""
     if app == "flockrl-reproduce":
-        from flockrl.app import reproduce
+        from flockrl.app.results import reproduce
 
         overrides = [w for w in words if "=" in w]
         names = [w for w in words if "=" not in w] or [e.name for e in reproduce.EXPERIMENTS] + list(reproduce.VARIANTS)

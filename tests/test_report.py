@@ -35,7 +35,7 @@ def test_training_seeds_are_aggregated(tmp_path):
 
 def test_a_group_left_at_its_default_option_is_named_by_that_option(tmp_path):
     """A job that chose ``algorithm=mappo`` beside one left at the default: the row says ippo, not the group's dict."""
-    from flockrl.app.report import load_jobs, swept
+    from flockrl.app.results.report import load_jobs, swept
 
     for job, (override, name) in enumerate([(["algorithm=mappo"], "mappo"), ([], "ippo")]):
         d = tmp_path / str(job)

@@ -8,8 +8,8 @@ import torch
 
 import flockrl.sim.cell_list
 import flockrl.sim.measures
-from flockrl.app import plots
-from flockrl.app.memory import Estimate, buffer_bytes, pairs_per_agent, require_fits
+from flockrl.app.machine.memory import Estimate, buffer_bytes, pairs_per_agent, require_fits
+from flockrl.app.results import plots
 from flockrl.errors import BadInput
 from flockrl.keys import Aggregation
 from flockrl.learn.evaluate import ControllerResult, bytes_per_agent_step, chunk_steps, measure

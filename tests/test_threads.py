@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flockrl.app import threads
+from flockrl.app.machine import threads
 from flockrl.errors import BadInput
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.learn.imitation import ImitationLearner

@@ -12,10 +12,10 @@ made from it, and the app runs.
 
 Bad input ends an app with a one-line ``flockrl: error: ...`` (or Hydra's message, for a wrong
 type or key) and exit status 2; so does an option the app or its algorithm does not read, naming
-who reads it (flockrl.app.command_line.refuse_unread), or one no app has (``+foo=1``). The heavy
+who reads it (flockrl.app.config.command_line.refuse_unread), or one no app has (``+foo=1``). The heavy
 modules (torch, TorchRL) are imported only once the config has been read: a command that only
 reads the config (--help, --cfg, --info, tab completion) imports none of them, taking the scenario
-plugins' config schemas from their cache (flockrl.app.schema_cache).
+plugins' config schemas from their cache (flockrl.app.config.schema_cache).
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app import store
-from flockrl.app.command_line import (
+from flockrl.app.config import config_store
+from flockrl.app.config.command_line import (
     APPS,
     check_command_line,
     command_line_overrides,
@@ -51,8 +51,9 @@ ConfigStore.__deepcopy__ = lambda self, memo: self
 
 def make_run(cfg: DictConfig, task: str):
     """The Run of this job, from its config and its command line."""
-    from flockrl.app import eval_app, loggers
+    from flockrl.app import eval_app
     from flockrl.app.factory import Run
+    from flockrl.app.results import loggers
 
     hydra_cfg = HydraConfig.get()
     choices = dict(hydra_cfg.runtime.choices)
@@ -75,7 +76,7 @@ def _app(task: str) -> None:
 
     def main(cfg: DictConfig):
         started.append(task)
-        store.say_broken(broken, OmegaConf.select(cfg, "scenario.name"))  # the chosen one's is the run's error
+        config_store.say_broken(broken, OmegaConf.select(cfg, "scenario.name"))  # the chosen one's is the run's error
         try:
             run = make_run(cfg, task)
             return importlib.import_module(f"flockrl.app.{APPS[task][0]}").main(run)
@@ -91,9 +92,9 @@ def _app(task: str) -> None:
             sys.exit(2)
 
     main.__name__, config_only = task, reads_config_only(sys.argv[1:])
-    broken = store.register_configs(cached=config_only, quiet=not config_only)
+    broken = config_store.register_configs(cached=config_only, quiet=not config_only)
     if not config_only:
-        store.refuse_broken(broken, sys.argv[1:])
+        config_store.refuse_broken(broken, sys.argv[1:])
     try:  # before Hydra composes: it would refuse another app's section with its own message
         refuse_unread_settings(task, command_line_overrides(sys.argv[1:]))
     except BadInput as err:
@@ -105,7 +106,7 @@ def _app(task: str) -> None:
         # Hydra reports a config it cannot compose (a wrong type or key, a bad override) and exits
         # with 1 before any job starts: that is bad input too.
         if stop.code == 1 and not started:
-            store.say_broken({} if config_only else broken)  # the cause, where a plugin failed to import
+            config_store.say_broken({} if config_only else broken)  # the cause, where a plugin failed to import
             raise SystemExit(2) from None
         raise
     except BrokenPipeError:  # `flockrl-train --help | head`: the reader has gone, nothing is wrong

@@ -13,12 +13,14 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app import loggers, memory, protocol, results, rundir
-from flockrl.app.command_line import APP_NAMES
+from flockrl.app import rundir
 from flockrl.app.config import differences, listing
+from flockrl.app.config.command_line import APP_NAMES
 from flockrl.app.factory import Run
+from flockrl.app.machine import memory
+from flockrl.app.machine.signals import Stop, StopSignals
+from flockrl.app.results import final_test, loggers, protocol
 from flockrl.app.rundir import checkpoint, trained
-from flockrl.app.signals import Stop, StopSignals
 from flockrl.errors import BadInput
 from flockrl.learn.experts import EXPERTS
 
@@ -39,10 +41,10 @@ IGNORES = (
 
 def configure(cfg: DictConfig, config_name: str, overrides: list[str], asked_policy: frozenset[str]):
     """The config of an evaluation of ``cfg.checkpoint``: the checkpoint's protocol, with what the
-    command line asked for on top (see :mod:`flockrl.app.protocol`); and the checkpoint, read."""
+    command line asked for on top (see :mod:`flockrl.app.results.protocol`); and the checkpoint, read."""
     from omegaconf.errors import OmegaConfBaseException
 
-    from flockrl.app.command_line import compose_app
+    from flockrl.app.config.command_line import compose_app
 
     path = trained.resolve(cfg.checkpoint, cfg.policy, asked_policy)
     data = checkpoint.load(path)
@@ -66,7 +68,7 @@ def main(run: Run) -> dict:
             return rundir.read_results(run.out)
         name, policy = controller(run)
         if run.checkpoint is not None:
-            print(f"flockrl: evaluating {run.checkpoint[0]} on {protocol.describe(results.protocol_of(run))}")
+            print(f"flockrl: evaluating {run.checkpoint[0]} on {protocol.describe(final_test.protocol_of(run))}")
         memory.check_run(run, "eval", policy.aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
         try:
             with (
@@ -74,7 +76,7 @@ def main(run: Run) -> dict:
                 run.tracking() as tracker,
                 run.viewer() as view,
             ):
-                summary = results.score(run, name, policy, archive, view)
+                summary = final_test.score(run, name, policy, archive, view)
                 loggers.log_evaluation(tracker, summary, step=0)
                 return summary
         except Stop as stopped:

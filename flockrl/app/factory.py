@@ -18,17 +18,19 @@ import functools
 import sys
 from pathlib import Path
 
-from flockrl.app import loggers, machine, rundir, threads
+from flockrl.app import machine, rundir
 from flockrl.app.config import AppConfig
-from flockrl.app.results import chained
+from flockrl.app.machine import threads
+from flockrl.app.results import loggers
+from flockrl.app.results.final_test import chained
 from flockrl.archive.reader import archive_files
 from flockrl.errors import BadInput
 from flockrl.files import writable
 from flockrl.keys import ACTION, HISTORY, Aggregation
 from flockrl.learn.collector import DAggerCollector
 from flockrl.learn.experts import EXPERTS
-from flockrl.learn.fused import ImitationLoss
 from flockrl.learn.imitation import ImitationLearner, cosine_schedule
+from flockrl.learn.imitation_loss import ImitationLoss
 from flockrl.learn.mixture import BetaSchedule
 from flockrl.learn.offline import OfflineCollector
 from flockrl.learn.policy import AggregationGNN

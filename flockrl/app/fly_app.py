@@ -18,7 +18,7 @@ import sys
 from flockrl.app import rundir
 from flockrl.app.eval_app import controller, start
 from flockrl.app.factory import Run
-from flockrl.app.signals import Stop, StopSignals
+from flockrl.app.machine.signals import Stop, StopSignals
 from flockrl.errors import BadInput
 
 

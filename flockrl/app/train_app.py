@@ -25,10 +25,12 @@ import sys
 
 from tqdm.auto import tqdm
 
-from flockrl.app import loggers, memory, results, rundir
+from flockrl.app import rundir
 from flockrl.app.factory import Run
+from flockrl.app.machine import memory
+from flockrl.app.machine.signals import Stop, StopSignals
+from flockrl.app.results import final_test, loggers
 from flockrl.app.rundir import checkpoint, resume
-from flockrl.app.signals import Stop, StopSignals
 from flockrl.errors import BadInput
 from flockrl.keys import Aggregation
 from flockrl.learn.algorithm import Algorithm
@@ -124,10 +126,10 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
             raise Stop(stop.received)
         train_seconds = state.elapsed
         print(f"trained in {train_seconds:.1f} s; checkpoint: {out / rundir.CHECKPOINT}")
-        summary = results.score(run, "gnn", algorithm.controller(), archive, view)
+        summary = final_test.score(run, "gnn", algorithm.controller(), archive, view)
         loggers.log_evaluation(tracker, summary, step=collector.episodes)
     summary["train_seconds"] = train_seconds
-    results.write(out, summary)
+    final_test.write(out, summary)
     return summary
 
 

@@ -1,7 +1,7 @@
 """The algorithm registry: flockrl's own (:data:`flockrl.options.ALGORITHMS`: ``dagger``,
 ``ippo`` and ``mappo``) and every installed plugin's, an entry point of group
 ``flockrl.algorithms`` naming an :class:`~flockrl.learn.algorithm.Algorithm` subclass whose
-``Config`` (a dataclass deriving from ``flockrl.app.algorithm_groups.AlgorithmConfig``) is its
+``Config`` (a dataclass deriving from ``flockrl.app.config.algorithm_schemas.AlgorithmConfig``) is its
 config group option ``algorithm=<name>``, as a scenario plugin's is. A new algorithm is one
 module (the class, its Config and ``from_run``) and one entry point, or one yaml in
 ``conf/algorithm/`` for flockrl's own. Torch-free: the classes are imported when asked for.

@@ -9,7 +9,7 @@ Two paths do the same Adam step on the same batches. The plain one runs the poli
 and works for any TensorDict policy. The fused one applies where the policy is one chain of
 ``nn.Linear`` layers and tanh / ReLU activations on one flattened input (the aggregation GNN):
 forward, backward and a fused Adam step written out on buffers allocated once, about twice as
-fast (:mod:`flockrl.learn.fused`). The first update checks the fused forward against the
+fast (:mod:`flockrl.learn.imitation_loss`). The first update checks the fused forward against the
 policy's own output and falls back to the plain path where they differ.
 """
 
@@ -25,13 +25,13 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from flockrl import rules
 from flockrl.errors import BadInput, check, number
-from flockrl.learn.fused import FusedMLPUpdate, ImitationLoss
+from flockrl.learn.imitation_loss import FusedMLPUpdate, ImitationLoss
 from flockrl.sim import devices
 
 #: Updates between two calls of the learner's hook (the apps look at the machine's load there).
 HOOK_EVERY = 25
 TRAINABLE = "a torch module with parameters to fit (an expert has none)"
-LOSS_ARGUMENT = "a flockrl.learn.fused.ImitationLoss, e.g. ImitationLoss('huber', delta=1.0)"
+LOSS_ARGUMENT = "a flockrl.learn.imitation_loss.ImitationLoss, e.g. ImitationLoss('huber', delta=1.0)"
 
 
 def non_finite(steps: TensorDictBase):
@@ -66,8 +66,8 @@ class ImitationLearner:
         seed (int, optional): the batches' random stream. Defaults to ``0``.
         fused (bool, optional): use the fused update where it applies (see the module docstring). Defaults to
             ``True``.
-        loss (ImitationLoss, optional): what is minimized (:class:`~flockrl.learn.fused.ImitationLoss`). Defaults
-            to ``None``: the paper's MSE.
+        loss (ImitationLoss, optional): what is minimized
+            (:class:`~flockrl.learn.imitation_loss.ImitationLoss`). Defaults to ``None``: the paper's MSE.
         lr_schedule (callable, optional): the step size of update k (counted from 0 over the learner's life) is
             ``lr * lr_schedule(k)`` (see :func:`cosine_schedule`). k is Adam's own step count, so a resumed learner
             continues the schedule where it stood, at its constructor's ``lr``. Defaults to ``None``: ``lr``.

@@ -14,8 +14,9 @@ A scenario decides, and only decides:
 The env does everything else: neighbours, features, experts, history, cost, specs, resets.
 
 Scenarios are found through the Python entry-point group ``flockrl.scenarios`` (name -> class;
-the registry and its config schema cache are in flockrl.sim.plugins and flockrl.app.schema_cache); the built-in ones in
-``scenarios/`` are registered exactly that way, in flockrl's own ``pyproject.toml``.
+the registry and its config schema cache are in flockrl.sim.plugins and
+flockrl.app.config.schema_cache); the built-in ones in ``scenarios/`` are registered exactly that
+way, in flockrl's own ``pyproject.toml``.
 """
 
 from __future__ import annotations

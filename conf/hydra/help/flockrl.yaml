@@ -1,5 +1,5 @@
 # --help of each app: the app, the config groups and every option it reads, with its current value
-# (this command line's overrides applied) and its description (flockrl/app/help.py renders
+# (this command line's overrides applied) and its description (flockrl/app/config/help.py renders
 # ${flockrl.groups:} and ${flockrl.options:} from the dataclass schemas).
 app_name: ${hydra.job.name}
 header: ${hydra.help.app_name}

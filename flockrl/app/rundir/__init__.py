@@ -41,7 +41,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from flockrl import files
-from flockrl.app.command_line import APP_NAMES
+from flockrl.app.config.command_line import APP_NAMES
 from flockrl.errors import BadInput
 from flockrl.options import LOGGERS
 
@@ -117,7 +117,7 @@ def read_manifest(directory: Path) -> dict | None:
 
 
 def _recorded(app: str) -> str:
-    """How ``run.json`` names ``app`` (a key of :data:`~flockrl.app.command_line.APP_NAMES`:
+    """How ``run.json`` names ``app`` (a key of :data:`~flockrl.app.config.command_line.APP_NAMES`:
     "train", "evaluate", "export", "fly"): its command less ``flockrl-``, "eval" for flockrl-eval."""
     return APP_NAMES[app].removeprefix("flockrl-")
 

@@ -17,7 +17,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 from flockrl.app import rundir
-from flockrl.app.command_line import APP_NAMES
+from flockrl.app.config.command_line import APP_NAMES
 from flockrl.errors import BadInput
 from flockrl.files import writable
 

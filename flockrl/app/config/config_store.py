@@ -17,9 +17,8 @@ import typing
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app import help, schema_cache
-from flockrl.app.algorithm_groups import AlgorithmConfig
-from flockrl.app.config import APP_CONFIGS, SCHEMAS
+from flockrl.app.config import APP_CONFIGS, SCHEMAS, help, schema_cache
+from flockrl.app.config.algorithm_schemas import AlgorithmConfig
 from flockrl.errors import BadInput
 from flockrl.learn.algorithms import plugin_algorithms
 from flockrl.sim.plugins import load_plugin, scenario_entry_points
@@ -62,7 +61,7 @@ def _algorithm_config(name: str):
     if not (isinstance(config, type) and issubclass(config, AlgorithmConfig) and dataclasses.is_dataclass(config)):
         raise BadInput(
             f"algorithm plugin {name!r} ({plugin_algorithms()[name].value}): its Config must be a dataclass "
-            "deriving from flockrl.app.algorithm_groups.AlgorithmConfig"
+            "deriving from flockrl.app.config.algorithm_schemas.AlgorithmConfig"
         )
     return dataclasses.replace(config(), name=name)
 

@@ -2,7 +2,7 @@
 test flocks (:func:`score`), then ``results.json``, the plots and the table printed at the end.
 
 ``results.json`` holds the protocol (the test scenario, the evaluation's settings, the radio and
-what the controller was trained under: see :mod:`flockrl.app.protocol`), the policy (name and
+what the controller was trained under: see :mod:`flockrl.app.results.protocol`), the policy (name and
 what it observes) and, per controller, the cost mean, std and per episode and the per-step
 curves (velocity difference, nearest-neighbour distance); with validation flocks, the
 controller under test on them.
@@ -19,7 +19,9 @@ from pathlib import Path
 import torch
 
 from flockrl import files
-from flockrl.app import plots, protocol, rundir, threads
+from flockrl.app import rundir
+from flockrl.app.machine import threads
+from flockrl.app.results import plots, protocol
 from flockrl.errors import BadInput
 from flockrl.learn.evaluate import ControllerResult, evaluate, measure
 from flockrl.learn.experts import EXPERTS, Expert
@@ -138,7 +140,7 @@ def summary(
     results: dict[str, ControllerResult], policy: dict, packet: int, validation: dict | None = None, **protocol
 ) -> dict:
     """results.json: the ``protocol`` (``scenario``, ``eval``, ``comms``, ``training``; see
-    :mod:`flockrl.app.protocol`), the policy, each controller's results and, where the run has
+    :mod:`flockrl.app.results.protocol`), the policy, each controller's results and, where the run has
     validation flocks, the controller under test on them."""
     controllers = {name: r.summary() for name, r in results.items()}
     return {**protocol, "policy": policy, "bytes_per_packet": packet, "controllers": controllers} | (

@@ -5,7 +5,7 @@ whether Hydra only reads the config for the arguments given. Torch-free.
 
 What an app reads is its config's sections (:data:`~flockrl.app.config.APP_CONFIGS`), narrowed by
 its ``READS``; what an algorithm reads outside ``algorithm.*`` is its schema's ``READS``
-(:mod:`flockrl.app.algorithm_groups`). :func:`refuse_unread` is the one rule over both.
+(:mod:`flockrl.app.config.algorithm_schemas`). :func:`refuse_unread` is the one rule over both.
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from flockrl.app.command_line import is_read, typed
-from flockrl.app.report import report
+from flockrl.app.config.command_line import is_read, typed
+from flockrl.app.results.report import report
 from flockrl.errors import BadInput
 from flockrl.files import writable
 

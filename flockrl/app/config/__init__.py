@@ -7,9 +7,9 @@ Every option's value lives in exactly one place: the YAML files under ``conf/`` 
 composes in ``conf/config.yaml``, each app's own sections in its primary config, ``train.yaml``
 and so on, and one file per group option), read through these dataclasses, so a wrong key or
 type fails at start with Hydra's message. An app composes only its own sections, and says in
-``READS`` what it reads of them where that is not all (flockrl.app.command_line refuses the
+``READS`` what it reads of them where that is not all (flockrl.app.config.command_line refuses the
 rest). The comment after each field is its
-description; each dataclass (the groups' are in :mod:`flockrl.app.groups`) checks its own fields
+description; each dataclass (the groups' are in :mod:`flockrl.app.config.schemas`) checks its own fields
 when it is made (``__post_init__``), against the allowed values of :mod:`flockrl.options`.
 :meth:`AppConfig.validate` holds every rule that compares settings and computes, once, the
 sizes that follow from them (:class:`Derived`).
@@ -33,9 +33,9 @@ from typing import Any, ClassVar
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from flockrl import rules
-from flockrl.app.algorithm_groups import DAggerAlgorithmConfig, IPPOConfig, MAPPOConfig
-from flockrl.app.flight_config import ExportConfig, FlyConfig, ViewerConfig
-from flockrl.app.groups import (
+from flockrl.app.config.algorithm_schemas import DAggerAlgorithmConfig, IPPOConfig, MAPPOConfig
+from flockrl.app.config.flight_schemas import ExportConfig, FlyConfig, ViewerConfig
+from flockrl.app.config.schemas import (
     DAggerConfig,
     EnvConfig,
     EvalConfig,
@@ -138,7 +138,7 @@ class AppConfig:
     only some (every option it composes where it is None)."""
 
     #: The options the app reads (a section, an option, or ``option=value`` for one value of
-    #: it); None: every option it composes. :func:`flockrl.app.command_line.refuse_unread`
+    #: it); None: every option it composes. :func:`flockrl.app.config.command_line.refuse_unread`
     #: refuses the others.
     READS: ClassVar[tuple[str, ...] | None] = None
 
@@ -342,7 +342,7 @@ class FlyAppConfig(CheckpointAppConfig):
     fly: FlyConfig = MISSING  # the controller flown by robot processes
 
 
-#: Each app's config, by the app's name in flockrl.app.command_line.APPS.
+#: Each app's config, by the app's name in flockrl.app.config.command_line.APPS.
 APP_CONFIGS = {"train": TrainAppConfig, "evaluate": EvalAppConfig, "export": ExportAppConfig, "fly": FlyAppConfig}
 
 

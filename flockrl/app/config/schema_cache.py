@@ -27,7 +27,7 @@ from importlib.metadata import EntryPoint
 from pathlib import Path
 from typing import Any
 
-from flockrl.app.fielddocs import class_doc, field_docs
+from flockrl.app.config.fielddocs import class_doc, field_docs
 from flockrl.sim.plugins import scenario_entry_points
 
 CACHE_FORMAT = 1

@@ -1,5 +1,5 @@
 """Each app's ``--help``: the config groups and every option the app (and the algorithm chosen)
-reads, by :func:`flockrl.app.command_line.is_read`, grouped by config group, with its current
+reads, by :func:`flockrl.app.config.command_line.is_read`, grouped by config group, with its current
 value (the command line's overrides applied) and its description; a group's ``name`` is no
 option (the option chosen is its name).
 
@@ -21,8 +21,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app.command_line import APP_NAMES, is_read
-from flockrl.app.fielddocs import class_doc, field_docs
+from flockrl.app.config.command_line import APP_NAMES, is_read
+from flockrl.app.config.fielddocs import class_doc, field_docs
 
 KEY_WIDTH = 34  # the value column: descriptions start here, or after a longer key=value
 
@@ -91,5 +91,5 @@ def _flow(value: Any) -> str:
     return str(value)
 
 
-#: The help template's resolvers (conf/hydra/help/flockrl.yaml), registered by flockrl.app.store.
+#: The help template's resolvers (conf/hydra/help/flockrl.yaml), registered by flockrl.app.config.config_store.
 RESOLVERS = {"flockrl.groups": groups, "flockrl.options": options}

@@ -31,7 +31,7 @@ from pathlib import Path
 import yaml
 from matplotlib.ticker import MaxNLocator
 
-from flockrl.app.plots import plt
+from flockrl.app.results.plots import plt
 from flockrl.app.rundir import RESULTS, read_results
 from flockrl.errors import BadInput
 from flockrl.files import find, writable

@@ -21,7 +21,7 @@ class AlgorithmConfig:
     """The base of every ``algorithm=`` option's schema: flockrl's own and a plugin's (an
     algorithm plugin's ``Config``, see flockrl.learn.algorithms, derives from it and adds its fields)."""
 
-    #: The options outside ``algorithm.*`` it reads (flockrl.app.command_line.refuse_unread refuses
+    #: The options outside ``algorithm.*`` it reads (flockrl.app.config.command_line.refuse_unread refuses
     #: the others where another algorithm reads them); None: any.
     READS: ClassVar[tuple[str, ...] | None] = None
 

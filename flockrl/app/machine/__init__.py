@@ -1,5 +1,5 @@
 """The machine a run takes: a device it has, what a collector backend needs installed, torch's
-threads (:mod:`flockrl.app.threads`' policy, or cores / jobs beside other jobs) and the seed."""
+threads (:mod:`flockrl.app.machine.threads`' policy, or cores / jobs beside other jobs) and the seed."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import logging
 
 import torch
 
-from flockrl.app import threads
 from flockrl.app.config import AppConfig
+from flockrl.app.machine import threads
 from flockrl.errors import BadInput
 from flockrl.sim.devices import device
 

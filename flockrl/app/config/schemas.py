@@ -233,7 +233,7 @@ class RecordConfig:
 
 @dataclass
 class LoggerConfig:
-    """Experiment tracking through TorchRL's loggers (flockrl.app.loggers); csv and tensorboard write
+    """Experiment tracking through TorchRL's loggers (flockrl.app.results.loggers); csv and tensorboard write
     into the run directory (csv/, tensorboard/)."""
 
     name: str = MISSING  # none, csv, tensorboard, wandb or mlflow
