@@ -14,8 +14,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from flockrl.app import rundir
-from flockrl.app.config import differences, listing
 from flockrl.app.config.command_line import APP_NAMES
+from flockrl.app.config.comparison import differences, listing
 from flockrl.app.factory import Run
 from flockrl.app.machine import memory
 from flockrl.app.machine.signals import Stop, StopSignals

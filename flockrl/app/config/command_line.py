@@ -19,7 +19,8 @@ from hydra._internal.utils import get_args_parser
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf
 
-from flockrl.app.config import APP_CONFIGS, FOLLOWS, SCHEMAS, flatten, unknown_keys
+from flockrl.app.config import APP_CONFIGS, FOLLOWS, SCHEMAS, unknown_keys
+from flockrl.app.config.comparison import flatten
 from flockrl.errors import BadInput
 
 #: What each app runs (its module in flockrl.app, and its primary config in conf/).

@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import asdict
 
-from flockrl.app.config import flatten
+from flockrl.app.config.comparison import flatten
 from flockrl.sim.comms import CommsConfig
 
 #: The groups whose option, when another than the checkpoint's, brings its own defaults.

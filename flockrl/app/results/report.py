@@ -97,7 +97,7 @@ def protocol_fields(results: dict) -> dict:
     """What a job's results.json says of its protocol, flat: the test scenario's parameters
     (``scenario.*``), the test flocks (``eval.*``), the radio, the scenario trained on
     (``training.scenario.*``) and the validation flocks. Empty for a results.json without it."""
-    from flockrl.app.config import flatten
+    from flockrl.app.config.comparison import flatten
 
     fields = {f"eval.{k}": v for k, v in (results.get("eval") or {}).items()}
     for part in ("scenario", "comms"):

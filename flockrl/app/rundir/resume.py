@@ -20,7 +20,7 @@ import torch
 
 from flockrl import files
 from flockrl.app import rundir
-from flockrl.app.config import differences, listing
+from flockrl.app.config.comparison import differences, listing
 from flockrl.app.rundir import checkpoint, trained
 from flockrl.errors import BadInput
 from flockrl.keys import upgraded
