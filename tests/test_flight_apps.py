@@ -50,7 +50,7 @@ def test_fly_flies_robot_processes_and_writes_flight_json_and_an_archive(tmp_pat
         f"checkpoint={TRAINED}",
         "fly.robots=5",
         "fly.steps=30",
-        "record=all",
+        "record.enabled=true",  # flockrl-fly reads record.enabled only
         f"hydra.run.dir={tmp_path}",
     )
     flight = json.loads((tmp_path / "flight.json").read_text())
