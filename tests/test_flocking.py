@@ -157,10 +157,10 @@ def test_whole_flock_rejection_is_uniform_conditioned():
 
 def test_impossible_rule_is_a_clear_error():
     with pytest.raises(ValueError, match="could not sample"):
-        sample_flock_positions(1, 30, 50.0, 0.2, 0.1, "flock", torch.Generator().manual_seed(0), max_tries=5000)
+        sample_flock_positions(1, 30, 50.0, 0.2, 0.1, "flock", torch.Generator().manual_seed(0), max_tries=200)
     with pytest.raises(ValueError, match="rounds of redrawing"):
-        # 400 agents with 0.1 m exclusion cannot fit a 0.5 m disc.
-        sample_flock_positions(1, 400, 0.5, 1.0, 0.1, "agent", torch.Generator().manual_seed(0), max_tries=50)
+        # 400 agents with 0.1 m exclusion cannot fit a 0.5 m disc (a round of redrawing them takes ~0.5 s).
+        sample_flock_positions(1, 400, 0.5, 1.0, 0.1, "agent", torch.Generator().manual_seed(0), max_tries=3)
 
 
 @pytest.mark.fast
