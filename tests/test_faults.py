@@ -176,8 +176,7 @@ def test_a_slurm_sweep_with_a_job_requeued_and_then_rerun_loses_nothing(referenc
     assert_same_run(reference, job)
     assert (tmp_path / "0" / "results.json").is_file()
     before = {d: (d / "results.json").read_bytes() for d in (tmp_path / "0", job)}
-    again = subprocess.run(command, capture_output=True, text=True, timeout=900)  # the sweep requeued whole
-    assert again.returncode == 0, again.stderr[-3000:]
+    run("flockrl-train", *command[1:])  # the sweep requeued whole (its jobs are the launcher's processes)
     logs = "\n".join(p.read_text() for p in tmp_path.glob(".submitit/*/*_log.out"))
     assert logs.count("holds this run complete") >= 2
     assert {d: (d / "results.json").read_bytes() for d in before} == before
