@@ -30,9 +30,9 @@ BIN = Path(sys.executable).parent
 SCRIPTS = {
     e.name: e.value for e in importlib.metadata.distribution("flockrl").entry_points if e.group == "console_scripts"
 }
-#: The signals an app or a library it uses may take over (stop signals, Slurm's, resource limits').
 #: The config groups the plugins' options are stored in (flockrl.app.config.config_store), each app run again.
 PLUGIN_GROUPS = ("scenario", "algorithm")
+#: The signals an app or a library it uses may take over (stop signals, Slurm's, resource limits').
 SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2, signal.SIGXFSZ, signal.SIGALRM)
 
 
