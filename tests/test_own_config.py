@@ -12,7 +12,7 @@ import pytest
 from hydra import initialize_config_module
 from omegaconf import OmegaConf
 
-from flockrl.app.config.command_line import NAMED_GROUPS, compose_app
+from flockrl.app.config.command_line import NAMED_GROUPS, compose_app, is_read
 from flockrl.app.config.config_store import register_configs
 from tests.bad_inputs import GNN, TINY, run_app, tiny
 
@@ -115,13 +115,14 @@ def test_each_app_composes_only_its_own_sections(config_name, sections):
         (
             "flockrl-export",
             [GNN, "comms=lossy"],
-            "comms=lossy is not allowed: flockrl-export reads comms.message_dtype only; flockrl-train, flockrl-eval do",
+            "comms=lossy is not allowed: it sets comms.loss=0.1, and flockrl-export does not read comms.loss",
         ),
         ("flockrl-export", [GNN, "eval.episodes=3"], "flockrl-export does not read eval.episodes"),
         ("flockrl-export", [GNN, "record=all"], "record=all is not allowed: flockrl-export does not read record"),
-        ("flockrl-fly", [GNN, "comms=lossy", "comms.loss=0.5"], "comms=lossy is not allowed: flockrl-fly reads"),
+        ("flockrl-fly", [GNN, "comms=lossy", "comms.loss=0.5"], "comms=lossy is not allowed: it sets comms.loss=0.1"),
         ("flockrl-fly", [GNN, "comms.loss=0.5"], "comms.loss=0.5 is not allowed: flockrl-fly does not read"),
-        ("flockrl-fly", [GNN, "comms=delayed"], "comms=delayed is not allowed: flockrl-fly reads"),
+        ("flockrl-fly", [GNN, "comms=delayed"], "comms=delayed is not allowed: it sets comms.delay=1, and flockrl-fly"),
+        ("flockrl-fly", [GNN, "record=sweep"], "record=sweep is not allowed: it sets record.every=20, and flockrl-fly"),
         ("flockrl-fly", [GNN, "eval.episodes=7"], "eval.episodes=7 is not allowed: flockrl-fly does not read"),
         ("flockrl-train", ["scenario.name=leaders"], "scenario.name is the name of the scenario option chosen"),
         ("flockrl-train", ["algorithm=ippo", "algorithm.name=mappo"], "choose one with algorithm=mappo"),
@@ -137,6 +138,15 @@ def test_an_option_the_app_or_its_algorithm_does_not_read_is_refused_naming_who_
     assert outcome.code == 2 and "Traceback" not in outcome.stderr and len(errors) == 1, outcome.stderr
     assert said in errors[0], errors[0]
     assert not (tmp_path / "run.json").exists()  # refused before any work
+
+
+@pytest.mark.parametrize("choice", ["record=off", "record=all", "comms=ideal"])
+def test_a_group_option_setting_only_what_the_app_reads_is_chosen(choice):
+    """flockrl-fly reads record.enabled and comms.message_dtype of those groups: record=off changes only the one,
+    comms=ideal nothing, so choosing them is no option it ignores."""
+    group, option = choice.split("=")
+    assert is_read("fly", group, option)
+    assert is_read("export", group, option) == (group == "comms")  # it reads comms.message_dtype, no record
 
 
 @pytest.mark.parametrize(

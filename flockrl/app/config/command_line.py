@@ -108,6 +108,9 @@ def refuse_unread(task: str, overrides: list[tuple[str, str | None]], algorithm:
                 f"{setting} is not allowed: {key} is the name of the {section} option chosen (choose one with "
                 f"{section}={value or 'OPTION'})"
             )
+        if value is not None and "." not in key and _reads_part_of(task, key):
+            _refuse_unread_choice(task, key, value, algorithm)
+            continue
         if not reads(app_reads(task), key, value):
             others = [APP_NAMES[t] for t in APPS if t != task and reads(app_reads(t), key, value)]
             if not others:
@@ -143,6 +146,46 @@ def refuse_unread(task: str, overrides: list[tuple[str, str | None]], algorithm:
                 + (f"; {_readers(others)}" if others else "")
                 + f" ({own})"
             )
+
+
+def _reads_part_of(task: str, group: str) -> bool:
+    """Whether the app ``task`` reads some options of ``group``, not all."""
+    return not reads(app_reads(task), group, None) and any(e.startswith(group + ".") for e in app_reads(task))
+
+
+def _refuse_unread_choice(task: str, group: str, option: str, algorithm: str | None) -> None:
+    """A group option chosen for an app that reads part of the group (flockrl-fly: ``record.enabled``)
+    is refused for what it sets that the app does not read and the app's default option sets otherwise
+    (``record=off`` sets record.enabled only; ``record=sweep`` sets record.every, which a flight ignores)."""
+    default = _default_option(group)
+    chosen, before = group_settings(group, option), group_settings(group, default) if default else {}
+    changed = [(f"{group}.{k}", v) for k, v in chosen.items() if before.get(k) != v]
+    try:
+        refuse_unread(task, changed, algorithm)
+    except BadInput as err:
+        setting, _, reason = str(err).partition(" is not allowed: ")
+        raise BadInput(f"{group}={option} is not allowed: it sets {setting}, and {reason}") from None
+
+
+def _default_option(group: str) -> str | None:
+    """The option of ``group`` that conf/config.yaml's defaults choose (None: none)."""
+    defaults = yaml.safe_load(files("flockrl_conf").joinpath("config.yaml").read_text()).get("defaults", [])
+    return next((str(d[group]) for d in defaults if isinstance(d, dict) and group in d), None)
+
+
+def group_settings(group: str, option: str) -> dict[str, str]:
+    """What ``conf/<group>/<option>.yaml`` sets, with the options of its group it builds on
+    (``record=off`` builds on ``all``), as flat keys and command-line values; {} for no such file
+    (Hydra says so itself)."""
+    path = files("flockrl_conf").joinpath(group, f"{option}.yaml")
+    if not path.is_file():
+        return {}
+    data = yaml.safe_load(path.read_text()) or {}
+    found = {}
+    for entry in data.pop("defaults", []):
+        if isinstance(entry, str) and entry != "_self_" and not entry.startswith("/"):
+            found |= group_settings(group, entry)
+    return found | {key: _text(value) for key, value in flatten(data).items()}
 
 
 def refuse_unread_settings(task: str, overrides: list[str], algorithm: str | None = None) -> None:
