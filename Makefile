@@ -22,8 +22,9 @@ lint: setup
 	$(BIN)/ruff check flockrl scenarios plugins tests benchmarks
 	$(BIN)/ruff format --check flockrl scenarios plugins tests benchmarks
 
+# One pytest worker per core (pytest-xdist), each test file on one worker: its module fixtures made once.
 test: setup lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 # The library layer alone (tests marked fast: no app, no Hydra run), in under a minute.
 test-fast: setup

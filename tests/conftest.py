@@ -13,6 +13,13 @@ from hypothesis import settings
 
 from tests.bad_inputs import tiny_archive
 
+# pytest-xdist's workers share the cores: torch's own threads would spin-wait on each other's
+# (5-40x slower regions, see flockrl/app/machine/threads.py), so each worker takes its share.
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
+    import torch
+
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+
 settings.register_profile("ci", derandomize=True, print_blob=True, deadline=None)
 settings.register_profile("explore", derandomize=False, print_blob=True, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
