@@ -1,5 +1,5 @@
 """DAgger collection speed: DAggerCollector's generic path (TorchRL's Collector) against its fast
-path (flockrl.learn.rollout), with the GNN and the global expert in the loop (beta = 0.5, so both
+path (flockrl.learn.flock_rollout), with the GNN and the global expert in the loop (beta = 0.5, so both
 act), for the reference protocol: N = 100, 1000-step episodes, K = 3.
 
     python benchmarks/bench_collect.py [--B 1 8] [--batches 3] [--steps 1000] [--threads 1] [--eager]

@@ -270,7 +270,7 @@ def test_the_reusable_components_import_without_hydra():
     modules = [
         "flockrl.sim.env",
         "flockrl.learn.collector",
-        "flockrl.learn.rollout",
+        "flockrl.learn.flock_rollout",
         "flockrl.learn.imitation",
         "flockrl.learn.policy",
     ]

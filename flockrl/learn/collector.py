@@ -7,7 +7,7 @@ Each iteration yields one ordinary TorchRL batch ``[*batch, T]`` (``[B, T]`` for
 them): the mixture's action, whether the expert acted, beta and (with ``label_key``) the
 expert's action at every step, beside everything the env gives. :class:`LocalDAgger` is the
 collection itself, in one process: the mixture on one env, through
-:class:`~flockrl.learn.rollout.FlockRollout` for a bare FlockingEnv and
+:class:`~flockrl.learn.flock_rollout.FlockRollout` for a bare FlockingEnv and
 :class:`~flockrl.learn.env_rollout.EnvRollout` for any other env (the same batches).
 """
 
@@ -28,8 +28,8 @@ from flockrl import rules
 from flockrl.errors import BadInput, check
 from flockrl.keys import TRAJ_IDS
 from flockrl.learn.env_rollout import EnvRollout
+from flockrl.learn.flock_rollout import FlockRollout, episodes_begun
 from flockrl.learn.mixture import BetaSchedule, MixturePolicy
-from flockrl.learn.rollout import FlockRollout, episodes_begun
 from flockrl.learn.workers import WorkerPool
 
 

@@ -1,7 +1,7 @@
 """Rollouts of any TorchRL env through its public API, as TorchRL's Collector makes them.
 
 :class:`EnvRollout` is the generic path of DAgger's collection and of the evaluations, for envs
-:class:`~flockrl.learn.rollout.FlockRollout` does not step (a transformed or batched env, VMAS,
+:class:`~flockrl.learn.flock_rollout.FlockRollout` does not step (a transformed or batched env, VMAS,
 ``PendulumEnv``): per step the policy writes into the carrier and ``env.step_and_maybe_reset``
 steps it, resetting the envs that are done; the steps are stacked along a time dimension after
 the env's batch dimensions. The batch has the keys and values TorchRL's Collector gives for the

@@ -2,7 +2,7 @@
 
 For each controller the env is re-seeded with the same evaluation seed, so every controller
 starts from the same initial flocks (and, with a stochastic dt, sees the same sequence of step
-lengths). The flights are collected through :class:`~flockrl.learn.rollout.FlockRollout` (any
+lengths). The flights are collected through :class:`~flockrl.learn.flock_rollout.FlockRollout` (any
 other env: :class:`~flockrl.learn.env_rollout.EnvRollout`) in chunks of whole steps, so that
 memory stays bounded; a ``postproc`` (the MCAP recorder, for one) sees every chunk.
 
@@ -21,7 +21,7 @@ from flockrl import rules
 from flockrl.errors import BadInput, check
 from flockrl.keys import Aggregation
 from flockrl.learn.env_rollout import EnvRollout
-from flockrl.learn.rollout import FlockRollout
+from flockrl.learn.flock_rollout import FlockRollout
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.measures import FlightMeasures
 

@@ -4,7 +4,7 @@ for the same env and policy, and resumes exactly.
 
 Each iteration is one batch ``[*batch, T]`` of ``steps`` steps of every env under ``policy``,
 sampled (``ExplorationType.RANDOM``, as TorchRL's Collector samples); through
-:class:`~flockrl.learn.rollout.FlockRollout` for a bare FlockingEnv (the fast path DAgger takes)
+:class:`~flockrl.learn.flock_rollout.FlockRollout` for a bare FlockingEnv (the fast path DAgger takes)
 and :class:`~flockrl.learn.env_rollout.EnvRollout` for any other env. ``tests/test_ppo.py`` checks
 the batches against ``torchrl.collectors.Collector``'s bit for bit. The state (:meth:`state_dict`)
 is the episode count, the rollout's carrier, trajectory counter and the env's random streams,
@@ -26,7 +26,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from flockrl.errors import BadInput, require
 from flockrl.keys import TRAJ_IDS
 from flockrl.learn.env_rollout import EnvRollout
-from flockrl.learn.rollout import FlockRollout, episodes_begun
+from flockrl.learn.flock_rollout import FlockRollout, episodes_begun
 
 
 class PolicyCollector(BaseCollector):
