@@ -43,7 +43,7 @@ _PUBLIC = {
     "make_critic": "flockrl.learn.ppo",
     "Algorithm": "flockrl.learn.algorithm",
     "DAgger": "flockrl.learn.dagger",
-    "PPO": "flockrl.learn.ppo",
+    "PPO": "flockrl.learn.ppo_algorithm",
     "export": "flockrl.flight.export",
     "Flight": "flockrl.flight.world",
     "BadInput": "flockrl.errors",

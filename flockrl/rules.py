@@ -16,6 +16,7 @@ from flockrl.errors import Rule, integer, number
 from flockrl.options import (
     ACTIVATIONS,
     COLLECTOR_BACKENDS,
+    CRITICS,
     INPUT_NORMS,
     LOSSES,
     LR_SCHEDULES,
@@ -107,6 +108,16 @@ REWARD = one_of(REWARDS)
 RECORD_TOPIC = one_of(RECORD_TOPICS)
 
 # ------------------------------------------------------------------- architecture
+# PPO (algorithm.* of ippo and mappo, and flockrl.learn.ppo's arguments).
+CRITIC = one_of(CRITICS)
+DISCOUNT = Rule(lambda v: number(v, 0.0, 1.0), "a discount in [0, 1]")
+GAE_LAMBDA = Rule(lambda v: number(v, 0.0, 1.0), "a number in [0, 1]")
+CLIP_EPSILON = Rule(lambda v: number(v, 0.0, 1.0, above=True), "a number in (0, 1]")
+ENTROPY_COEFF = Rule(lambda v: number(v, 0.0, 1e3), "a number in [0, 1000]")
+EPOCHS = Rule(lambda v: integer(v, 1, 10_000), "an integer in [1, 10000]")
+MAX_GRAD_NORM = Rule(lambda v: number(v, 0.0, 1e9, above=True), "a number > 0")
+SCALE = Rule(lambda v: number(v, 0.0, 1e6, above=True), "a number in (0, 1e6]")
+
 K = Rule(lambda v: integer(v, 1, MAX_K), f"an integer in [1, {MAX_K}] (slots of the aggregation sequence)")
 HIDDEN = Rule(_widths, f"a list of layer widths in [1, {MAX_WIDTH}]")
 

@@ -272,6 +272,33 @@ def with_nan() -> TensorDictBase:
     return nan
 
 
+def critic(**kwargs):
+    """make_critic's value network for the small env's 5 agents, with ``kwargs``."""
+    from flockrl import make_critic
+
+    return make_critic(**({"K": 3, "n_agents": 5} | kwargs))
+
+
+@functools.cache
+def ppo_batch() -> TensorDictBase:
+    """One on-policy batch [1, 4] of the small env, sampled from a fresh actor."""
+    from flockrl import PolicyCollector, PPOLearner
+    from flockrl.learn.ppo import LOC
+
+    actor = PPOLearner(gnn(out_key=LOC), critic(), minibatch_frames=2).actor
+    return next(iter(PolicyCollector(env(), actor, steps=4)))
+
+
+def ppo_updated(**kwargs):
+    """A PPOLearner made with ``kwargs``, after one update on :func:`ppo_batch`: its figures and weights."""
+    from flockrl import PPOLearner
+    from flockrl.learn.ppo import LOC
+
+    args = {"gnn": gnn(out_key=LOC), "critic": critic(), "minibatch_frames": 2, "epochs": 1} | kwargs
+    learner = PPOLearner(**args)
+    return learner.update(ppo_batch().clone()), learner.controller()
+
+
 # ------------------------------------------------------------------------ the table
 def _p(api, arg, call, invalid, valid, kind=None, names=()):
     return Param(api, arg, call, list(invalid), list(valid), kind, tuple(names))
@@ -682,6 +709,28 @@ def _params() -> list[Param]:
         _p("OfflineCollector", "label_key", _kw(offline, "label_key"), KEY, []),
         _p("OfflineCollector", "epochs", _kw(offline, "epochs"), COUNT, [1, 2], "count"),
         _p("OfflineCollector", "sources", _kw(offline, "sources"), [[], [5], 5], [None, ["dagger"]]),
+    ]
+    # --- PPO: the value network and the learner
+    p += [
+        _p("make_critic", "K", _kw(critic, "K"), [0, 65, 1.5, "3", True], [2], "count"),
+        _p("make_critic", "n_agents", _kw(critic, "n_agents"), COUNT, [5], "count"),
+        _p("make_critic", "critic", _kw(critic, "critic"), CHOICE, ["local", "global"], "choice"),
+        _p("make_critic", "centralised", _kw(critic, "centralised"), FLAG, [False, True]),
+        _p("make_critic", "hidden", _kw(critic, "hidden"), [[0], [-1], "64", 5, [1.5]], [[8], [4, 4]]),
+        _p("make_critic", "activation", _kw(critic, "activation"), CHOICE, ["tanh", "relu"], "choice"),
+        _p("PPOLearner", "gnn", _kw(ppo_updated, "gnn"), [5, None, gnn()], []),
+        _p("PPOLearner", "critic", _kw(ppo_updated, "critic"), [5, None, gnn()], []),
+        _p("PPOLearner", "action_unit", _kw(ppo_updated, "action_unit"), POSITIVE + [1e7], [1.0, 10.0], "positive"),
+        _p("PPOLearner", "init_sigma", _kw(ppo_updated, "init_sigma"), POSITIVE + [1e7], [0.5, 3.0], "positive"),
+        _p("PPOLearner", "gamma", _kw(ppo_updated, "gamma"), PROBABILITY, [0.0, 0.99], "probability"),
+        _p("PPOLearner", "lmbda", _kw(ppo_updated, "lmbda"), PROBABILITY, [0.0, 0.95], "probability"),
+        _p("PPOLearner", "clip_epsilon", _kw(ppo_updated, "clip_epsilon"), [0, *PROBABILITY], [0.1, 1.0]),
+        _p("PPOLearner", "entropy_coeff", _kw(ppo_updated, "entropy_coeff"), [-1.0, NAN, INF, 1e4, "0"], [0.0, 0.01]),
+        _p("PPOLearner", "epochs", _kw(ppo_updated, "epochs"), COUNT + [10**5], [1, 2], "count"),
+        _p("PPOLearner", "minibatch_frames", _kw(ppo_updated, "minibatch_frames"), COUNT, [1, 4], "count"),
+        _p("PPOLearner", "lr", _kw(ppo_updated, "lr"), [0, -1, 1.5, NAN, INF, "1e-3", None, True], [1e-4], "lr"),
+        _p("PPOLearner", "max_grad_norm", _kw(ppo_updated, "max_grad_norm"), POSITIVE, [0.5, 40.0], "positive"),
+        _p("PPOLearner", "seed", _kw(ppo_updated, "seed"), SEED, [0, 9], "seed"),
     ]
     return p
 

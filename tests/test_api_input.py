@@ -75,9 +75,9 @@ def test_a_good_argument_is_taken_and_gives_finite_numbers(data):
     assert got.kind == "accepted", f"{param.label} = {value!r}: {got.kind}: {got.detail}"
 
 
-#: Public names whose arguments have no bad values listed yet (PPOLearner and make_critic do not check theirs):
-#: the RL, round-loop and flight entry points, public since their docs (tests/test_docs.py) were written.
-UNCHECKED = ("Algorithm", "DAgger", "PPO", "PPOLearner", "make_critic", "PolicyCollector", "export", "Flight")
+#: Public names whose arguments have no bad values listed yet: the round-loop and flight entry points,
+#: public since their docs (tests/test_docs.py) were written.
+UNCHECKED = ("Algorithm", "DAgger", "PPO", "PolicyCollector", "export", "Flight")
 
 
 def _public():

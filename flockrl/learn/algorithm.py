@@ -4,7 +4,7 @@ hands it each batch (:meth:`Algorithm.learn`) and writes the figures it returns 
 line of ``metrics.jsonl``; it evaluates and checkpoints :meth:`Algorithm.controller`, and saves
 and restores :meth:`Algorithm.state_dict` for an exact resume. The loop knows nothing else of
 the algorithm: DAgger (:class:`~flockrl.learn.dagger.DAgger`, from flocks or an archive) and PPO
-(:class:`~flockrl.learn.ppo.PPO`, ``ippo`` and ``mappo``) are implementations, and so is an
+(:class:`~flockrl.learn.ppo_algorithm.PPO`, ``ippo`` and ``mappo``) are implementations, and so is an
 installed plugin (:mod:`flockrl.learn.algorithms`).
 """
 

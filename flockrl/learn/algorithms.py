@@ -21,7 +21,8 @@ from flockrl.sim.plugins import load_entry_point, plugin_entry_points
 
 ENTRY_POINT_GROUP = "flockrl.algorithms"
 #: flockrl's own algorithms' classes (their options are conf/algorithm/<name>.yaml).
-OWN = dict(zip(ALGORITHMS, ("flockrl.learn.dagger:DAgger", "flockrl.learn.ppo:PPO", "flockrl.learn.ppo:PPO")))
+_PPO = "flockrl.learn.ppo_algorithm:PPO"
+OWN = dict(zip(ALGORITHMS, ("flockrl.learn.dagger:DAgger", _PPO, _PPO)))
 
 
 def plugin_algorithms() -> dict[str, EntryPoint]:

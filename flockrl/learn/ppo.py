@@ -33,11 +33,10 @@ from torch.utils._pytree import tree_map
 from torchrl.modules import IndependentNormal, MultiAgentMLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
-from flockrl.errors import require
+from flockrl import rules
+from flockrl.errors import check, require
 from flockrl.keys import ACTION, GROUP, HISTORY, N_FEATURES, POSITION, REWARD, VELOCITY
-from flockrl.learn.algorithm import Algorithm
 from flockrl.learn.policy import ACTIVATION_CLASSES, AggregationGNN
-from flockrl.options import CRITICS
 
 LOC, SCALE = (GROUP, "loc"), (GROUP, "scale")
 LOG_PROB = (GROUP, "action_log_prob")
@@ -128,7 +127,17 @@ def make_critic(
         >>> critic(env.reset())["agents", "state_value"].shape
         torch.Size([2, 10, 1])
     """
-    require(critic in CRITICS, "critic", critic, f"one of {CRITICS}")
+    check(
+        "",
+        [
+            (rules.K, "K", K),
+            (rules.COUNT, "n_agents", n_agents),
+            (rules.CRITIC, "critic", critic),
+            (rules.FLAG, "centralised", centralised),
+            (rules.HIDDEN, "hidden", hidden),
+            (rules.ACTIVATION, "activation", activation),
+        ],
+    )
     place = critic == "global"
     keys = [HISTORY] + ([POSITION, VELOCITY] if place else [])
     inputs = N_FEATURES * K + (4 if place else 0)
@@ -207,6 +216,24 @@ class PPOLearner:
         max_grad_norm: float = 40.0,
         seed: int = 0,
     ):
+        check(
+            "",
+            [
+                (rules.instance(AggregationGNN, "an AggregationGNN writing LOC"), "gnn", gnn),
+                (rules.instance(TensorDictSequential, "a value network (make_critic)"), "critic", critic),
+                (rules.SCALE, "action_unit", action_unit),
+                (rules.SCALE, "init_sigma", init_sigma),
+                (rules.DISCOUNT, "gamma", gamma),
+                (rules.GAE_LAMBDA, "lmbda", lmbda),
+                (rules.CLIP_EPSILON, "clip_epsilon", clip_epsilon),
+                (rules.ENTROPY_COEFF, "entropy_coeff", entropy_coeff),
+                (rules.EPOCHS, "epochs", epochs),
+                (rules.COUNT, "minibatch_frames", minibatch_frames),
+                (rules.LR, "lr", lr),
+                (rules.MAX_GRAD_NORM, "max_grad_norm", max_grad_norm),
+                (rules.RANDOM_SEED, "seed", seed),
+            ],
+        )
         self.gnn, self.critic, self.action_unit = gnn, critic, action_unit
         self.actor = make_actor(gnn, action_unit, init_sigma)
         self.epochs, self.minibatch_frames, self.max_grad_norm = epochs, minibatch_frames, max_grad_norm
@@ -301,53 +328,3 @@ class PPOLearner:
         self.updates = state["updates"]
         if lr is not None:
             self.set_lr(lr)
-
-
-class PPO(Algorithm):
-    """PPO (``ippo``, ``mappo``) as an :class:`~flockrl.learn.algorithm.Algorithm` of flockrl-train's round loop.
-
-    Each batch of whole episodes sampled from the actor is one :meth:`PPOLearner.update`; the controller is the
-    actor's mean (:meth:`PPOLearner.controller`). It keeps no replay buffer.
-
-    Args:
-        learner (PPOLearner): the PPO learner (actor, critic, loss, Adam).
-        collector (PolicyCollector): on-policy batches from the learner's actor.
-
-    Examples:
-        >>> from flockrl import AggregationGNN, FlockingEnv
-        >>> from flockrl.learn.onpolicy import PolicyCollector
-        >>> from flockrl.learn.ppo import LOC, PPO, PPOLearner, make_critic
-        >>> env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, compile=False)
-        >>> critic = make_critic(K=3, n_agents=10, critic="local")
-        >>> learner = PPOLearner(AggregationGNN(K=3, out_key=LOC), critic, epochs=1, minibatch_frames=5)
-        >>> ppo = PPO(learner, PolicyCollector(env, learner.actor, steps=5, total_episodes=4))
-        >>> rounds = [ppo.learn(batch) for batch in ppo.collector]
-        >>> len(rounds), "loss_objective" in rounds[0], "train_cost" in rounds[0]
-        (2, True, True)
-    """
-
-    diverged_hint = ", or policy.input_norm=symlog"
-
-    def __init__(self, learner: PPOLearner, collector):
-        super().__init__(collector, lr=learner.optimizer.param_groups[0]["lr"])
-        self.learner = learner
-
-    @classmethod
-    def from_run(cls, run, archive, view) -> PPO:
-        """flockrl-train's PPO: ``policy=gnn``'s architecture as the actor, ``algorithm.*``'s learner,
-        ``collector.num_envs`` flocks of whole episodes a round (the archive records the final test only)."""
-        learner = run.ppo()
-        return cls(learner, run.policy_collector(learner))
-
-    def learn(self, batch: TensorDictBase) -> dict[str, float]:
-        train_cost = float(-batch["next"][REWARD].mean(-2)[..., 0].sum(-1).mean())  # the flock's, per episode
-        return {**self.learner.update(batch), "train_cost": train_cost}
-
-    def controller(self) -> AggregationGNN:
-        return self.learner.controller()
-
-    def state_dict(self) -> dict:
-        return self.learner.state_dict()
-
-    def load_state_dict(self, state: dict, policy: dict) -> None:
-        self.learner.load_state_dict(state)  # the controller is the actor's mean: ``policy`` follows from it

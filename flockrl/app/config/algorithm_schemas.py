@@ -12,8 +12,8 @@ from typing import ClassVar
 
 from omegaconf import MISSING
 
-from flockrl.errors import check, integer, number
-from flockrl.options import ACTIVATIONS, CRITICS, REWARDS
+from flockrl import rules
+from flockrl.errors import check
 
 
 @dataclass
@@ -76,40 +76,24 @@ class PPOConfig(AlgorithmConfig):
     critic_activation: str = MISSING
 
     def __post_init__(self):
-        widths = list(self.critic_hidden)
         check(
             "algorithm",
             [
-                (self.critic in CRITICS, "critic", self.critic, f"one of {CRITICS}"),
-                (isinstance(self.centralised, bool), "centralised", self.centralised, "true or false"),
-                (self.reward in REWARDS, "reward", self.reward, f"one of {REWARDS}"),
-                (number(self.gamma, 0.0, 1.0), "gamma", self.gamma, "a discount in [0, 1]"),
-                (number(self.lmbda, 0.0, 1.0), "lmbda", self.lmbda, "a number in [0, 1]"),
-                (
-                    number(self.clip_epsilon, 0.0, 1.0, above=True),
-                    "clip_epsilon",
-                    self.clip_epsilon,
-                    "a number in (0, 1]",
-                ),
-                (number(self.entropy_coeff, 0.0, 1e3), "entropy_coeff", self.entropy_coeff, "a number in [0, 1000]"),
-                (integer(self.epochs, 1, 10_000), "epochs", self.epochs, "an integer in [1, 10000]"),
-                (integer(self.minibatch_frames, 1), "minibatch_frames", self.minibatch_frames, "an integer >= 1"),
-                (number(self.lr, 0.0, 1.0, above=True), "lr", self.lr, "Adam's step size, a number in (0, 1]"),
-                (number(self.max_grad_norm, 0.0, 1e9, above=True), "max_grad_norm", self.max_grad_norm, "a number > 0"),
-                (
-                    number(self.action_unit, 0.0, 1e6, above=True),
-                    "action_unit",
-                    self.action_unit,
-                    "a number in (0, 1e6]",
-                ),
-                (number(self.init_sigma, 0.0, 1e6, above=True), "init_sigma", self.init_sigma, "a number in (0, 1e6]"),
-                (all(integer(h, 1, 65536) for h in widths) and widths, "critic_hidden", widths, "widths in [1, 65536]"),
-                (
-                    self.critic_activation in ACTIVATIONS,
-                    "critic_activation",
-                    self.critic_activation,
-                    f"one of {ACTIVATIONS}",
-                ),
+                (rules.CRITIC, "critic", self.critic),
+                (rules.FLAG, "centralised", self.centralised),
+                (rules.REWARD, "reward", self.reward),
+                (rules.DISCOUNT, "gamma", self.gamma),
+                (rules.GAE_LAMBDA, "lmbda", self.lmbda),
+                (rules.CLIP_EPSILON, "clip_epsilon", self.clip_epsilon),
+                (rules.ENTROPY_COEFF, "entropy_coeff", self.entropy_coeff),
+                (rules.EPOCHS, "epochs", self.epochs),
+                (rules.COUNT, "minibatch_frames", self.minibatch_frames),
+                (rules.LR, "lr", self.lr),
+                (rules.MAX_GRAD_NORM, "max_grad_norm", self.max_grad_norm),
+                (rules.SCALE, "action_unit", self.action_unit),
+                (rules.SCALE, "init_sigma", self.init_sigma),
+                (rules.HIDDEN, "critic_hidden", list(self.critic_hidden)),
+                (rules.ACTIVATION, "critic_activation", self.critic_activation),
                 (
                     not self.centralised or (self.critic == "global" and self.reward == "flock"),
                     "centralised",
