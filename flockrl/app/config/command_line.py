@@ -81,7 +81,7 @@ def algorithm_schemas() -> dict[str, type]:
     found = {}
     for path in sorted(files("flockrl_conf").joinpath("algorithm").iterdir(), key=lambda p: p.name):
         if path.name.endswith(".yaml"):
-            defaults = yaml.safe_load(path.read_text()).get("defaults", [])
+            defaults = _conf("algorithm", path.name.removesuffix(".yaml")).get("defaults", [])
             schema = next((d[1:].split("@")[0] for d in defaults if isinstance(d, str) and d.startswith("/")), None)
             if schema in by_name:
                 found[path.name.removesuffix(".yaml")] = by_name[schema]
@@ -169,7 +169,7 @@ def _refuse_unread_choice(task: str, group: str, option: str, algorithm: str | N
 
 def _default_option(group: str) -> str | None:
     """The option of ``group`` that conf/config.yaml's defaults choose (None: none)."""
-    defaults = yaml.safe_load(files("flockrl_conf").joinpath("config.yaml").read_text()).get("defaults", [])
+    defaults = _conf("config").get("defaults", [])
     return next((str(d[group]) for d in defaults if isinstance(d, dict) and group in d), None)
 
 
@@ -177,10 +177,7 @@ def group_settings(group: str, option: str) -> dict[str, str]:
     """What ``conf/<group>/<option>.yaml`` sets, with the options of its group it builds on
     (``record=off`` builds on ``all``), as flat keys and command-line values; {} for no such file
     (Hydra says so itself)."""
-    path = files("flockrl_conf").joinpath(group, f"{option}.yaml")
-    if not path.is_file():
-        return {}
-    data = yaml.safe_load(path.read_text()) or {}
+    data = _conf(group, option)
     found = {}
     for entry in data.pop("defaults", []):
         if isinstance(entry, str) and entry != "_self_" and not entry.startswith("/"):
@@ -205,10 +202,7 @@ def preset_settings(name: str) -> list[tuple[str, str | None]]:
     """What the preset ``conf/experiment/<name>.yaml`` sets, with the presets it builds on, as
     ``(key, value)`` pairs (a group it overrides: ``(group, option)``; Hydra's own keys left out);
     [] for no such preset (Hydra says so itself)."""
-    path = files("flockrl_conf").joinpath("experiment", f"{name}.yaml")
-    if not path.is_file():
-        return []
-    data = yaml.safe_load(path.read_text()) or {}
+    data = _conf("experiment", name)
     pairs = []
     for entry in data.pop("defaults", []):
         if isinstance(entry, str) and entry != "_self_":
@@ -217,6 +211,12 @@ def preset_settings(name: str) -> list[tuple[str, str | None]]:
             pairs += [(group.removeprefix("override ").strip("/"), _text(option)) for group, option in entry.items()]
     data.pop("hydra", None)
     return pairs + [(key, _text(value)) for key, value in flatten(data).items()]
+
+
+def _conf(*parts: str) -> dict:
+    """The YAML file ``conf/<parts>.yaml`` (``_conf("record", "off")``), read; {} where there is none."""
+    path = files("flockrl_conf").joinpath(*parts[:-1], f"{parts[-1]}.yaml")
+    return (yaml.safe_load(path.read_text()) or {}) if path.is_file() else {}
 
 
 def _text(value) -> str:
