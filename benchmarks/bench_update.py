@@ -1,12 +1,15 @@
 """One imitation update (the reference protocol's: 20 steps x 100 agents = 2,000 rows, the
 18-32-32-2 tanh GNN, Adam): the plain path (policy + autograd + fused Adam) against the fused
-path, at 1 and 2 torch threads, alternated in one process.
+path, and S members updated together (MemberUpdates: their layers as batched products) against
+the same S members updated one after another on the fused path, at 1 and 2 torch threads,
+alternated in one process.
 
-    python benchmarks/bench_update.py [--updates 200] [--repeats 5] [--agents 100] [--K 3]
+    python benchmarks/bench_update.py [--updates 200] [--repeats 5] [--agents 100] [--K 3] [--members 1 3 8]
 
 Prints milliseconds per update (median and best of the repeats) and the update's arithmetic
-(forward, backward and Adam, in MFLOP) with the rate it implies. Threads are switched in this
-process with torch.set_num_threads (OpenMP's wait policy is whatever it was at start).
+(forward, backward and Adam, in MFLOP) with the rate it implies; for the members, milliseconds
+per member-update (one Adam step of one member) each way and their ratio. Threads are switched in
+this process with torch.set_num_threads (OpenMP's wait policy is whatever it was at start).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from tensordict import TensorDict
 from flockrl.app.machine import threads
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.learn.imitation import ImitationLearner
+from flockrl.learn.members import MemberUpdates
 from flockrl.learn.policy import AggregationGNN
 
 
@@ -34,12 +38,26 @@ def mflop(rows: int, widths: list[int]) -> float:
     return 2 * rows * (forward + backward) / 1e6
 
 
+def alternated(runs: dict, repeats: int, per_run: int) -> dict:
+    """Milliseconds per unit of each ``runs[name]()`` at 1 and 2 threads, the order reversed every other repeat."""
+    times = {(name, n): [] for name in runs for n in (1, 2)}
+    for r in range(repeats):
+        for name, n in times if r % 2 == 0 else reversed(list(times)):
+            threads.configure(n)
+            start = time.perf_counter()
+            runs[name]()
+            times[name, n].append((time.perf_counter() - start) / per_run * 1e3)
+    threads.configure(None)
+    return times
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--updates", type=int, default=200)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--agents", type=int, default=100)
     p.add_argument("--K", type=int, default=3)
+    p.add_argument("--members", type=int, nargs="+", default=[1, 3, 8])
     a = p.parse_args()
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # not a line per buffer created
     steps = 2000
@@ -51,30 +69,48 @@ def main():
         },
         [steps],
     )
+
+    def learner(fused=True, seed=0):
+        torch.manual_seed(seed)
+        made = ImitationLearner(
+            AggregationGNN(K=a.K), label_key=EXPERT_ACTION, action_key=ACTION, capacity=steps, fused=fused, seed=seed
+        )
+        made.add(data)
+        made.update(5)  # allocate buffers, check the fused path
+        return made
+
     learners = {}
     for fused in (False, True):
-        policy = AggregationGNN(K=a.K)
-        learner = ImitationLearner(policy, label_key=EXPERT_ACTION, action_key=ACTION, capacity=steps, fused=fused)
-        learner.add(data)
-        learner.update(5)  # allocate buffers, check the fused path
-        learners["fused" if learner.fused else "plain"] = learner
-    rows = learner.batch_size * a.agents
+        made = learner(fused)
+        learners["fused" if made.fused else "plain"] = made
+    policy = made.policy
+    rows = made.batch_size * a.agents
     work = mflop(rows, [a.K * 6, *policy.hidden, 2])
     print(
-        f"torch {torch.__version__}; update of {rows} rows ({learner.batch_size} steps x {a.agents} agents), "
+        f"torch {torch.__version__}; update of {rows} rows ({made.batch_size} steps x {a.agents} agents), "
         f"{a.K * 6}-{'-'.join(map(str, policy.hidden))}-2 MLP: {work:.1f} MFLOP"
     )
-    times = {(name, n): [] for name in learners for n in (1, 2)}
-    for r in range(a.repeats):
-        for name, n in times if r % 2 == 0 else reversed(list(times)):
-            threads.configure(n)
-            start = time.perf_counter()
-            learners[name].update(a.updates)
-            times[name, n].append((time.perf_counter() - start) / a.updates * 1e3)
-    threads.configure(None)
+    times = alternated({name: lambda m=m: m.update(a.updates) for name, m in learners.items()}, a.repeats, a.updates)
     print(f"{'path':<6} {'threads':>7} {'ms/update median':>17} {'best':>7} {'GFLOP/s (best)':>15}")
     for (name, n), ms in times.items():
         print(f"{name:<6} {n:>7} {statistics.median(ms):17.3f} {min(ms):7.3f} {work / min(ms):15.1f}")
+
+    print(f"\nS members, {a.updates} updates each, ms per member-update: together (MemberUpdates), alone (in turn)")
+    print(f"{'S':>3} {'threads':>7} {'together':>9} {'alone':>9} {'best together':>14} {'best alone':>11} {'ratio':>6}")
+    for S in a.members:
+        together = MemberUpdates([learner(seed=s) for s in range(S)])
+        alone = [learner(seed=s) for s in range(S)]
+        runs = {
+            "together": lambda together=together: together.update(a.updates),
+            "alone": lambda alone=alone: [member.update(a.updates) for member in alone],
+        }
+        times = alternated(runs, a.repeats, S * a.updates)
+        for n in (1, 2):
+            joint, lone = statistics.median(times["together", n]), statistics.median(times["alone", n])
+            print(
+                f"{S:>3} {n:>7} {joint:9.3f} {lone:9.3f} {min(times['together', n]):14.3f} "
+                f"{min(times['alone', n]):11.3f} {lone / joint:6.2f}"
+            )
 
 
 if __name__ == "__main__":

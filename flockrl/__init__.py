@@ -8,7 +8,8 @@ runs its example (tests/test_docs.py):
   :func:`make_scenario`, :class:`CommsConfig`, :class:`Aggregation`;
 * learning: :class:`AggregationGNN`, :class:`GlobalExpert`, :class:`LocalExpert`,
   :class:`MixturePolicy`, :class:`BetaSchedule`, :class:`DAggerCollector`,
-  :class:`ImitationLearner`, :class:`OfflineCollector`, :func:`evaluate`, :func:`measure`;
+  :class:`ImitationLearner`, :class:`MemberUpdates`, :class:`OfflineCollector`, :func:`evaluate`,
+  :func:`measure`;
 * reinforcement learning: :class:`PPOLearner`, :func:`make_critic`, :class:`PolicyCollector`;
 * the round loop's algorithms: :class:`Algorithm`, :class:`DAgger`, :class:`PPO`;
 * flight: :func:`export` (a robot's step as ONNX or C), :class:`Flight` (one process per robot);
@@ -35,6 +36,7 @@ _PUBLIC = {
     "BetaSchedule": "flockrl.learn.mixture",
     "DAggerCollector": "flockrl.learn.collector",
     "ImitationLearner": "flockrl.learn.imitation",
+    "MemberUpdates": "flockrl.learn.members",
     "evaluate": "flockrl.learn.evaluate",
     "measure": "flockrl.learn.evaluate",
     "OfflineCollector": "flockrl.learn.offline",

@@ -147,6 +147,13 @@ def learner(**kwargs):
     return ImitationLearner(kwargs.pop("policy", gnn()), **(args | kwargs))
 
 
+def filled(**kwargs):
+    """A learner made with ``kwargs``, with one batch in its buffer."""
+    fill = learner(**kwargs)
+    fill.add(batch())
+    return fill
+
+
 def fitted(**kwargs):
     """A learner made with ``kwargs``, after one batch and two updates: its loss and weights."""
     fit = learner(**kwargs)
@@ -324,6 +331,7 @@ def _params() -> list[Param]:
     from flockrl import Aggregation, BetaSchedule, CommsConfig, GlobalExpert, LocalExpert, make_scenario
     from flockrl.learn.imitation import cosine_schedule
     from flockrl.learn.imitation_loss import ImitationLoss
+    from flockrl.learn.members import MemberUpdates
 
     p = []
     # --- FlockingEnv and the scenario's parameters through it
@@ -607,6 +615,32 @@ def _params() -> list[Param]:
             lambda v: ImitationLoss(bounds=v),
             [5, (1.0, 0.0), (NAN, 1.0), (1.0,)],
             [None, (-1.0, 1.0)],
+        ),  # fmt: skip
+        _p(
+            "MemberUpdates",
+            "learners",
+            lambda v: MemberUpdates(v).update(2),
+            [
+                5,
+                None,
+                [],
+                [5],
+                [filled(), 5],
+                (lambda one: [one, one])(filled()),
+                [filled(), filled(batch_size=3)],
+                [filled(), filled(policy=gnn(hidden=[5]))],
+                [filled(), filled(loss=ImitationLoss("huber"))],
+                [filled(), learner()],
+            ],
+            [[filled()], [filled(seed=0), filled(seed=1, lr=1e-4)]],
+        ),  # fmt: skip
+        _p(
+            "MemberUpdates.update",
+            "n_updates",
+            lambda v: MemberUpdates([filled(), filled(seed=1)]).update(v),
+            COUNT + [-5, None],
+            [1, 30],
+            "count",
         ),  # fmt: skip
         _p("cosine_schedule", "total_updates", lambda v: cosine_schedule(v)(0), COUNT, [1, 10], "count"),
         _p(

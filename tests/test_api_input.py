@@ -96,6 +96,7 @@ def _public():
     apis |= {
         "ImitationLearner.add": flockrl.ImitationLearner.add,
         "ImitationLearner.update": flockrl.ImitationLearner.update,
+        "MemberUpdates.update": flockrl.MemberUpdates.update,
         "MixturePolicy.set_beta": flockrl.MixturePolicy.set_beta,
         "BetaSchedule.value": flockrl.BetaSchedule.value,
         "ImitationLoss": ImitationLoss,

@@ -11,6 +11,10 @@ and works for any TensorDict policy. The fused one applies where the policy is o
 forward, backward and a fused Adam step written out on buffers allocated once, about twice as
 fast (:mod:`flockrl.learn.imitation_loss`). The first update checks the fused forward against the
 policy's own output and falls back to the plain path where they differ.
+
+:func:`update_together` is the update loop of one learner or of several at once
+(:class:`~flockrl.learn.members.MemberUpdates`: the seeds of a sweep), each making the updates it
+would make alone.
 """
 
 from __future__ import annotations
@@ -195,30 +199,20 @@ class ImitationLearner:
         The batches' steps are drawn in one go (with replacement, as independent draws would be).
         """
         rules.COUNT("n_updates", n_updates)
-        if len(self.buffer) == 0:
-            raise BadInput(f"update(n_updates={n_updates}) is not allowed before add(): the replay buffer is empty")
-        index = torch.randint(
+        return update_together([self], n_updates, self._fused)[0]
+
+    def _draw(self, n_updates: int) -> Tensor:
+        """The stored steps of ``n_updates`` batches in a row, from the learner's generator."""
+        return torch.randint(
             0, len(self.buffer), (n_updates * self.batch_size,), generator=self.generator, device=self.device
         )
-        stored = self.buffer.storage.get(slice(None))
-        losses, done = [], self.updates_done
-        for start in range(0, n_updates, HOOK_EVERY):
-            if self.hook is not None:
-                self.hook()
-            n = min(HOOK_EVERY, n_updates - start)
-            chunk = index[start * self.batch_size : (start + n) * self.batch_size]
-            lrs = [self.lr_at(done + start + k) for k in range(n)]
-            if self._fused is not None and not self._fused_checked:
-                self._check_fused(stored, chunk[: self.batch_size])
-            if self._fused is not None:
-                obs, label = stored.get(self.obs_keys[0]), stored.get(self.label_key)
-                losses.append(self._fused.run(obs, label, chunk, lrs, self.loss))
-            else:
-                losses.append(self._plain(stored, chunk, lrs))
-        self._set_lr(self.lr_at(done + n_updates))  # what the optimizer's next step would use
-        if self.hook is not None:  # for what comes next: the next round's collection
-            self.hook()
-        return float(torch.cat(losses).sum()) / n_updates
+
+    def _own(self, stored: TensorDictBase, index: Tensor, lrs: list[float]) -> Tensor:
+        """Adam steps on the stored steps ``index`` by the learner's own path, fused or plain; their losses."""
+        if self._fused is None:
+            return self._plain(stored, index, lrs)
+        obs, label = stored.get(self.obs_keys[0]), stored.get(self.label_key)
+        return self._fused.run([obs], [label], index[None], [lrs], self.loss)[0]
 
     @property
     def updates_done(self) -> int:
@@ -291,6 +285,46 @@ class ImitationLearner:
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["sampling_rng"])
         self._set_lr(self.lr_at(self.updates_done))
+
+
+def update_together(learners: list[ImitationLearner], n_updates: int, together: FusedMLPUpdate | None) -> list[float]:
+    """``n_updates`` Adam steps of each learner, each on batches from its own generator; their mean losses.
+
+    ``together`` is the fused update of all ``learners`` (their chains stacked); where one learner does not take the
+    fused path, each takes its own (the same results). Each distinct hook is called every :data:`HOOK_EVERY`
+    updates and after the last.
+    """
+    for i, learner in enumerate(learners):
+        if len(learner.buffer) == 0:
+            whose = f" of learners[{i}]" if len(learners) > 1 else ""
+            raise BadInput(
+                f"update(n_updates={n_updates}) is not allowed before add(): the replay buffer{whose} is empty"
+            )
+    indices = [learner._draw(n_updates) for learner in learners]
+    stored = [learner.buffer.storage.get(slice(None)) for learner in learners]
+    done = [learner.updates_done for learner in learners]
+    hooks = list({id(learner.hook): learner.hook for learner in learners if learner.hook is not None}.values())
+    losses = []
+    for start in range(0, n_updates, HOOK_EVERY):
+        for hook in hooks:
+            hook()
+        n = min(HOOK_EVERY, n_updates - start)
+        chunks = [index[start * m.batch_size : (start + n) * m.batch_size] for index, m in zip(indices, learners)]
+        lrs = [[learner.lr_at(d + start + k) for k in range(n)] for learner, d in zip(learners, done)]
+        for learner, steps, chunk in zip(learners, stored, chunks):
+            if learner._fused is not None and not learner._fused_checked:
+                learner._check_fused(steps, chunk[: learner.batch_size])
+        if together is not None and all(learner.fused for learner in learners):
+            obs = [steps.get(learner.obs_keys[0]) for learner, steps in zip(learners, stored)]
+            labels = [steps.get(learner.label_key) for learner, steps in zip(learners, stored)]
+            losses.append(together.run(obs, labels, torch.stack(chunks), lrs, learners[0].loss))
+        else:
+            losses.append(torch.stack([m._own(*args) for m, *args in zip(learners, stored, chunks, lrs)]))
+    for learner, d in zip(learners, done):
+        learner._set_lr(learner.lr_at(d + n_updates))  # what the optimizer's next step would use
+    for hook in hooks:  # for what comes next: the next round's collection
+        hook()
+    return [float(member.sum()) / n_updates for member in torch.cat(losses, 1)]
 
 
 def cosine_schedule(total_updates: int, final_fraction: float = 0.0) -> Callable[[int], float]:
