@@ -384,6 +384,8 @@ def _params() -> list[Param]:
             names=("fail_step",),
         ),  # fmt: skip
         _p("FlockingEnv.compile", "warmup", lambda v: env().compile(warmup=v), [-1, 1.5, "2"], [None, 0, 3]),
+        _p("FlockingEnv.step_seconds", "steps", lambda v: env().step_seconds(v), COUNT, [1, 3], "count"),
+        _p("FlockingEnv.step_seconds", "compiled", lambda v: env().step_seconds(2, compiled=v), FLAG, [False]),
     ]
     # --- the radio, the scenarios' configs, make_scenario, Scenario
     p += [

@@ -24,6 +24,7 @@ from flockrl.keys import AGENT_OBSERVATIONS, GROUP, N_FEATURES, PRIVILEGED, Aggr
 from flockrl.sim import devices
 from flockrl.sim.channel import Channel
 from flockrl.sim.comms import CommsConfig
+from flockrl.sim.compiling import CompiledTransition
 from flockrl.sim.diagnose import check_finite, check_observed, check_step
 from flockrl.sim.dynamics import FlockDynamics
 from flockrl.sim.neighbours import resolve_backend
@@ -35,7 +36,7 @@ from flockrl.sim.specs import make_specs
 EXPERT_ENTRIES = ("expert_action", "local_expert_action")
 
 
-class FlockingEnv(EnvBase):
+class FlockingEnv(CompiledTransition, EnvBase):
     """B flocks of N agents stepped together: a stateless TorchRL env (see the module docstring).
 
     Args:
@@ -141,43 +142,6 @@ class FlockingEnv(EnvBase):
         self._set_seed(int(torch.randint(0, 2**62, ())) if seed is None else seed)
         self._make_specs()
         self._shown = None  # the last output of reset() or step(), for render()
-
-    # ---------------------------------------------------------------------- compiling
-    def compile(self, *, warmup: int | None = None, **kwargs) -> FlockingEnv:
-        """``torch.compile`` the dense transition, the tensor math of a step; returns the env.
-
-        TorchRL's ``compile=`` flag (True, or a dict of these arguments) calls this in place of EnvBase's, which
-        would compile the TensorDict plumbing around an eager transition. ``warmup`` steps run eagerly first;
-        ``kwargs`` go to ``torch.compile``. Steps have one shape, ``[B, N]``; resets of a few flocks stay eager. The
-        cell list does not compile."""
-        rules.NATURAL.or_none("no eager steps first")("warmup", warmup)
-        if self.backend == "dense":
-            # One graph per (B, N, K): a sweep builds a few envs per job (training, quick and full
-            # evaluation), more than dynamo's default of 8 graphs per function before it gives up.
-            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-            if self.dynamics.half_messages:  # else inductor keeps a fused kernel's float16 rounding in float32
-                kwargs["options"] = {"emulate_precision_casts": True, **kwargs.get("options", {})}
-            self._compiled_transition = torch.compile(self.dynamics.transition, dynamic=False, **kwargs)
-            self._compile_after = self.transitions + (warmup or 0)
-        return self
-
-    def eager(self) -> FlockingEnv:
-        """Undo :meth:`compile`."""
-        self._compiled_transition = None
-        return self
-
-    def _transition_step(self, *args):
-        self.transitions += 1
-        if self._compiled_transition is not None and self.transitions > self._compile_after:
-            return self._compiled_transition(*args)
-        return self.dynamics.transition(*args)
-
-    def get_extra_state(self) -> dict:
-        """The step count, in ``state_dict()``: a resumed env compiles where the first one did."""
-        return {"transitions": self.transitions}
-
-    def set_extra_state(self, state: dict) -> None:
-        self.transitions = state["transitions"]
 
     @property
     def group_map(self) -> dict[str, list[str]]:
