@@ -21,6 +21,7 @@ from pathlib import Path
 from flockrl.app import machine, rundir
 from flockrl.app.config import AppConfig
 from flockrl.app.machine import threads
+from flockrl.app.machine.compile_plan import CompilePlan
 from flockrl.app.results import loggers
 from flockrl.app.results.final_test import chained
 from flockrl.archive.reader import archive_files
@@ -36,10 +37,6 @@ from flockrl.learn.offline import OfflineCollector
 from flockrl.learn.policy import AggregationGNN
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.scenario import Scenario, available_scenarios, load_scenario_class
-
-#: Flock-steps (flocks x steps) an env must run for compiling its transition (``env.compile``)
-#: to pay for the compilation (``benchmarks/bench_env.py`` measures both); below, it stays eager.
-COMPILE_PAYS_AFTER = 100_000
 
 
 class Run:
@@ -70,6 +67,7 @@ class Run:
         self.expert_cls = EXPERTS[cfg.expert.name]
         if cfg.record.enabled and cfg.record.path:  # where the archive goes, before any work
             writable(cfg.record.path, "record.path")
+        self.compile_plan = CompilePlan(cfg.env.compile, out)
 
     # -------------------------------------------------------------------------- envs
     def env(
@@ -77,31 +75,39 @@ class Run:
         num_envs: int,
         aggregation: Aggregation,
         *,
+        flock_steps: int,
+        role: str = "training",
         seed: int | None = None,
         test: bool = False,
-        flock_steps: int | None = None,
         reward: str = "flock",
+        compile_here: bool = True,
     ) -> FlockingEnv:
-        """A FlockingEnv of the (test) scenario for a controller observing ``aggregation``;
-        ``flock_steps``: what it will run, compiled (``env.compile``) only where that pays;
-        ``reward``: the flock's for every agent, or each agent's own share (PPO's ``algorithm.reward``)."""
+        """A FlockingEnv of the (test) scenario for a controller observing ``aggregation``, the run's
+        ``role`` env ("training", the default; "quick evaluation", ...), compiled where the compile plan says that
+        pays for the ``flock_steps`` (flocks x steps) it runs in the whole run (``env.compile``;
+        ``compile_here=False``: decided for remote workers, left eager); ``reward``: the flock's for
+        every agent, or each agent's own share (PPO's ``algorithm.reward``)."""
         env = FlockingEnv(
             self.test_scenario if test else self.scenario,
             num_envs=num_envs,
             aggregation=aggregation,
             neighbours=self.cfg.env.neighbours,
-            compile=self.cfg.env.compile,
             comms=self.cfg.comms,
             device=self.cfg.device,
             seed=self.cfg.seed if seed is None else seed,
             reward=reward,
         )
-        return env.eager() if flock_steps is not None and flock_steps < COMPILE_PAYS_AFTER else env
+        return self.compile_plan.apply(env, role, flock_steps, compile_here=compile_here)
 
-    def worker_env(self, num_envs: int, aggregation: Aggregation, worker: int) -> FlockingEnv:
+    def worker_env(
+        self, num_envs: int, aggregation: Aggregation, worker: int, compile_here: bool = True
+    ) -> FlockingEnv:
         """The env of one remote collector worker (picklable through functools.partial)."""
         flock_steps = self.cfg.trainer.episodes * self.scenario.config.max_steps // self.cfg.collector.num_workers
-        return self.env(num_envs, aggregation, seed=self.cfg.seed + 1000 * (worker + 1), flock_steps=flock_steps)
+        seed = self.cfg.seed + 1000 * (worker + 1)
+        return self.env(
+            num_envs, aggregation, role="training", flock_steps=flock_steps, seed=seed, compile_here=compile_here
+        )
 
     # ---------------------------------------------------------------------- policies
     def gnn(self) -> AggregationGNN:
@@ -171,7 +177,11 @@ class Run:
 
         c, steps, episodes = self.cfg.collector, self.scenario.config.max_steps, self.cfg.trainer.episodes
         env = self.env(
-            c.num_envs, learner.gnn.aggregation, flock_steps=episodes * steps, reward=self.cfg.algorithm.reward
+            c.num_envs,
+            learner.gnn.aggregation,
+            role="training",
+            flock_steps=episodes * steps,
+            reward=self.cfg.algorithm.reward,
         )
         return PolicyCollector(env, learner.actor, steps=steps, total_episodes=episodes)
 
@@ -203,8 +213,9 @@ class Run:
                 episode_steps=steps,
             )
         if c.backend == "direct":
-            env = self.env(c.num_envs, aggregation, flock_steps=episodes * steps)
-        else:
+            env = self.env(c.num_envs, aggregation, role="training", flock_steps=episodes * steps)
+        else:  # decided here, where the run's manifest is written; the workers (given this Run) take it
+            self.worker_env(c.num_envs, aggregation, 0, compile_here=False).close()
             env = functools.partial(self.worker_env, c.num_envs, aggregation)
         return DAggerCollector(
             env,

@@ -67,6 +67,7 @@ def train(run: Run, start: resume.Continuation, stop: StopSignals) -> dict:
         t.eval_episodes,
         aggregation,
         seed=cfg.eval.seed,
+        role="quick evaluation",
         flock_steps=t.eval_episodes * run.scenario.config.max_steps * (t.episodes // t.eval_every + 1),
     )
     if start.here:

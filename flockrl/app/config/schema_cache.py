@@ -67,13 +67,18 @@ def scenario_configs(load: Callable[[str], type], cached: bool) -> tuple[dict[st
     return configs, broken
 
 
-def cache_path() -> Path:
-    """This environment's cache file (environments differ in their plugins)."""
+def cache_root() -> Path:
+    """flockrl's cache directory: ``$FLOCKRL_CACHE_DIR``, else ``$XDG_CACHE_HOME/flockrl`` or ``~/.cache/flockrl``."""
     root = os.environ.get("FLOCKRL_CACHE_DIR")
     if root is None:
         root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "flockrl"
+    return Path(root)
+
+
+def cache_path() -> Path:
+    """This environment's cache file (environments differ in their plugins)."""
     env = hashlib.sha256(sys.prefix.encode()).hexdigest()[:16]
-    return Path(root) / f"scenario-schemas-{env}.json"
+    return cache_root() / f"scenario-schemas-{env}.json"
 
 
 # ---------------------------------------------------------------------------------- the entries

@@ -111,7 +111,7 @@ class EnvConfig:
     """How FlockingEnv computes, not what it simulates (that is the scenario)."""
 
     neighbours: str = MISSING  # neighbour back-end: auto (dense up to 256 agents, then a cell list), dense, cell_list
-    compile: bool = MISSING  # torch.compile the dense env step (a one-off ~20 s per shape)
+    compile: bool = MISSING  # torch.compile the dense env step where the compile plan says it pays; false: never
 
     def __post_init__(self):
         check("env", [(rules.NEIGHBOURS, "neighbours", self.neighbours), (rules.FLAG, "compile", self.compile)])

@@ -60,7 +60,12 @@ def score(run, name: str, policy, archive=None, view=None) -> dict:
     outcome = evaluate(
         controllers,
         lambda aggregation: run.env(
-            e.episodes, aggregation, seed=e.seed, test=True, flock_steps=e.episodes * steps * len(controllers)
+            e.episodes,
+            aggregation,
+            role=f"final test K={aggregation.K}",
+            flock_steps=e.episodes * steps * sum(c.aggregation == aggregation for c in controllers.values()),
+            seed=e.seed,
+            test=True,
         ),
         steps,
         e.seed,
@@ -91,9 +96,10 @@ def _validation(run, name: str, policy) -> dict:
     env = run.env(
         e.validation_episodes,
         policy.aggregation,
+        role="validation",
+        flock_steps=e.validation_episodes * steps,
         seed=e.validation_seed,
         test=True,
-        flock_steps=e.validation_episodes * steps,
     )
     threads.apply()
     outcome = measure(env, policy, steps, e.validation_seed, snapshot_steps=())

@@ -5,8 +5,9 @@ next segment). Torch-free: the apps read it before anything heavy loads.
 
 Besides Hydra's config folder and log (:func:`hydra_files`), a run writes
 
-* :data:`MANIFEST` (``run.json``): the app, the config in effect and the SHA-256 of its result
-  file, itself sealed with its own SHA-256 (:func:`write_manifest`, :func:`read_manifest`);
+* :data:`MANIFEST` (``run.json``): the app, the config in effect, the SHA-256 of its result
+  file and the compile plan's decisions (:data:`COMPILE_PLAN`), itself sealed with its own
+  SHA-256 (:func:`write_manifest`, :func:`read_manifest`, :func:`write_compile_plan`);
 * its result, once: :data:`RESULTS` (flockrl-train, flockrl-eval), :data:`EXPORT` (flockrl-export,
   beside its :data:`MODEL`) or :data:`FLIGHT` (flockrl-fly, beside its :data:`ROBOTS`' logs)
   (:func:`write_results`, :func:`read_results`), and :data:`PLOTS`;
@@ -60,6 +61,8 @@ REPLAY = "replay"
 ARCHIVE = "archive.mcap"
 FLIGHT_ARCHIVE = "flight.mcap"
 LOCK = ".flockrl.lock"
+#: The manifest's entry of the compile plan's decisions, by env (:mod:`flockrl.app.machine.compile_plan`).
+COMPILE_PLAN = "compile_plan"
 #: What a run writes (besides its archive): any of them marks a directory as holding a run.
 OUTPUTS = (MANIFEST, METRICS, RESULTS, PLOTS, CHECKPOINT, REPLAY, FLIGHT, EXPORT, MODEL, ROBOTS)
 #: What else a run may leave in its directory: the previous checkpoint, the lock, the trackers' folders.
@@ -126,10 +129,25 @@ def _seal_manifest(directory: Path, content: dict) -> None:
     files.write_atomically(directory / MANIFEST, files.seal(content).encode())
 
 
-def write_manifest(directory: Path, app: str, config: dict) -> None:
+def write_manifest(directory: Path, app: str, config: dict, compile_plan: dict | None = None) -> None:
     """``run.json`` of a run of ``app`` ("train", "evaluate", "export", "fly") with the config in
-    effect; :func:`write_results` adds the SHA-256 of its result file once written."""
-    _seal_manifest(directory, {"app": _recorded(app), "config": config})
+    effect and the ``compile_plan`` decisions the run took already; :func:`write_results` adds the
+    SHA-256 of its result file once written."""
+    plan = {COMPILE_PLAN: compile_plan} if compile_plan else {}
+    _seal_manifest(directory, {"app": _recorded(app), "config": config, **plan})
+
+
+def compile_plan_of(directory: Path) -> dict:
+    """The compile plan's decisions ``run.json`` keeps (none: no manifest, or none taken yet)."""
+    manifest = read_manifest(directory)
+    return {} if manifest is None else manifest.get(COMPILE_PLAN, {})
+
+
+def write_compile_plan(directory: Path, decisions: dict) -> None:
+    """The compile plan's ``decisions`` into ``run.json`` (where there is one: a run's, not a library's)."""
+    manifest = read_manifest(directory)
+    if manifest is not None:
+        _seal_manifest(directory, manifest | {COMPILE_PLAN: decisions})
 
 
 def write_results(directory: Path, text: str, intact: str, name: str = RESULTS) -> None:

@@ -95,7 +95,7 @@ def start_training(directory: Path, config: dict) -> Continuation:
     if not own.is_file() and not branch:  # from scratch, or again after a stop before the first checkpoint
         if manifest is not None:
             _check_continuation(directory / rundir.MANIFEST, {"config": manifest["config"], "episode": 0}, config)
-        rundir.write_manifest(directory, "train", config)
+        rundir.write_manifest(directory, "train", config, _compile_plan(manifest, None))
         return Continuation(here=manifest is not None)
     data = checkpoint.load(given, option)
     changes = _check_continuation(path, data, config)
@@ -105,10 +105,22 @@ def start_training(directory: Path, config: dict) -> Continuation:
     if path == own and "metrics" in data:  # what the rows up to the checkpoint were
         rundir.check_metrics(directory, data["metrics"], data["episode"])
     _say(path, data, config, changes)
-    rundir.write_manifest(directory, "train", config)
+    rundir.write_manifest(directory, "train", config, _compile_plan(manifest, path.parent))
     start = Continuation(data, path.parent, here=path == own or manifest is not None)
     start.metrics_bytes = data["metrics"]["bytes"] if path == own and "metrics" in data else None
     return start
+
+
+def _compile_plan(manifest: dict | None, source: Path | None) -> dict | None:
+    """The compile decisions the run took already: its own manifest's, else (a branch's first start)
+    those of the run in ``source`` it continues (its steps were flown by them)."""
+    own = None if manifest is None else manifest.get(rundir.COMPILE_PLAN)
+    if own is not None or source is None:
+        return own
+    try:
+        return rundir.compile_plan_of(source)
+    except BadInput:  # its manifest is damaged: the checkpoint alone continues, the plan is made anew
+        return None
 
 
 def _check_continuation(path: Path, data: dict, config: dict) -> dict:
