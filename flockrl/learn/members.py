@@ -33,10 +33,11 @@ class MemberUpdates:
     """S imitation learners of one architecture updated in one call: the seeds of a sweep trained together.
 
     Each member keeps its own parameters, Adam state, replay buffer, generator, step size and schedule: its
-    updates are the ones :meth:`~flockrl.learn.imitation.ImitationLearner.update` would make alone (the same batches; the same weights and
-    Adam state to float rounding), and it stays an ordinary learner (``state_dict``, checkpoints). What is shared
-    is the work: on the fused path (:class:`~flockrl.learn.imitation_loss.FusedMLPUpdate`) the members' layers run
-    as batched matrix products over ``[S, rows, width]``; where a member does not take it, each takes its own.
+    updates are the ones :meth:`~flockrl.learn.imitation.ImitationLearner.update` would make alone (the same
+    batches; the same weights and Adam state to float rounding), and it stays an ordinary learner (``state_dict``,
+    checkpoints). What is shared is the work: on the fused path
+    (:class:`~flockrl.learn.imitation_loss.FusedMLPUpdate`) the members' layers run as batched matrix products over
+    ``[S, rows, width]``; where a member does not take it, each takes its own.
 
     Args:
         learners (list of ImitationLearner): the members, of the same policy architecture, ``batch_size``,
