@@ -54,18 +54,19 @@ def test_a_short_run_stays_eager_and_a_long_one_compiles(record):
 @pytest.mark.fast
 def test_a_graph_compiled_before_costs_a_cache_hit(record):
     plan = CompilePlan(True, record=record)
-    assert not plan.decide("g", 5_000, 1e-3, threads=1)["compile"]  # 3 s saved: not a fresh compile
+    assert not plan.decide("g", 8_000, 1e-3, threads=1)["compile"]  # 4.4 s saved: not a fresh compile
     noted(record, fresh_s=12.0)
-    hit = plan.decide("g", 5_000, 1e-3, threads=1)
+    hit = plan.decide("g", 8_000, 1e-3, threads=1)
     assert hit["compile"] and hit["cache"] == "hit"
     assert hit["compile_s"] == pytest.approx(CACHE_HIT_SHARE * 12.0) and hit["compiled_step_s"] == 4e-4
-    record.note("g", "B=8 N=100 K=3", compile_s=4.0, fresh=False, threads=1, eager_s=1e-3, compiled_s=4e-4)
-    assert plan.decide("g", 5_000, 1e-3, threads=1)["compile_s"] == 4.0  # the measured cache hit
+    record.note("g", "B=8 N=100 K=3", compile_s=5.0, fresh=False, threads=1, eager_s=1e-3, compiled_s=4e-4)
+    measured = plan.decide("g", 8_000, 1e-3, threads=1)  # the measured cache hit: 4.8 s saved do not pay it
+    assert measured["compile_s"] == 5.0 and not measured["compile"]
     # The inductor cache it went into is gone: a fresh compile again, at the recorded cost.
     data = json.loads(record.path.read_text())
     data["entries"]["g"]["inductor_cache"] = ["/nonexistent/torchinductor", None]
     record.path.write_text(json.dumps(data))
-    gone = plan.decide("g", 5_000, 1e-3, threads=1)
+    gone = plan.decide("g", 8_000, 1e-3, threads=1)
     assert not gone["compile"] and gone["cache"] == "fresh" and gone["compile_s"] == 12.0
 
 

@@ -44,12 +44,13 @@ from flockrl.app.config.schema_cache import cache_root
 from flockrl.sim.env import FlockingEnv
 
 #: A fresh compile of one env shape where this machine recorded none (seconds):
-#: ``benchmarks/bench_compile.py`` measured 10-18.5 s on 2 shared AMD EPYC cores (load 1.3-2.5).
+#: ``benchmarks/bench_compile.py`` measured 9.9-18.7 s on 2 shared AMD EPYC cores (load 1.3-4.7).
 FRESH_COMPILE_S = 15.0
-#: A cache hit's share of a fresh compile where none was recorded: 1.5 / 10 and 2.2 / 18.5 there.
-CACHE_HIT_SHARE = 0.15
-#: The compiled step's share of the eager one where this machine recorded none: 0.44 and 0.40 there
-#: (N = 100, K = 3, B = 8 and 4, one thread).
+#: A cache hit's share of a fresh compile where none was recorded: 0.12-0.21 there, 0.32 in a
+#: training run beside other jobs (3.1 s against 9.6).
+CACHE_HIT_SHARE = 0.25
+#: The compiled step's share of the eager one where this machine recorded none: 0.40-0.44 there at
+#: B = 4 and 8, 0.18 at B = 20 (N = 100, K = 3, one thread): the cautious end.
 COMPILED_SHARE = 0.45
 #: Eager steps timed for the decision; the first (its allocations) is left out.
 PROBE_STEPS = 10
