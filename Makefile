@@ -19,8 +19,8 @@ demo: setup
 	$(BIN)/flockrl-train experiment=demo
 
 lint: setup
-	$(BIN)/ruff check flockrl scenarios plugins tests benchmarks
-	$(BIN)/ruff format --check flockrl scenarios plugins tests benchmarks
+	$(BIN)/ruff check flockrl scenarios plugins tests benchmarks hydra_plugins
+	$(BIN)/ruff format --check flockrl scenarios plugins tests benchmarks hydra_plugins
 
 # One pytest worker per core (pytest-xdist), each test file on one worker: its module fixtures made once.
 test: setup lint

@@ -20,9 +20,12 @@ plugins' config schemas from their cache (flockrl.app.config.schema_cache).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import importlib.util
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import hydra
@@ -30,6 +33,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from flockrl.app import rundir
 from flockrl.app.config import config_store
 from flockrl.app.config.command_line import (
     APPS,
@@ -68,28 +72,49 @@ def make_run(cfg: DictConfig, task: str):
     checkpoint = None
     if task != "train" and cfg.checkpoint is not None and cfg.policy.name == "gnn":
         cfg, checkpoint = eval_app.configure(cfg, hydra_cfg.job.config_name, overrides, asked)
-    return Run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), asked, jobs, checkpoint, app=task)
+    out = Path(hydra_cfg.runtime.output_dir)
+    return Run(OmegaConf.to_object(cfg), out, asked, jobs, checkpoint, app=task, hydras=rundir.hydra_files(hydra_cfg))
+
+
+@contextlib.contextmanager
+def said_as_errors() -> Iterator[None]:
+    """Bad input, an interrupt or a lack of memory end the app with one line and an exit status."""
+    try:
+        yield
+    except BadInput as err:
+        print(f"flockrl: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("flockrl: interrupted", file=sys.stderr)
+        sys.exit(130)
+    except MemoryError:
+        smaller = "scenario.n_agents, collector.num_envs, trainer.buffer_capacity, eval.episodes"
+        print(f"flockrl: error: out of memory: make the run smaller ({smaller})", file=sys.stderr)
+        sys.exit(2)
+
+
+def show_own_plugins() -> None:
+    """Hydra 1.3 finds launchers by listing the folders of the ``hydra_plugins`` namespace; an
+    editable install (PEP 660) serves flockrl's launcher through an import hook, which cannot be
+    listed: its folder is named to the namespace (a no-op for an installed wheel)."""
+    import hydra_plugins
+
+    spec = importlib.util.find_spec("hydra_plugins.flockrl_stacked_launcher")
+    folder = None if spec is None or spec.origin is None else str(Path(spec.origin).parent.parent)
+    if folder is not None and folder not in list(hydra_plugins.__path__):
+        hydra_plugins.__path__.append(folder)
 
 
 def _app(task: str) -> None:
     started = []
+    show_own_plugins()
 
     def main(cfg: DictConfig):
         started.append(task)
         config_store.say_broken(broken, OmegaConf.select(cfg, "scenario.name"))  # the chosen one's is the run's error
-        try:
+        with said_as_errors():
             run = make_run(cfg, task)
             return importlib.import_module(f"flockrl.app.{APPS[task][0]}").main(run)
-        except BadInput as err:
-            print(f"flockrl: error: {err}", file=sys.stderr)
-            sys.exit(2)
-        except KeyboardInterrupt:
-            print("flockrl: interrupted", file=sys.stderr)
-            sys.exit(130)
-        except MemoryError:
-            smaller = "scenario.n_agents, collector.num_envs, trainer.buffer_capacity, eval.episodes"
-            print(f"flockrl: error: out of memory: make the run smaller ({smaller})", file=sys.stderr)
-            sys.exit(2)
 
     main.__name__, config_only = task, reads_config_only(sys.argv[1:])
     broken = config_store.register_configs(cached=config_only, quiet=not config_only)

@@ -44,7 +44,8 @@ class Run:
 
     ``asked`` are the policy keys the user set (``policy.K=3``), which a checkpoint must match;
     ``jobs``, the jobs a parallel launcher runs side by side; ``checkpoint``, flockrl-eval's
-    checkpoint (its file and content, read already); ``app``: "train", "evaluate", "export" or "fly".
+    checkpoint (its file and content, read already); ``app``: "train", "evaluate", "export" or "fly";
+    ``hydras``: what Hydra wrote into ``out`` for the job (its config folder and log).
     """
 
     def __init__(
@@ -55,12 +56,13 @@ class Run:
         jobs: int | None = None,
         checkpoint: tuple[Path, dict] | None = None,
         app: str | None = None,
+        hydras: set[str] | None = None,
     ):
         machine.check(cfg)
         self.derived = cfg.validate(app)
         for said in self.derived.warnings:  # one line each, before any work
             print(f"flockrl: warning: {said}", file=sys.stderr)
-        self.cfg, self.out, self.asked, self.checkpoint = cfg, out, asked, checkpoint
+        self.cfg, self.out, self.asked, self.checkpoint, self.hydras = cfg, out, asked, checkpoint, hydras
         machine.setup(cfg, jobs)
         self.scenario = scenario_of(cfg.scenario)
         self.test_scenario = scenario_of(self.derived.test_scenario)

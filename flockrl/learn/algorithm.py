@@ -74,6 +74,13 @@ class Algorithm(ABC):
     def learn(self, batch: TensorDictBase) -> dict[str, float]:
         """Learn from one batch of :attr:`collector`; returns the round's figures, ``"loss"`` among them."""
 
+    @classmethod
+    def learn_together(cls, algorithms: list[Algorithm], batches: list[TensorDictBase]) -> list[dict[str, float]]:
+        """Each of ``algorithms`` (runs of one group: alike but for their seeds) learns from its batch;
+        their figures. An algorithm that can do the work of several in one call (DAgger's updates)
+        overrides this; each one's result must be what :meth:`learn` gives it alone."""
+        return [algorithm.learn(batch) for algorithm, batch in zip(algorithms, batches)]
+
     @abstractmethod
     def controller(self) -> nn.Module:
         """The deterministic policy that is evaluated, checkpointed and flown."""

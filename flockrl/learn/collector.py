@@ -29,6 +29,7 @@ from flockrl.errors import BadInput, check
 from flockrl.keys import TRAJ_IDS
 from flockrl.learn.env_rollout import EnvRollout
 from flockrl.learn.flock_rollout import FlockRollout, episodes_begun
+from flockrl.learn.flock_rollout import collect_together as rollouts_together
 from flockrl.learn.mixture import BetaSchedule, MixturePolicy
 from flockrl.learn.workers import WorkerPool
 
@@ -266,7 +267,10 @@ class DAggerCollector(BaseCollector):
     def __next__(self) -> TensorDictBase:
         if self.total_episodes is not None and self._episodes >= self.total_episodes:
             raise StopIteration
-        batch = self.source.collect(TensorDict.from_module(self.learner) if self.remote else None)
+        return self._took(self.source.collect(TensorDict.from_module(self.learner) if self.remote else None))
+
+    def _took(self, batch: TensorDictBase) -> TensorDictBase:
+        """A batch collected: its episodes counted, then post-processed."""
         begun, self._trajectories = episodes_begun(self._trajectories, batch.get(TRAJ_IDS))
         self._episodes += begun
         return batch if self.postproc is None else self.postproc(batch)
@@ -325,3 +329,35 @@ class DAggerCollector(BaseCollector):
             raise BadInput(f"state={state!r} is not allowed: expected a DAggerCollector's state_dict()")
         self._episodes, self._trajectories = state["episodes"], state["trajectories"]
         self.source.load_state_dict(state["source"])
+
+
+def collect_together(collectors: list) -> Iterator[list[TensorDictBase]]:
+    """The batches of several collectors, a list per iteration, until the first one ends.
+
+    DAggerCollectors on bare FlockingEnvs in this process that step alike collect in lockstep, one
+    transition for the flocks of all of them (:func:`~flockrl.learn.flock_rollout.collect_together`):
+    each batch, and each collector's state, is the one it gives alone. Any others take turns.
+
+    Args:
+        collectors (list): the collectors (any iterables of batches).
+
+    Examples:
+        >>> from flockrl import AggregationGNN, DAggerCollector, FlockingEnv, GlobalExpert
+        >>> from flockrl.learn.collector import collect_together
+        >>> def dagger(seed):
+        ...     gnn = AggregationGNN(K=3)
+        ...     env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, aggregation=gnn.aggregation, seed=seed)
+        ...     return DAggerCollector(env.eager(), GlobalExpert(), gnn, episode_length=5, total_episodes=4, seed=seed)
+        >>> [[batch.shape for batch in batches] for batches in collect_together([dagger(0), dagger(1)])]
+        [[torch.Size([2, 5]), torch.Size([2, 5])], [torch.Size([2, 5]), torch.Size([2, 5])]]
+    """
+    lockstep = len(collectors) > 1 and all(
+        isinstance(c, DAggerCollector) and not c.remote and c.fast and c.episode_length == collectors[0].episode_length
+        for c in collectors
+    )
+    if not lockstep:
+        yield from (list(batches) for batches in zip(*collectors))
+        return
+    while all(c.total_episodes is None or c.episodes < c.total_episodes for c in collectors):
+        batches = rollouts_together([c.source.rollout for c in collectors], collectors[0].episode_length)
+        yield [c._took(batch) for c, batch in zip(collectors, batches)]

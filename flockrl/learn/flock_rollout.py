@@ -130,38 +130,30 @@ class FlockRollout:
         out = policy(policy_input)
         return [out.get(key) for key in self.out_keys]
 
-    @torch.no_grad()
     def collect(self, steps: int) -> TensorDictBase:
         """The next ``steps`` steps of every flock (within one episode), as one TorchRL batch."""
-        env, T = self.env, steps
+        return collect_together([self], steps)[0]
+
+    def _begin(self, steps: int) -> _Lane:
+        """Where this rollout's flocks stand before the next ``steps`` steps."""
         state = self.carrier[STATE]
         carried = {key: state[GROUP, key] for key in state[GROUP].keys()}
         flock = {key: state[key] for key in state.keys() if key != GROUP}
         observed = {name: self.carrier[GROUP, name] for name in AGENT_OBSERVATIONS}
         observed |= {name: self.carrier[PRIVILEGED, name] for name in EXPERT_ENTRIES}
-        for name in _carried_observations(env):  # equal by construction: one tensor, stacked once
+        for name in _carried_observations(self.env):  # equal by construction: one tensor, stacked once
             observed[name] = carried[name]
-        dt, truncated = self.carrier[DT], self.carrier["truncated"]
-        trajectories = self.carrier[TRAJ_IDS]
-        B = trajectories.shape[0]
+        lane = _Lane(self, [(carried, observed, flock, self.carrier[DT], self.carrier["truncated"])])
         at = int(flock["step"][0])
-        if at + T > env.max_steps:
-            raise BadInput(f"steps={T} from step {at} run past the episodes of {env.max_steps} steps")
-        frames = [(carried, observed, flock, dt, truncated)]  # the state before each step, and after the last
-        acted = []  # what the policy wrote at each step
+        if at + steps > self.env.max_steps:
+            raise BadInput(f"steps={steps} from step {at} run past the episodes of {self.env.max_steps} steps")
         if isinstance(self.policy, MixturePolicy) and self.policy.schedule is not None:
-            self.policy.begin_episodes(trajectories, torch.Size([B]))  # trajectories change at resets only
-        policy_input = TensorDict(batch_size=[B])  # each policy reads its keys and writes the action
-        for t in range(T):
-            for name, source in self.inputs:
-                policy_input.set(name, source(carried, observed, flock, dt, trajectories))
-            acted.append(self._act(policy_input))
-            # Every step of a batch has the first step's shapes, dtypes and devices: once that one
-            # has passed (and compiled) the guards, the rest skips dynamo's guard evaluation.
-            with torch.compiler.set_stance("default", skip_guard_eval_unsafe=t > 0):
-                carried, observed, flock, dt, truncated = env.transition(carried, flock, acted[-1][self.action_at])
-            frames.append((carried, observed, flock, dt, truncated))
+            self.policy.begin_episodes(lane.trajectories, torch.Size([lane.B]))  # trajectories change at resets only
+        return lane
 
+    def _finish(self, lane: _Lane) -> TensorDictBase:
+        """The batch of the steps ``lane`` made; the carrier moves to where they ended."""
+        env, frames, T, B, trajectories = self.env, lane.frames, len(lane.acted), lane.B, lane.trajectories
         stack = _Stacker()
         carried, flock = (stack.entries([frame[i] for frame in frames]) for i in (0, 2))
         observed = stack.entries([{k: v for k, v in frame[1].items() if k != "reward"} for frame in frames])
@@ -170,10 +162,10 @@ class FlockRollout:
         batch, after = trajectory[:, :T], trajectory[:, 1:]
         after.set((GROUP, "reward"), stack([frame[1]["reward"] for frame in frames[1:]]))
         for k, key in enumerate(self.out_keys):
-            batch.set(key, stack([step[k] for step in acted]))
+            batch.set(key, stack([step[k] for step in lane.acted]))
         batch.set(TRAJ_IDS, trajectories.unsqueeze(1).expand(B, T).clone())
         batch.set("next", after)
-        if at + T == env.max_steps:
+        if int(frames[-1][2]["step"][0]) == env.max_steps:
             self.carrier = self._reset()
         else:
             self.carrier = after[:, -1].clone()
@@ -195,6 +187,97 @@ class FlockRollout:
         self.env.rng.set_state(state["env_streams"]["rng"])
         self.env.comms_rng.set_state(state["env_streams"]["comms_rng"])
         self.env.load_state_dict(state["env"])
+
+
+class _Lane:
+    """One rollout's steps in flight: the state before each step and after the last, and what the
+    policy wrote at each step."""
+
+    def __init__(self, rollout: FlockRollout, frames: list):
+        self.rollout, self.frames, self.acted = rollout, frames, []
+        self.trajectories = rollout.carrier[TRAJ_IDS]
+        self.B = self.trajectories.shape[0]
+        self.policy_input = TensorDict(batch_size=[self.B])  # each policy reads its keys and writes the action
+
+    def act(self) -> torch.Tensor:
+        """The policy's outputs at the last frame; returns the action."""
+        carried, observed, flock, dt, _ = self.frames[-1]
+        rollout = self.rollout
+        for name, source in rollout.inputs:
+            self.policy_input.set(name, source(carried, observed, flock, dt, self.trajectories))
+        self.acted.append(rollout._act(self.policy_input))
+        return self.acted[-1][rollout.action_at]
+
+
+#: What must be equal for flocks of several envs to make their steps in one transition.
+_STEP_ALIKE = ("n_agents", "max_steps", "aggregation", "backend", "action_scale", "observation_norm", "reward_mode")
+
+
+def _alike(a: FlockingEnv, b: FlockingEnv) -> bool:
+    same = all(getattr(a, name) == getattr(b, name) for name in _STEP_ALIKE)
+    channels = (a.channel is None) == (b.channel is None) and (
+        a.channel is None or a.channel.config == b.channel.config
+    )
+    scenarios = type(a.scenario) is type(b.scenario) and a.scenario.config == b.scenario.config
+    return same and channels and scenarios and a.device == b.device
+
+
+@torch.no_grad()
+def collect_together(rollouts: list[FlockRollout], steps: int) -> list[TensorDictBase]:
+    """The next ``steps`` steps of several rollouts, in lockstep: each policy acts on its own flocks,
+    and one transition steps the flocks of all of them (their envs must step alike: the same
+    scenario, radio and observation; the first env's transition, compiled or not, steps them all).
+
+    Each rollout's batch, carrier and random streams are what :meth:`FlockRollout.collect` gives it
+    alone: a transition acts on each flock by itself, and every random draw is one env's own (its
+    resets) or one flock's (its noise and radio keys). Sweeps of seeds train as one job on this
+    (flockrl's stacked launcher): the flocks of a few small jobs make one batch large enough for the
+    cores, and the step's fixed costs are paid once.
+    """
+    first = rollouts[0].env
+    unlike = [k for k, r in enumerate(rollouts) if not _alike(first, r.env)]
+    if unlike:
+        raise BadInput(
+            f"rollouts {unlike} step other flocks than rollout 0 (scenario, radio, observation): "
+            "only envs that step alike collect together"
+        )
+    lanes = [rollout._begin(steps) for rollout in rollouts]
+    for t in range(steps):
+        actions = [lane.act() for lane in lanes]
+        frames = [lane.frames[-1] for lane in lanes]
+        if len(lanes) == 1:
+            carried, flock, action = frames[0][0], frames[0][2], actions[0]
+        else:
+            carried, flock = ({k: torch.cat([f[i][k] for f in frames]) for k in frames[0][i]} for i in (0, 2))
+            action = torch.cat(actions)
+            for lane in lanes[1:]:  # their compile warm-up counts the steps they made
+                lane.rollout.env.transitions += 1
+        # Every step of a batch has the first step's shapes, dtypes and devices: once that one
+        # has passed (and compiled) the guards, the rest skips dynamo's guard evaluation.
+        with torch.compiler.set_stance("default", skip_guard_eval_unsafe=t > 0):
+            step = first.transition(carried, flock, action)
+        if len(lanes) == 1:
+            lanes[0].frames.append(step)
+            continue
+        start = 0
+        for lane in lanes:
+            lane.frames.append(_narrow(step, start, lane.B))
+            start += lane.B
+    return [lane.rollout._finish(lane) for lane in lanes]
+
+
+def _narrow(step: tuple, start: int, length: int) -> tuple:
+    """Flocks ``start .. start + length`` of a transition's output, as views; a tensor that two
+    entries share (the carried history the agents observe) stays one tensor."""
+    views = {}
+
+    def part(x: torch.Tensor) -> torch.Tensor:
+        if id(x) not in views:
+            views[id(x)] = x.narrow(0, start, length)
+        return views[id(x)]
+
+    carried, observed, flock, dt, truncated = step
+    return (*({k: part(v) for k, v in d.items()} for d in (carried, observed, flock)), part(dt), part(truncated))
 
 
 class _Stacker:

@@ -199,7 +199,7 @@ class FlockingEnv(CompiledTransition, EnvBase):
         the new per-flock entries, dt and truncated (``[B, 1]``): what :meth:`_output` assembles."""
         step = flock["step"]
         noise = FlockNoise(flock["noise_key"].squeeze(-1), step.squeeze(-1)) if self.scenario.random_steps else None
-        dt = self.scenario.draw_dt(self.batch_size[0], noise, self.device)
+        dt = self.scenario.draw_dt(step.shape[0], noise, self.device)
         key = flock["comms_key"].squeeze(-1) if self.channel is not None else None
         with torch.no_grad():  # one grad mode: a compiled step would recompile on the other
             carried, observed, finite = self._transition_step(carried, action, dt, key, step.squeeze(-1))

@@ -209,13 +209,14 @@ def lock(directory: Path) -> Iterator[None]:
         yield
 
 
-def look(directory: Path, app: str) -> tuple[dict | None, list[str]]:
+def look(directory: Path, app: str, hydras: set[str] | None = None) -> tuple[dict | None, list[str]]:
     """What ``directory`` holds for ``app`` ("train", "evaluate", "export", "fly"): its manifest
     (None: no run yet) and the run outputs there; another app's run, or files without a manifest
-    (run outputs or anything else but what Hydra wrote for this job), are refused."""
+    (run outputs or anything else but what Hydra wrote for the job: ``hydras``, by default this
+    job's), are refused."""
     manifest, found = read_manifest(directory), outputs(directory)
     if manifest is None:
-        refuse_unclaimed(directory, app)
+        refuse_unclaimed(directory, app, hydras)
     if manifest is not None and manifest["app"] != _recorded(app):
         raise BadInput(
             f"hydra.run.dir={str(directory)!r} holds a flockrl-{manifest['app']} run: {app} into another hydra.run.dir"

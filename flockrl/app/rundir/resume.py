@@ -77,10 +77,11 @@ class Continuation:
         return 0 if self.data is None else self.data["episode"]
 
 
-def start_training(directory: Path, config: dict) -> Continuation:
+def start_training(directory: Path, config: dict, hydras: set[str] | None = None) -> Continuation:
     """Decide how flockrl-train starts in ``directory`` with ``config`` (the resolved config);
-    refuse what it cannot do there. Writes the manifest of the run it starts or continues."""
-    manifest, found = rundir.look(directory, "train")
+    refuse what it cannot do there (``hydras``: what Hydra wrote there for the job, by default this
+    job's). Writes the manifest of the run it starts or continues."""
+    manifest, found = rundir.look(directory, "train", hydras)
     resume = config["trainer"]["resume"]
     own = directory / rundir.CHECKPOINT
     branch = resume is not None and checkpoint.path_of(resume).parent.resolve() != directory.resolve()
