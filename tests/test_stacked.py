@@ -69,6 +69,7 @@ def test_jobs_are_grouped_by_everything_but_the_stacked_keys():
         ({"stack": ["policy.K"]}, r"hydra.launcher.stack=\['policy.K'\] is not allowed: expected keys among"),
         ({"stack": []}, r"hydra.launcher.stack=\[\] is not allowed"),
         ({"group_size": 0}, r"hydra.launcher.group_size=0 is not allowed"),
+        ({"submitit": {"cluster": "pbs"}}, r"hydra.launcher.submitit=\{'cluster': 'pbs'\} is not allowed"),
     ],
 )
 def test_bad_launcher_settings_are_refused_in_one_line(settings, said):
@@ -131,3 +132,11 @@ def test_the_stacked_launcher_runs_flockrl_train_only(tmp_path: Path):
                f"hydra.sweep.dir={tmp_path}", ok=False)  # fmt: skip
     assert done.returncode == 2
     assert "flockrl: error: hydra/launcher=stacked runs flockrl-train sweeps, not flockrl-eval's" in done.stderr
+
+
+def test_each_group_runs_as_one_submitit_job(apart, tmp_path):
+    # The Slurm preset's dry run: the same submitit code path, the group one local subprocess.
+    train("-m", "seed=0,1", "hydra/launcher=stacked_slurm_local", *SWEEP, f"hydra.sweep.dir={tmp_path}")
+    assert len(list((tmp_path / ".submitit").glob("*/*_result.pkl"))) == 1
+    for k in (0, 1):
+        assert_same_run(apart / str(k), tmp_path / str(k))

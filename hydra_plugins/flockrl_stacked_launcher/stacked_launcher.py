@@ -10,7 +10,13 @@ directory with the files a job of its own writes (Hydra's ``.hydra/``, run.json,
 checkpoint, results.json, archive), so flockrl-report, flockrl-eval, resume and the archive tools
 see no difference; and each one's results are the ones it gets alone (its flocks, draws and
 updates are its own). A group stopped by SIGTERM or a kill continues where it stood when the same
-command runs again. Groups run one after another; ``group_size`` splits a large group.
+command runs again. ``group_size`` splits a large group.
+
+Groups run one after another in this process, or each as one job of a submitit executor
+(``submitit``: a Slurm job per group, or submitit's local executor), as Hydra's submitit launcher
+runs each job: a sweep too big for one machine runs on a cluster as stacked groups. Under Slurm a
+group that is preempted or runs out of time is requeued (submitit's checkpoint protocol) and
+continues from its members' checkpoints.
 
 Hydra imports every module of ``hydra_plugins`` when it starts (``--help`` too): this one imports
 neither torch nor flockrl's engine until it launches.
@@ -22,10 +28,11 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
+from hydra.core.singleton import Singleton
 from hydra.core.utils import JobReturn, configure_log, filter_overrides, run_job, setup_globals
 from hydra.plugins.launcher import Launcher
 from hydra.types import HydraContext, TaskFunction
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +46,10 @@ STACKABLE = (
     "collector.beta_decay",
     "collector.beta_min",
 )
+
+
+#: submitit's executors a group may run on.
+CLUSTERS = ("slurm", "local")
 
 
 def key_of(override: str) -> str:
@@ -64,6 +75,10 @@ class StackedLauncher(Launcher):
             Defaults to ``["seed"]``.
         group_size (int, optional): at most this many jobs per group. Defaults to ``None``: every job that
             stacks.
+        submitit (dict, optional): run each group as one job of a submitit executor: ``cluster`` (``slurm`` or
+            ``local``), ``folder`` (its logs; default ``<sweep dir>/.submitit/%j``) and the executor's
+            parameters (``timeout_min``, ``cpus_per_task``, ``mem_gb``, ``slurm_partition``, ...). Defaults to
+            ``None``: the groups run in this process, one after another.
 
     Examples:
         >>> from hydra_plugins.flockrl_stacked_launcher.stacked_launcher import groups
@@ -71,7 +86,9 @@ class StackedLauncher(Launcher):
         [[0, 1], [2]]
     """
 
-    def __init__(self, stack: Sequence[str] = ("seed",), group_size: int | None = None) -> None:
+    def __init__(
+        self, stack: Sequence[str] = ("seed",), group_size: int | None = None, submitit: dict | None = None
+    ) -> None:
         from flockrl import rules
         from flockrl.errors import BadInput
 
@@ -83,7 +100,14 @@ class StackedLauncher(Launcher):
                 "of a group must step the same flocks and make updates of the same shapes)"
             )
         rules.COUNT.or_none("no limit")("hydra.launcher.group_size", group_size)
-        self.stack, self.group_size = stack, group_size
+        if OmegaConf.is_config(submitit):
+            submitit = OmegaConf.to_container(submitit, resolve=True)
+        if submitit is not None and (not isinstance(submitit, dict) or submitit.get("cluster") not in CLUSTERS):
+            raise BadInput(
+                f"hydra.launcher.submitit={submitit!r} is not allowed: expected null (the groups run here) or a "
+                f"dict of submitit executor settings with cluster one of {list(CLUSTERS)}"
+            )
+        self.stack, self.group_size, self.submitit = stack, group_size, submitit
         self.config: DictConfig | None = None
         self.hydra_context: HydraContext | None = None
         self.task_function: TaskFunction | None = None
@@ -92,7 +116,7 @@ class StackedLauncher(Launcher):
         self.config, self.hydra_context, self.task_function = config, hydra_context, task_function
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
-        from flockrl.app import cli, train_app
+        from flockrl.app import cli
         from flockrl.errors import BadInput
 
         setup_globals()
@@ -102,20 +126,52 @@ class StackedLauncher(Launcher):
             with cli.said_as_errors():
                 raise BadInput(f"hydra/launcher=stacked runs flockrl-train sweeps, not {job_name}'s")
         configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
-        Path(str(self.config.hydra.sweep.dir)).mkdir(parents=True, exist_ok=True)
+        sweep_dir = Path(str(self.config.hydra.sweep.dir))
+        sweep_dir.mkdir(parents=True, exist_ok=True)
         found = groups(job_overrides, self.stack, self.group_size)
         log.info(f"Launching {len(job_overrides)} jobs as {len(found)} stacked groups")
+        work = [
+            ([initial_job_idx + k for k in group], [list(job_overrides[k]) for k in group], Singleton.get_state())
+            for group in found
+        ]
+        if self.submitit is None:
+            done = [self(*args) for args in work]
+        else:
+            import submitit
+
+            params = dict(self.submitit)
+            executor = submitit.AutoExecutor(
+                folder=params.pop("folder", str(sweep_dir / ".submitit" / "%j")), cluster=params.pop("cluster")
+            )
+            executor.update_parameters(**params)
+            done = [job.results()[0] for job in executor.map_array(self, *zip(*work))]
         returns: list[JobReturn] = [None] * len(job_overrides)
-        for group in found:
-            prepared = [self._prepare(initial_job_idx + k, job_overrides[k]) for k in group]
-            runs = [ret.return_value for ret in prepared]
-            with cli.said_as_errors():
-                summaries = train_app.train_together(runs)
-            for k, ret, summary in zip(group, prepared, summaries):
-                ret.return_value = summary
+        for group, group_returns in zip(found, done):
+            for k, ret in zip(group, group_returns):
                 returns[k] = ret
-            configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
         return returns
+
+    def __call__(self, numbers: list[int], overrides: list[list[str]], singletons: dict) -> list[JobReturn]:
+        """Jobs ``numbers`` of the sweep, with their ``overrides``, trained together; their returns.
+        ``singletons``: Hydra's state (its config store) where the group runs in another process."""
+        from flockrl.app import cli, train_app
+
+        Singleton.set_state(singletons)
+        setup_globals()
+        prepared = [self._prepare(number, job) for number, job in zip(numbers, overrides)]
+        with cli.said_as_errors():
+            summaries = train_app.train_together([ret.return_value for ret in prepared])
+        for ret, summary in zip(prepared, summaries):
+            ret.return_value = summary
+        configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+        return prepared
+
+    def checkpoint(self, *args, **kwargs):
+        """submitit's requeue of a preempted or timed-out group: the same call again, which continues
+        each member from its checkpoint."""
+        import submitit
+
+        return submitit.helpers.DelayedSubmission(self, *args, **kwargs)
 
     def _prepare(self, idx: int, overrides: Sequence[str]) -> JobReturn:
         """Job ``idx`` as Hydra starts it (its directory, ``.hydra/`` files, logging), up to its
