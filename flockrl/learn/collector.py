@@ -332,11 +332,9 @@ class DAggerCollector(BaseCollector):
 
 
 def collect_together(collectors: list) -> Iterator[list[TensorDictBase]]:
-    """The batches of several collectors, a list per iteration, until the first one ends.
-
-    DAggerCollectors on bare FlockingEnvs in this process that step alike collect in lockstep, one
-    transition for the flocks of all of them (:func:`~flockrl.learn.flock_rollout.collect_together`):
-    each batch, and each collector's state, is the one it gives alone. Any others take turns.
+    """The batches of several collectors, a list per iteration, until the first one ends. DAggerCollectors on
+    bare FlockingEnvs in this process collect in lockstep, one transition for all their flocks, each batch and
+    state the one it gets alone (:func:`~flockrl.learn.flock_rollout.collect_together`); others take turns.
 
     Args:
         collectors (list): the collectors (any iterables of batches).
@@ -351,11 +349,8 @@ def collect_together(collectors: list) -> Iterator[list[TensorDictBase]]:
         >>> [[batch.shape for batch in batches] for batches in collect_together([dagger(0), dagger(1)])]
         [[torch.Size([2, 5]), torch.Size([2, 5])], [torch.Size([2, 5]), torch.Size([2, 5])]]
     """
-    lockstep = len(collectors) > 1 and all(
-        isinstance(c, DAggerCollector) and not c.remote and c.fast and c.episode_length == collectors[0].episode_length
-        for c in collectors
-    )
-    if not lockstep:
+    fast = [c.episode_length for c in collectors if isinstance(c, DAggerCollector) and not c.remote and c.fast]
+    if len(collectors) == 1 or len(fast) < len(collectors) or len(set(fast)) > 1:
         yield from (list(batches) for batches in zip(*collectors))
         return
     while all(c.total_episodes is None or c.episodes < c.total_episodes for c in collectors):

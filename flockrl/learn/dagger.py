@@ -13,6 +13,7 @@ from flockrl.errors import BadInput
 from flockrl.keys import BETA, EXPERT_ACTED, HISTORY, REWARD
 from flockrl.learn.algorithm import Algorithm
 from flockrl.learn.imitation import ImitationLearner, non_finite
+from flockrl.learn.members import MemberUpdates
 
 
 class DAgger(Algorithm):
@@ -68,6 +69,24 @@ class DAgger(Algorithm):
 
     def learn(self, batch: TensorDictBase) -> dict[str, float]:
         """Add the batch's steps to the buffer, then ``updates_per_episode`` updates per episode."""
+        self._add(batch)
+        return self._figures(batch, self.learner.update(self.updates_per_episode * batch.batch_size[0]))
+
+    @classmethod
+    def learn_together(cls, algorithms: list[DAgger], batches: list[TensorDictBase]) -> list[dict[str, float]]:
+        """Each member adds its batch, then the updates of all of them run in one call
+        (:class:`~flockrl.learn.members.MemberUpdates`): each one's are the ones it makes alone."""
+        if len(algorithms) == 1:
+            return [algorithms[0].learn(batches[0])]
+        for algorithm, batch in zip(algorithms, batches):
+            algorithm._add(batch)
+        n_updates = {a.updates_per_episode * b.batch_size[0] for a, b in zip(algorithms, batches)}
+        if len(n_updates) > 1:
+            raise BadInput(f"DAgger members that learn together make as many updates, not {sorted(n_updates)}")
+        losses = MemberUpdates([a.learner for a in algorithms]).update(n_updates.pop())
+        return [a._figures(b, loss) for a, b, loss in zip(algorithms, batches, losses)]
+
+    def _add(self, batch: TensorDictBase) -> None:
         episode, B = self.collector.episodes, batch.batch_size[0]
         steps = batch.select(HISTORY, self.learner.label_key).reshape(-1)
         key = non_finite(steps)  # the learner's own rule (ImitationLearner.add), said with the episodes and source
@@ -78,7 +97,8 @@ class DAgger(Algorithm):
             )
         self.learner.add(steps)
         self.stored = steps
-        loss = self.learner.update(self.updates_per_episode * B)
+
+    def _figures(self, batch: TensorDictBase, loss: float) -> dict[str, float]:
         return {
             "beta": float(batch[BETA][:, 0].mean()),
             "loss": loss,
