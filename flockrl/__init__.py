@@ -10,7 +10,8 @@ runs its example (tests/test_docs.py):
   :class:`MixturePolicy`, :class:`BetaSchedule`, :class:`DAggerCollector`,
   :class:`ImitationLearner`, :class:`MemberUpdates`, :class:`OfflineCollector`, :func:`evaluate`,
   :func:`measure`;
-* reinforcement learning: :class:`PPOLearner`, :func:`make_critic`, :class:`PolicyCollector`;
+* reinforcement learning: :class:`PPOLearner`, :class:`PPOMemberUpdates`, :func:`make_critic`,
+  :class:`PolicyCollector`;
 * the round loop's algorithms: :class:`Algorithm`, :class:`DAgger`, :class:`PPO`;
 * flight: :func:`export` (a robot's step as ONNX or C), :class:`Flight` (one process per robot);
 * :class:`BadInput`, the error bad input gets.
@@ -42,6 +43,7 @@ _PUBLIC = {
     "OfflineCollector": "flockrl.learn.offline",
     "PolicyCollector": "flockrl.learn.onpolicy",
     "PPOLearner": "flockrl.learn.ppo",
+    "PPOMemberUpdates": "flockrl.learn.ppo_members",
     "make_critic": "flockrl.learn.ppo",
     "Algorithm": "flockrl.learn.algorithm",
     "DAgger": "flockrl.learn.dagger",

@@ -306,6 +306,14 @@ def ppo_updated(**kwargs):
     return learner.update(ppo_batch().clone()), learner.controller()
 
 
+def ppo(**kwargs):
+    """A small PPOLearner made with ``kwargs``."""
+    from flockrl import PPOLearner
+    from flockrl.learn.ppo import LOC
+
+    return PPOLearner(**({"gnn": gnn(out_key=LOC), "critic": critic(), "minibatch_frames": 2, "epochs": 1} | kwargs))
+
+
 # ------------------------------------------------------------------------ the table
 def _p(api, arg, call, invalid, valid, kind=None, names=()):
     return Param(api, arg, call, list(invalid), list(valid), kind, tuple(names))
@@ -332,6 +340,7 @@ def _params() -> list[Param]:
     from flockrl.learn.imitation import cosine_schedule
     from flockrl.learn.imitation_loss import ImitationLoss
     from flockrl.learn.members import MemberUpdates
+    from flockrl.learn.ppo_members import PPOMemberUpdates
 
     p = []
     # --- FlockingEnv and the scenario's parameters through it
@@ -754,6 +763,30 @@ def _params() -> list[Param]:
         _p("make_critic", "centralised", _kw(critic, "centralised"), FLAG, [False, True]),
         _p("make_critic", "hidden", _kw(critic, "hidden"), [[0], [-1], "64", 5, [1.5]], [[8], [4, 4]]),
         _p("make_critic", "activation", _kw(critic, "activation"), CHOICE, ["tanh", "relu"], "choice"),
+        _p(
+            "PPOMemberUpdates",
+            "learners",
+            lambda v: PPOMemberUpdates(v).update([ppo_batch().clone() for _ in v]),
+            [
+                5,
+                None,
+                [],
+                [5],
+                [ppo(), 5],
+                (lambda one: [one, one])(ppo()),
+                [ppo(), ppo(epochs=2)],
+                [ppo(), ppo(minibatch_frames=3)],
+                [ppo(), ppo(critic=critic(hidden=[5]))],
+            ],
+            [[ppo()], [ppo(seed=0), ppo(seed=1, lr=1e-3)]],
+        ),  # fmt: skip
+        _p(
+            "PPOMemberUpdates.update",
+            "batches",
+            lambda v: PPOMemberUpdates([ppo(), ppo(seed=1)]).update(v),
+            [5, None, [], [ppo_batch()], [ppo_batch(), 5], [ppo_batch(), ppo_batch()[:, :2]]],
+            [[ppo_batch().clone(), ppo_batch().clone()]],
+        ),  # fmt: skip
         _p("PPOLearner", "gnn", _kw(ppo_updated, "gnn"), [5, None, gnn()], []),
         _p("PPOLearner", "critic", _kw(ppo_updated, "critic"), [5, None, gnn()], []),
         _p("PPOLearner", "action_unit", _kw(ppo_updated, "action_unit"), POSITIVE + [1e7], [1.0, 10.0], "positive"),

@@ -97,6 +97,7 @@ def _public():
         "ImitationLearner.add": flockrl.ImitationLearner.add,
         "ImitationLearner.update": flockrl.ImitationLearner.update,
         "MemberUpdates.update": flockrl.MemberUpdates.update,
+        "PPOMemberUpdates.update": flockrl.PPOMemberUpdates.update,
         "MixturePolicy.set_beta": flockrl.MixturePolicy.set_beta,
         "BetaSchedule.value": flockrl.BetaSchedule.value,
         "ImitationLoss": ImitationLoss,

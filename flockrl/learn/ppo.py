@@ -259,6 +259,19 @@ class PPOLearner:
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """Learn from one collected batch; returns the means of the losses and diagnostics."""
+        frames = self.frames(batch)
+        figures = []
+        for _ in range(self.epochs):
+            order = torch.randperm(frames.shape[0], generator=self.generator)
+            for start in range(0, frames.shape[0], self.minibatch_frames):
+                losses = self.loss(frames[order[start : start + self.minibatch_frames]])
+                total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+                total.backward()
+                figures.append(self.step(losses, total))
+        return self.summary(figures)
+
+    def frames(self, batch: TensorDictBase) -> TensorDictBase:
+        """The batch's frames, flattened, with GAE's advantages and value targets (the critic's, no gradient)."""
         n_agents = batch.get(("next", *REWARD)).shape[-2]
         after = batch.get("next")
         for name in ("done", "terminated"):  # per agent, as the reward
@@ -268,25 +281,21 @@ class PPOLearner:
             self.loss.value_estimator(
                 batch, params=self.loss.critic_network_params, target_params=self.loss.target_critic_network_params
             )
-        frames = batch.reshape(-1)
-        sums: dict[str, float] = {}
-        steps = 0
-        for _ in range(self.epochs):
-            order = torch.randperm(frames.shape[0], generator=self.generator)
-            for start in range(0, frames.shape[0], self.minibatch_frames):
-                losses = self.loss(frames[order[start : start + self.minibatch_frames]])
-                total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-                total.backward()
-                grad_norm = nn.utils.clip_grad_norm_(self.loss.parameters(), self.max_grad_norm)
-                self.optimizer.step()
-                self.optimizer.zero_grad()
-                figures = {k: float(v.detach().mean()) for k, v in losses.items() if v.is_floating_point()}
-                figures |= {"loss": float(total.detach()), "grad_norm": float(grad_norm)}
-                for key, value in figures.items():
-                    sums[key] = sums.get(key, 0.0) + value
-                steps += 1
-        self.updates += steps
-        mean = {key: value / steps for key, value in sums.items()}
+        return batch.reshape(-1)
+
+    def step(self, losses, total: torch.Tensor) -> dict[str, float]:
+        """The Adam step of the gradients the parameters hold (clipped first); the minibatch's figures from its
+        ``losses`` (a mapping of the loss's outputs) and their ``total``."""
+        grad_norm = nn.utils.clip_grad_norm_(self.loss.parameters(), self.max_grad_norm)
+        self.optimizer.step()
+        self.optimizer.zero_grad()
+        figures = {k: float(v.detach().mean()) for k, v in losses.items() if v.is_floating_point()}
+        return figures | {"loss": float(total.detach()), "grad_norm": float(grad_norm)}
+
+    def summary(self, figures: list[dict[str, float]]) -> dict[str, float]:
+        """Count the minibatches' steps; the means of their ``figures`` and the actor's spread."""
+        self.updates += len(figures)
+        mean = {key: sum(f[key] for f in figures) / len(figures) for key in figures[0]}
         mean["action_sigma"] = float(self.actor_sigma())
         return mean
 
