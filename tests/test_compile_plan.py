@@ -18,6 +18,7 @@ from flockrl.app.machine.compile_plan import (
 )
 from flockrl.sim.env import FlockingEnv
 from tests.cli import run
+from tests.test_resume import assert_same_run
 from tests.tiny import tiny_preset
 
 
@@ -131,3 +132,30 @@ def test_a_run_records_its_decisions_and_a_continued_run_takes_them(tmp_path):
     graphs = counters["stats"]["unique_graphs"]
     third = run("flockrl-train", *args, "trainer.episodes=3", env=cache)
     assert "compile plan" not in third.stdout and counters["stats"]["unique_graphs"] == graphs + 1
+
+
+def test_a_continued_run_that_compiles_is_the_uninterrupted_one_bit_for_bit(tmp_path):
+    cache, args = {"FLOCKRL_CACHE_DIR": str(tmp_path / "cache")}, tiny_preset("env.compile=true", "threads=1")
+    # The quick evaluations' and the final test's graphs are not the training's (B = 2 and 3, not 1).
+    args += ["trainer.eval_every=1", "trainer.eval_episodes=2", "eval.episodes=3", "eval.plots=false", "record=off"]
+    run("flockrl-train", *args, f"hydra.run.dir={tmp_path / 'probe'}", env=cache)
+    training = rundir.compile_plan_of(tmp_path / "probe")["training"]["graph"]
+
+    def compiling_pays():  # a record where compiling pays for the training env alone (a compile then records the truth)
+        record = MachineRecord(tmp_path / "cache" / "compiles.json")
+        record.path.unlink(missing_ok=True)
+        record.note(training, "B=1 N=5 K=3", compile_s=1e-9, fresh=True, threads=1, eager_s=1.0, compiled_s=1e-9)
+        for other in ("a", "b"):  # the machine's figures for the others: a long compile that saves nothing
+            record.note(other, "B=1 N=5 K=3", compile_s=1e3, fresh=True, threads=1, eager_s=1.0, compiled_s=1.0)
+
+    uninterrupted, continued = tmp_path / "uninterrupted", tmp_path / "continued"
+    compiling_pays()
+    run("flockrl-train", *args, "trainer.episodes=3", f"hydra.run.dir={uninterrupted}", env=cache)
+    compiling_pays()
+    run("flockrl-train", *args, f"hydra.run.dir={continued}", env=cache)
+    # Continued with the record as the compiles measured it (where compiling 3 tiny steps never pays):
+    second = run("flockrl-train", *args, "trainer.episodes=3", f"hydra.run.dir={continued}", env=cache)
+    assert "compile plan" not in second.stdout
+    for directory in (uninterrupted, continued):
+        assert rundir.compile_plan_of(directory)["training"]["compile"]
+    assert_same_run(uninterrupted, continued)
