@@ -20,6 +20,7 @@ threads: null
 env:
   neighbours: auto
   compile: true
+  pair_kernel: auto
 
 eval:
   episodes: 20

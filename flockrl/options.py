@@ -21,6 +21,8 @@ LR_SCHEDULES = ("constant", "cosine")
 COLLECTOR_BACKENDS = ("direct", "process", "ray")
 #: The neighbour search (flockrl.sim.neighbours): dense up to 256 agents then a cell list, or either.
 NEIGHBOUR_BACKENDS = ("auto", "dense", "cell_list")
+#: Where FlockingEnv's dense pair pass runs as the C++ kernel (flockrl.sim.pair_kernel): if it builds, always, never.
+PAIR_KERNEL_MODES = ("auto", "on", "off")
 #: How the random flock places its agents (flockrl.sim.sampling).
 INIT_METHODS = ("auto", "flock", "agent")
 #: What failed agents do (flockrl.sim.comms): stop transmitting, or also stop obeying.

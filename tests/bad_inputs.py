@@ -77,6 +77,7 @@ OPTIONS = [
     # env
     Option("env.neighbours", ["gpu", "''", "1", "Dense"], ["auto", "dense", "cell_list"]),
     Option("env.compile", ["abc", "2", "null"], ["false"]),
+    Option("env.pair_kernel", ["yes", "''", "1", "On", "null"], ["auto", "off"]),
     # trainer
     Option("trainer.episodes", COUNTS, ["1", "2"]),
     Option("trainer.lr", ["0", "-1", "1.5", "100", *NON_FINITE, "abc", "null"], ["1e-4", "0.01", "1"]),

@@ -94,6 +94,7 @@ class Run:
             num_envs=num_envs,
             aggregation=aggregation,
             neighbours=self.cfg.env.neighbours,
+            pair_kernel=self.cfg.env.pair_kernel,
             comms=self.cfg.comms,
             device=self.cfg.device,
             seed=self.cfg.seed if seed is None else seed,

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from flockrl.keys import N_FEATURES, Aggregation
+from flockrl.sim import pair_kernel as pair_kernels
 from flockrl.sim.cell_list import NeighbourList
 from flockrl.sim.channel import Channel
 from flockrl.sim.comms import FLOAT16_MAX
@@ -37,7 +38,8 @@ class FlockDynamics:
     given in the same units. ``observation_norm="symlog"`` shows the agents their features and
     history through :func:`symlog` (the history the env carries stays the raw recursion).
     ``reward``: ``"flock"`` gives every agent minus the flock's velocity variance, ``"agent"``
-    minus its own share of it, ``||v_i - mean v||^2``."""
+    minus its own share of it, ``||v_i - mean v||^2``. ``pair_kernel`` (FlockingEnv's): whether the ideal channel's
+    dense pair pass runs as :mod:`~flockrl.sim.pair_kernel`'s kernel where it takes the inputs (CPU tensors)."""
 
     def __init__(
         self,
@@ -49,11 +51,19 @@ class FlockDynamics:
         observation_norm: str = "none",
         reward: str = "flock",
         message_dtype: str = "float32",
+        pair_kernel: str = "off",
     ):
         cfg = scenario.config
         self.scenario, self.aggregation, self.backend, self.channel = scenario, aggregation, backend, channel
         self.action_scale, self.observation_norm, self.reward = action_scale, observation_norm, reward
         self.half_messages = message_dtype == "float16"
+        # Built here, at the env's construction, not in a step (where torch.compile would trace the build).
+        self.fused_pairs = (
+            pair_kernel != "off"
+            and backend == "dense"
+            and channel is None
+            and pair_kernels.load(required=pair_kernel == "on")
+        )
         self.n_agents = cfg.n_agents
         self.radius = cfg.radius
         self.rho = cfg.radius if cfg.rho is None else cfg.rho
@@ -81,11 +91,15 @@ class FlockDynamics:
         messages = state["history"][..., : K - 1, :].flatten(-2) if K > 1 else None
         if messages is not None and self.half_messages:  # what a neighbour receives of a float16 message
             messages = messages.clamp(-FLOAT16_MAX, FLOAT16_MAX).to(torch.float16).to(messages.dtype)
-        pairs = find_pairs(position, cutoff, self.backend, self.neighbours)
         if self.channel is None:
-            terms = flock_terms(pairs, velocity, radius, rho, u_max, messages)
+            if self.fused_pairs and pair_kernels.takes(position, velocity, messages):
+                terms = pair_kernels.flock_terms(position, velocity, radius, rho, u_max, messages)
+            else:
+                pairs = find_pairs(position, cutoff, self.backend, self.neighbours)
+                terms = flock_terms(pairs, velocity, radius, rho, u_max, messages)
             global_action = terms.global_action
         else:
+            pairs = find_pairs(position, cutoff, self.backend, self.neighbours)
             global_action = global_expert_action(pairs, velocity, rho, u_max)
             packet = torch.cat([position, velocity] + ([messages] if messages is not None else []), -1)
             heard, radio = self.channel.transmit(

@@ -60,6 +60,8 @@ class FlockingEnv(CompiledTransition, EnvBase):
             (1/N) sum_i ||v_i - mean v||^2 (the paper's cost, step by step: a flock's return is minus its episode
             cost). ``"agent"``: agent i's is minus its own share, ||v_i - mean v||^2, whose mean is the flock's (a
             credit its own action moves, for IPPO's per-agent critics). Defaults to ``"flock"``.
+        pair_kernel (str, optional): the ideal channel's dense pair pass as :mod:`flockrl.sim.pair_kernel`'s C++ kernel:
+            ``"auto"`` where it builds (else torch's ops, warned once), ``"on"`` or ``"off"``. Defaults to ``"auto"``.
         device (str or torch.device, optional): where the flocks live. Defaults to ``"cpu"``.
         seed (int, optional): the env's own random stream. Defaults to ``None``: a random seed.
         compile (bool or dict, optional): TorchRL's constructor flag (True, or a dict of :meth:`compile`'s arguments):
@@ -88,6 +90,7 @@ class FlockingEnv(CompiledTransition, EnvBase):
         action_scale: float | None = None,
         observation_norm: str = "none",
         reward: str = "flock",
+        pair_kernel: str = "auto",
         device: str | torch.device = "cpu",
         seed: int | None = None,
         **scenario_params,
@@ -113,27 +116,24 @@ class FlockingEnv(CompiledTransition, EnvBase):
                 (rules.ACTION_SCALE.or_none("the paper's units"), "action_scale", action_scale),
                 (rules.OBSERVATION_NORM, "observation_norm", observation_norm),
                 (rules.REWARD, "reward", reward),
+                (rules.PAIR_KERNEL, "pair_kernel", pair_kernel),
             ],
         )
         device = devices.device(device)
         if comms is not None:  # a radio that cannot show anything in these episodes
             comms.fits(scenario.config.n_agents, scenario.config.max_steps)
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
-        self.scenario = scenario
-        cfg = scenario.config
-        self.n_agents = cfg.n_agents
-        self.radius = cfg.radius
+        self.scenario, cfg = scenario, scenario.config
+        self.n_agents, self.radius = cfg.n_agents, cfg.radius
         self.rho = cfg.radius if cfg.rho is None else cfg.rho
-        self.aggregation = aggregation
-        self.max_steps = cfg.max_steps
+        self.aggregation, self.max_steps = aggregation, cfg.max_steps
         self.backend = resolve_backend(neighbours, cfg.n_agents)
         self.channel = Channel(comms) if comms is not None and comms.faulty else None  # else: the ideal one
         self.action_scale = None if action_scale is None else float(action_scale)
         self.observation_norm, self.reward_mode = observation_norm, reward
         dtype = "float32" if comms is None else comms.message_dtype
-        self.dynamics = FlockDynamics(
-            scenario, aggregation, self.backend, self.channel, self.action_scale, observation_norm, reward, dtype
-        )
+        settings = (self.action_scale, observation_norm, reward, dtype, pair_kernel)
+        self.dynamics = FlockDynamics(scenario, aggregation, self.backend, self.channel, *settings)
         self.observation_delay = self.dynamics.observation_delay
         self._compiled_transition, self._compile_after = None, 0
         self.transitions = 0  # steps made so far (compile's warm-up counts them)

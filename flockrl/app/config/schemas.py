@@ -112,9 +112,17 @@ class EnvConfig:
 
     neighbours: str = MISSING  # neighbour back-end: auto (dense up to 256 agents, then a cell list), dense, cell_list
     compile: bool = MISSING  # torch.compile the dense env step where the compile plan says it pays; false: never
+    pair_kernel: str = MISSING  # the dense pair pass as a C++ kernel: auto (where it builds), on (or an error), off
 
     def __post_init__(self):
-        check("env", [(rules.NEIGHBOURS, "neighbours", self.neighbours), (rules.FLAG, "compile", self.compile)])
+        check(
+            "env",
+            [
+                (rules.NEIGHBOURS, "neighbours", self.neighbours),
+                (rules.FLAG, "compile", self.compile),
+                (rules.PAIR_KERNEL, "pair_kernel", self.pair_kernel),
+            ],
+        )
 
 
 @dataclass

@@ -1,0 +1,115 @@
+"""The pair kernel against the torch path: the dense pair pass alone, and the whole env step.
+
+The pass is what one step computes from its pairs with the ideal channel (features, degrees, both
+experts, the K - 1 = 2 slots of received messages), :func:`flockrl.sim.pair_kernel.flock_terms`
+against :func:`flockrl.sim.flocking.flock_terms` of :class:`~flockrl.sim.neighbours.DensePairs`.
+The env step is a FlockingEnv rollout under the global expert with ``pair_kernel="on"`` and
+``"off"`` (eager, or compiled with ``--compile``). Each pair of timings alternates in this process;
+the best of the rounds is kept.
+
+    python benchmarks/bench_pair_kernel.py               # N = 100 at B = 1 and 8, N = 256 at B = 8
+    python benchmarks/bench_pair_kernel.py --compile     # the env steps torch.compile'd too
+    python benchmarks/bench_pair_kernel.py --threads 1
+
+Prints ms per pass or step, the ratio, and agent-steps per second (flocks x agents x steps / s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import torch
+
+from flockrl.learn.experts import GlobalExpert
+from flockrl.sim import pair_kernel
+from flockrl.sim.env import FlockingEnv
+from flockrl.sim.flocking import flock_terms
+from flockrl.sim.neighbours import DensePairs
+
+SHAPES = ((1, 100), (8, 100), (8, 256))
+MESSAGES = 12  # K = 3: two slots of six features
+
+
+def best_of(rounds: int, reps: int, run) -> float:
+    """The fastest of ``rounds`` means of ``reps`` calls, in seconds per call."""
+    best = float("inf")
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(reps):
+            run()
+        best = min(best, (time.perf_counter() - start) / reps)
+    return best
+
+
+def time_pass(flocks: int, n: int, rounds: int) -> tuple[float, float]:
+    """Seconds per pass, kernel and torch path, at the random flock's density (an agent per unit area)."""
+    g = torch.Generator().manual_seed(0)
+    position = torch.rand(flocks, n, 2, generator=g) * n**0.5
+    velocity, messages = torch.randn(flocks, n, 2, generator=g), torch.randn(flocks, n, MESSAGES, generator=g)
+    reps = max(20, 200_000 // (flocks * n * n) * 10)
+    kernel = torch_path = float("inf")
+    with torch.no_grad():
+        for _ in range(rounds):  # alternated
+            kernel = min(
+                kernel, best_of(1, reps, lambda: pair_kernel.flock_terms(position, velocity, 1.0, 1.0, 100.0, messages))
+            )
+            torch_path = min(
+                torch_path,
+                best_of(1, reps, lambda: flock_terms(DensePairs(position, 1.0), velocity, 1.0, 1.0, 100.0, messages)),
+            )
+    return kernel, torch_path
+
+
+def time_env(flocks: int, n: int, rounds: int, compile: bool, steps: int = 100) -> tuple[float, float]:
+    """Seconds per env step, kernel and torch path."""
+    envs = {
+        mode: FlockingEnv(num_envs=flocks, n_agents=n, max_steps=10**6, pair_kernel=mode, compile=compile, seed=0)
+        for mode in ("on", "off")
+    }
+    policy = GlobalExpert()
+    starts = {}
+    for mode, env in envs.items():
+        env.rollout(3, policy)  # warm-up (and compilation)
+        starts[mode] = env.reset()
+    best = {mode: float("inf") for mode in envs}
+    for _ in range(rounds):
+        for mode, env in envs.items():
+            start = time.perf_counter()
+            env.rollout(steps, policy, tensordict=starts[mode], auto_reset=False, break_when_any_done=False)
+            best[mode] = min(best[mode], (time.perf_counter() - start) / steps)
+    return best["on"], best["off"]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--compile", action="store_true", help="torch.compile the env steps")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--rounds", type=int, default=5)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    start = time.perf_counter()
+    pair_kernel.load(required=True)
+    print(
+        f"kernel loaded in {time.perf_counter() - start:.2f} s; {torch.get_num_threads()} threads, "
+        f"load {os.getloadavg()[0]:.2f}"
+    )
+    print(f"{'':<22}{'kernel ms':>10}{'torch ms':>10}{'ratio':>7}{'kernel agent-steps/s':>22}{'torch':>10}")
+
+    def row(what: str, flocks: int, n: int, kernel: float, torch_path: float, rate: bool) -> str:
+        line = f"{what:<8} B={flocks:<2} N={n:<4}   {kernel * 1e3:>10.3f}{torch_path * 1e3:>10.3f}"
+        line += f"{torch_path / kernel:>7.2f}"
+        return line + (f"{flocks * n / kernel:>22.3g}{flocks * n / torch_path:>10.3g}" if rate else "")
+
+    for flocks, n in SHAPES:
+        print(row("pass", flocks, n, *time_pass(flocks, n, args.rounds), rate=False), flush=True)
+    for flocks, n in SHAPES:
+        step = "compiled" if args.compile else "eager"
+        print(row(step, flocks, n, *time_env(flocks, n, args.rounds, args.compile), rate=True), flush=True)
+    print(f"load {os.getloadavg()[0]:.2f} at the end")
+
+
+if __name__ == "__main__":
+    main()
