@@ -371,6 +371,7 @@ SMALL = [
     "trainer.batch_size=4",
     "trainer.eval_every=2",
     "trainer.eval_episodes=2",
+    "env.pair_kernel=off",  # the env those runs' first episodes had: the torch path, bit for bit
     "record=off",
 ]
 
