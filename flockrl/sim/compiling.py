@@ -94,8 +94,9 @@ class CompiledTransition:
 
     def graph_key(self) -> str:
         """What the compiled transition's graph is made from, as one JSON line: the scenario and its config,
-        the flocks, the aggregation, the neighbour back-end, the radio, the action and observation units, the
-        reward and the device (torch's version and the machine are the caller's to add)."""
+        the flocks, the aggregation, the neighbour back-end (and whether its pair pass is the kernel), the radio,
+        the action and observation units, the reward and the device (torch's version and the machine are the
+        caller's to add)."""
         described = {
             "scenario": self.scenario.name,
             "config": dataclasses.asdict(self.scenario.config),
@@ -104,6 +105,7 @@ class CompiledTransition:
             "backend": self.backend,
             "channel": None if self.channel is None else dataclasses.asdict(self.channel.config),
             "half_messages": self.dynamics.half_messages,
+            "pair_kernel": self.dynamics.fused_pairs,
             "action_scale": self.action_scale,
             "observation_norm": self.observation_norm,
             "reward": self.reward_mode,
