@@ -6,7 +6,8 @@ gradient per minibatch) against the same S learners updated one after another
 
 Each member learns from its own batch of ``--steps`` frames of one flock (IPPO's defaults: the
 18-32-32-2 GNN actor, a 64-64 local critic, 4 epochs of 100-frame minibatches). Prints
-milliseconds per member-update (one member's minibatch step) each way and their ratio.
+milliseconds per member-update (one member's minibatch step) each way and their ratio (of the
+medians and of the bests).
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def main():
     print(
         f"torch {torch.__version__}; {a.agents} agents, {a.steps} frames per batch, {steps} minibatch steps per update"
     )
-    print(f"{'S':>3} {'threads':>7} {'together':>9} {'alone':>9} {'best together':>14} {'best alone':>11} {'ratio':>6}")
+    columns = ("S", "threads", "together", "alone", "ratio", "best together", "best alone", "ratio")
+    print(" ".join(f"{name:>{width}}" for name, width in zip(columns, (3, 7, 9, 9, 6, 14, 11, 6))))
     for S in a.members:
         together, alone = [learner(s) for s in range(S)], [learner(s) for s in range(S)]
         batches = [batch(m, s) for s, m in enumerate(together)]
@@ -69,10 +71,12 @@ def main():
                 times[name, n].append((time.perf_counter() - start) / (S * steps) * 1e3)
         threads.configure(None)
         for n in (1, 2):
-            ms_joint, ms_alone = statistics.median(times["together", n]), statistics.median(times["alone", n])
+            (joint, lone), (best_joint, best_lone) = (
+                [pick(times[name, n]) for name in ("together", "alone")] for pick in (statistics.median, min)
+            )
             print(
-                f"{S:>3} {n:>7} {ms_joint:9.2f} {ms_alone:9.2f} {min(times['together', n]):14.2f} "
-                f"{min(times['alone', n]):11.2f} {ms_alone / ms_joint:6.2f}"
+                f"{S:>3} {n:>7} {joint:9.2f} {lone:9.2f} {lone / joint:6.2f} {best_joint:14.2f} "
+                f"{best_lone:11.2f} {best_lone / best_joint:6.2f}"
             )
 
 

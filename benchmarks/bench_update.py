@@ -8,8 +8,9 @@ alternated in one process.
 
 Prints milliseconds per update (median and best of the repeats) and the update's arithmetic
 (forward, backward and Adam, in MFLOP) with the rate it implies; for the members, milliseconds
-per member-update (one Adam step of one member) each way and their ratio. Threads are switched in
-this process with torch.set_num_threads (OpenMP's wait policy is whatever it was at start).
+per member-update (one Adam step of one member) each way and their ratio (of the medians and of
+the bests). Threads are switched in this process with torch.set_num_threads (OpenMP's wait
+policy is whatever it was at start).
 """
 
 from __future__ import annotations
@@ -96,7 +97,8 @@ def main():
         print(f"{name:<6} {n:>7} {statistics.median(ms):17.3f} {min(ms):7.3f} {work / min(ms):15.1f}")
 
     print(f"\nS members, {a.updates} updates each, ms per member-update: together (MemberUpdates), alone (in turn)")
-    print(f"{'S':>3} {'threads':>7} {'together':>9} {'alone':>9} {'best together':>14} {'best alone':>11} {'ratio':>6}")
+    columns = ("S", "threads", "together", "alone", "ratio", "best together", "best alone", "ratio")
+    print(" ".join(f"{name:>{width}}" for name, width in zip(columns, (3, 7, 9, 9, 6, 14, 11, 6))))
     for S in a.members:
         together = MemberUpdates([learner(seed=s) for s in range(S)])
         alone = [learner(seed=s) for s in range(S)]
@@ -106,10 +108,12 @@ def main():
         }
         times = alternated(runs, a.repeats, S * a.updates)
         for n in (1, 2):
-            joint, lone = statistics.median(times["together", n]), statistics.median(times["alone", n])
+            (joint, lone), (best_joint, best_lone) = (
+                [pick(times[name, n]) for name in ("together", "alone")] for pick in (statistics.median, min)
+            )
             print(
-                f"{S:>3} {n:>7} {joint:9.3f} {lone:9.3f} {min(times['together', n]):14.3f} "
-                f"{min(times['alone', n]):11.3f} {lone / joint:6.2f}"
+                f"{S:>3} {n:>7} {joint:9.3f} {lone:9.3f} {lone / joint:6.2f} {best_joint:14.3f} "
+                f"{best_lone:11.3f} {best_lone / best_joint:6.2f}"
             )
 
 

@@ -136,6 +136,16 @@ class PPOMemberUpdates:
                 has_aux=True,
             )
         )
+        body, loss_keys = first.actor.module[0], first.loss.tensor_keys
+        # what the loss reads: the minibatches gather only these
+        self._keys = {
+            *body.in_keys,
+            *first.critic.in_keys,
+            ACTION,
+            LOG_PROB,
+            loss_keys.advantage,
+            loss_keys.value_target,
+        }
         self._batched = len(learners) > 1 and not any(
             True for learner in learners for net in (learner.actor, learner.critic) for _ in net.buffers()
         )
@@ -160,16 +170,17 @@ class PPOMemberUpdates:
             )
         if not self._batched:
             return [learner.update(batch) for learner, batch in zip(self.learners, batches)]
-        frames = [learner.frames(batch) for learner, batch in zip(self.learners, batches)]
+        first, keys = self.learners[0], self._keys
+        frames = [learner.frames(batch).select(*keys) for learner, batch in zip(self.learners, batches)]
         settings = torch.stack(  # ClipPPOLoss's clip bounds of log_weight, and the entropy's weight
             [
                 torch.stack([(-m.loss.clip_epsilon).log1p(), m.loss.clip_epsilon.log1p(), m.loss.entropy_coeff])
                 for m in self.learners
             ]
         ).float()
-        n, size = frames[0].shape[0], self.learners[0].minibatch_frames
+        n, size = frames[0].shape[0], first.minibatch_frames
         figures = [[] for _ in self.learners]
-        for _ in range(self.learners[0].epochs):
+        for _ in range(first.epochs):
             orders = [torch.randperm(n, generator=learner.generator) for learner in self.learners]
             for start in range(0, n, size):
                 minibatches = torch.stack([f[order[start : start + size]] for f, order in zip(frames, orders)])
