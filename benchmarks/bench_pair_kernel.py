@@ -3,8 +3,9 @@
 The pass is what one step computes from its pairs with the ideal channel (features, degrees, both
 experts, the K - 1 = 2 slots of received messages), :func:`flockrl.sim.pair_kernel.flock_terms`
 against :func:`flockrl.sim.flocking.flock_terms` of :class:`~flockrl.sim.neighbours.DensePairs`.
-The env step is a FlockingEnv rollout under the global expert with ``pair_kernel="on"`` and
-``"off"`` (eager, or compiled with ``--compile``). Each pair of timings alternates in this process;
+The env step is timed twice: the eager transition on plain tensors (``env.transition``, "transit."),
+and a FlockingEnv rollout under the global expert with ``pair_kernel="on"`` and ``"off"`` (eager,
+or compiled with ``--compile``), TorchRL's plumbing included. Each pair of timings alternates in this process;
 the best of the rounds is kept.
 
     python benchmarks/bench_pair_kernel.py               # N = 100 at B = 1 and 8, N = 256 at B = 8
@@ -62,6 +63,22 @@ def time_pass(flocks: int, n: int, rounds: int) -> tuple[float, float]:
     return kernel, torch_path
 
 
+def time_transition(flocks: int, n: int, rounds: int) -> tuple[float, float]:
+    """Seconds per eager transition on plain tensors (``env.transition``: no TensorDicts), kernel and torch path."""
+    env = FlockingEnv(num_envs=flocks, n_agents=n, max_steps=10**6, pair_kernel="on", seed=0)
+    state = env.reset()["state"]
+    carried = {key: state["agents", key] for key in state["agents"].keys()}
+    flock = {key: state[key] for key in state.keys() if key != "agents"}
+    action = torch.zeros(flocks, n, 2)
+    reps = max(20, 100_000 // (flocks * n))
+    best = {True: float("inf"), False: float("inf")}
+    for _ in range(rounds):  # alternated, on the same state
+        for fused in best:
+            env.dynamics.fused_pairs = fused
+            best[fused] = min(best[fused], best_of(1, reps, lambda: env.transition(carried, flock, action)))
+    return best[True], best[False]
+
+
 def time_env(flocks: int, n: int, rounds: int, compile: bool, steps: int = 100) -> tuple[float, float]:
     """Seconds per env step, kernel and torch path."""
     envs = {
@@ -105,6 +122,8 @@ def main():
 
     for flocks, n in SHAPES:
         print(row("pass", flocks, n, *time_pass(flocks, n, args.rounds), rate=False), flush=True)
+    for flocks, n in SHAPES:
+        print(row("transit.", flocks, n, *time_transition(flocks, n, args.rounds), rate=True), flush=True)
     for flocks, n in SHAPES:
         step = "compiled" if args.compile else "eager"
         print(row(step, flocks, n, *time_env(flocks, n, args.rounds, args.compile), rate=True), flush=True)
