@@ -2,7 +2,7 @@
 gradient per minibatch) against the same S learners updated one after another
 (PPOLearner.update), at 1 and 2 torch threads, alternated in one process.
 
-    python benchmarks/bench_ppo_members.py [--members 1 3 8] [--agents 100] [--steps 200] [--repeats 3]
+    python benchmarks/bench_ppo_members.py [--members 1 3 8] [--agents 100] [--steps 200] [--repeats 3] [--threads 1 2]
 
 Each member learns from its own batch of ``--steps`` frames of one flock (IPPO's defaults: the
 18-32-32-2 GNN actor, a 64-64 local critic, 4 epochs of 100-frame minibatches). Prints
@@ -33,6 +33,7 @@ def main():
     p.add_argument("--agents", type=int, default=100)
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     a = p.parse_args()
     logging.getLogger("torchrl").setLevel(logging.WARNING)
 
@@ -62,7 +63,7 @@ def main():
             "together": lambda joint=joint, batches=batches: joint.update(batches),
             "alone": lambda alone=alone, batches=batches: [m.update(b) for m, b in zip(alone, batches)],
         }
-        times = {(name, n): [] for name in runs for n in (1, 2)}
+        times = {(name, n): [] for name in runs for n in a.threads}
         for r in range(a.repeats):
             for name, n in times if r % 2 == 0 else reversed(list(times)):
                 threads.configure(n)
@@ -70,7 +71,7 @@ def main():
                 runs[name]()
                 times[name, n].append((time.perf_counter() - start) / (S * steps) * 1e3)
         threads.configure(None)
-        for n in (1, 2):
+        for n in a.threads:
             (joint, lone), (best_joint, best_lone) = (
                 [pick(times[name, n]) for name in ("together", "alone")] for pick in (statistics.median, min)
             )

@@ -5,6 +5,7 @@ the same S members updated one after another on the fused path, at 1 and 2 torch
 alternated in one process.
 
     python benchmarks/bench_update.py [--updates 200] [--repeats 5] [--agents 100] [--K 3] [--members 1 3 8]
+        [--member-updates 200] [--member-repeats 5] [--threads 1 2]
 
 Prints milliseconds per update (median and best of the repeats) and the update's arithmetic
 (forward, backward and Adam, in MFLOP) with the rate it implies; for the members, milliseconds
@@ -39,9 +40,9 @@ def mflop(rows: int, widths: list[int]) -> float:
     return 2 * rows * (forward + backward) / 1e6
 
 
-def alternated(runs: dict, repeats: int, per_run: int) -> dict:
-    """Milliseconds per unit of each ``runs[name]()`` at 1 and 2 threads, the order reversed every other repeat."""
-    times = {(name, n): [] for name in runs for n in (1, 2)}
+def alternated(runs: dict, repeats: int, per_run: int, counts: list[int]) -> dict:
+    """Milliseconds per unit of each ``runs[name]()`` at each thread count, the order reversed every other repeat."""
+    times = {(name, n): [] for name in runs for n in counts}
     for r in range(repeats):
         for name, n in times if r % 2 == 0 else reversed(list(times)):
             threads.configure(n)
@@ -59,6 +60,9 @@ def main():
     p.add_argument("--agents", type=int, default=100)
     p.add_argument("--K", type=int, default=3)
     p.add_argument("--members", type=int, nargs="+", default=[1, 3, 8])
+    p.add_argument("--member-updates", type=int, default=200, help="each member's updates per timed call")
+    p.add_argument("--member-repeats", type=int, default=5)
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     a = p.parse_args()
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # not a line per buffer created
     steps = 2000
@@ -91,23 +95,26 @@ def main():
         f"torch {torch.__version__}; update of {rows} rows ({made.batch_size} steps x {a.agents} agents), "
         f"{a.K * 6}-{'-'.join(map(str, policy.hidden))}-2 MLP: {work:.1f} MFLOP"
     )
-    times = alternated({name: lambda m=m: m.update(a.updates) for name, m in learners.items()}, a.repeats, a.updates)
+    runs = {name: lambda m=m: m.update(a.updates) for name, m in learners.items()}
+    times = alternated(runs, a.repeats, a.updates, a.threads)
     print(f"{'path':<6} {'threads':>7} {'ms/update median':>17} {'best':>7} {'GFLOP/s (best)':>15}")
     for (name, n), ms in times.items():
         print(f"{name:<6} {n:>7} {statistics.median(ms):17.3f} {min(ms):7.3f} {work / min(ms):15.1f}")
 
-    print(f"\nS members, {a.updates} updates each, ms per member-update: together (MemberUpdates), alone (in turn)")
+    print(
+        f"\nS members, {a.member_updates} updates each, ms per member-update: together (MemberUpdates), alone (in turn)"
+    )
     columns = ("S", "threads", "together", "alone", "ratio", "best together", "best alone", "ratio")
     print(" ".join(f"{name:>{width}}" for name, width in zip(columns, (3, 7, 9, 9, 6, 14, 11, 6))))
     for S in a.members:
         together = MemberUpdates([learner(seed=s) for s in range(S)])
         alone = [learner(seed=s) for s in range(S)]
         runs = {
-            "together": lambda together=together: together.update(a.updates),
-            "alone": lambda alone=alone: [member.update(a.updates) for member in alone],
+            "together": lambda together=together: together.update(a.member_updates),
+            "alone": lambda alone=alone: [member.update(a.member_updates) for member in alone],
         }
-        times = alternated(runs, a.repeats, S * a.updates)
-        for n in (1, 2):
+        times = alternated(runs, a.member_repeats, S * a.member_updates, a.threads)
+        for n in a.threads:
             (joint, lone), (best_joint, best_lone) = (
                 [pick(times[name, n]) for name in ("together", "alone")] for pick in (statistics.median, min)
             )
