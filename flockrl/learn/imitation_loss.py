@@ -6,7 +6,7 @@ the clipped, executed action); it gives its value for autograd's path and its va
 gradient in place for the fused one. :class:`FusedMLPUpdate` is the same Adam step as autograd's
 on the same batches (same lr, betas, eps, step counts; the optimizer's own state), on buffers
 allocated once per batch shape, for one learner or for S learners of the same architecture at
-once (their layers as batched products: :class:`~flockrl.learn.imitation.MemberUpdates`).
+once (their layers as batched products: :class:`~flockrl.learn.members.MemberUpdates`).
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ class FusedMLPUpdate:
     """Adam on the loss of Linear / activation chains, forward and backward written out, for S members at once.
 
     A member is one learner's chain, its optimizer and its input map; with S > 1 the members' chains have the same
-    widths and activations (:class:`~flockrl.learn.imitation.MemberUpdates` checks it). Their layers run as batched
+    widths and activations (:class:`~flockrl.learn.members.MemberUpdates` checks it). Their layers run as batched
     products over ``[S, rows, width]`` (at S = 1 the plain products, the same sums a dispatch cheaper), the loss
     and its gradient per member, and Adam per member: torch's fused Adam on the member's slice, with its own step
     size, moments and step counts. For a run the members' parameters, gradients and moments are gathered into
