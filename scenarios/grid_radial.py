@@ -44,6 +44,7 @@ def grid_positions(n_agents: int, rows: int, spacing: float, device) -> torch.Te
 
 class GridRadial(Scenario):
     Config = GridRadialConfig
+    reset_only = ("spacing", "rows", "radial_gain", "v_bias")
 
     def initial_state(self, n_flocks, generator, device):
         c = self.config

@@ -29,6 +29,7 @@ class LeadersConfig(RandomFlockConfig):
 
 class Leaders(Scenario):
     Config = LeadersConfig
+    reset_only = RandomFlock.reset_only  # n_leaders is read at every step too
     extra_state = {"leader": ((), torch.bool)}
 
     def initial_state(self, n_flocks, generator, device):

@@ -62,6 +62,7 @@ class QuadrotorLiteConfig(ScenarioConfig):
 
 class QuadrotorLite(Scenario):
     Config = QuadrotorLiteConfig
+    reset_only = ("spacing", "v_init")
 
     def __init__(self, config):
         super().__init__(config)

@@ -59,6 +59,7 @@ def random_velocities(n_flocks, n_agents, v_init, v_bias, generator, device):
 
 class RandomFlock(Scenario):
     Config = RandomFlockConfig
+    reset_only = ("v_init", "v_bias", "disc_radius", "min_distance", "init_method", "init_max_tries")
 
     def initial_state(self, n_flocks, generator, device):
         c = self.config

@@ -13,7 +13,7 @@ import torch
 from flockrl import AggregationGNN, BetaSchedule, CommsConfig, FlockingEnv, GlobalExpert, MixturePolicy
 from flockrl.errors import BadInput
 from flockrl.keys import ACTION, EXPERT_ACTION
-from flockrl.learn.flock_rollout import FlockRollout, collect_together
+from flockrl.learn.flock_rollout import FlockRollout, collect_together, steps_alike
 from hydra_plugins.flockrl_stacked_launcher.stacked_launcher import StackedLauncher, groups
 from tests.cli import BIN, run
 from tests.test_resume import RUN, assert_same_run, rows, wait_for_rows
@@ -140,3 +140,34 @@ def test_each_group_runs_as_one_submitit_job(apart, tmp_path):
     assert len(list((tmp_path / ".submitit").glob("*/*_result.pkl"))) == 1
     for k in (0, 1):
         assert_same_run(apart / str(k), tmp_path / str(k))
+
+
+def test_a_group_takes_one_compile_decision_per_env_for_all_its_work(tmp_path):
+    # One transition steps every member's flocks: the plan decides once, for the group's steps.
+    tiny = [o for o in SWEEP if not o.startswith("env.compile")] + ["env.compile=true"]
+    train("-m", "seed=0,1", "hydra/launcher=stacked", *tiny, f"hydra.sweep.dir={tmp_path / 'group'}")
+    train(*tiny, f"hydra.run.dir={tmp_path / 'alone'}")
+    plans = [json.loads((d / "run.json").read_text())["compile_plan"] for d in (tmp_path / "group" / "0",
+             tmp_path / "group" / "1", tmp_path / "alone")]  # fmt: skip
+    assert plans[0] == plans[1]
+    assert plans[0]["training"]["steps"] == 2 * plans[2]["training"]["steps"]
+
+
+@pytest.mark.fast
+def test_flocks_that_differ_in_what_only_resets_read_step_alike():
+    def env(**config):
+        return FlockingEnv(num_envs=2, n_agents=10, max_steps=10, seed=0, **config)
+
+    assert steps_alike([env(v_init=1.0), env(v_init=2.0, v_bias=0.5)])
+    assert not steps_alike([env(radius=1.0), env(radius=1.5)])
+    assert env(v_init=1.0).graph_key() == env(v_init=2.0).graph_key()
+
+
+def test_members_of_other_initial_speeds_and_layers_train_together_as_they_do_apart(tmp_path):
+    sweep = ["-m", "policy.hidden=[16],[32]", "scenario.v_init=1,2", *SWEEP]
+    train(*sweep, f"hydra.sweep.dir={tmp_path / 'apart'}")
+    stack = "hydra.launcher.stack=[policy.hidden,scenario.v_init]"
+    done = train(*sweep, "hydra/launcher=stacked", stack, f"hydra.sweep.dir={tmp_path / 'together'}")
+    assert "training (dagger, 4 runs together)" in done.stderr
+    for k in range(4):
+        assert_same_run(tmp_path / "apart" / str(k), tmp_path / "together" / str(k))

@@ -112,6 +112,7 @@ def train(runs: list[Run], starts: list[resume.Continuation], stop: StopSignals)
     cfg = runs[0].cfg
     algorithm_cls = algorithm_class(cfg.algorithm.name)
     aggregation = Aggregation(K=cfg.policy.K, shift=cfg.policy.shift)
+    runs[0].compile_plan.lead([run.compile_plan for run in runs[1:]])  # one transition steps all their flocks
     with contextlib.ExitStack() as held:
         members = [enter(held, run, start, algorithm_cls, aggregation) for run, start in zip(runs, starts)]
         collectors = [m.algorithm.collector for m in members]
@@ -123,13 +124,15 @@ def train(runs: list[Run], starts: list[resume.Continuation], stop: StopSignals)
         if stop.received:
             raise Stop(stop.received)
         train_seconds = [m.state.elapsed for m in members]
-        summaries = []
         for m, seconds in zip(members, train_seconds):
             print(f"trained in {seconds:.1f} s; checkpoint: {m.run.out / rundir.CHECKPOINT}")
-            summary = final_test.score(m.run, "gnn", m.algorithm.controller(), m.archive, m.view)
+        controllers = [m.algorithm.controller() for m in members]
+        summaries = final_test.score_together(
+            runs, "gnn", controllers, [m.archive for m in members], [m.view for m in members]
+        )
+        for m, summary, seconds in zip(members, summaries, train_seconds):
             loggers.log_evaluation(m.tracker, summary, step=collectors[0].episodes)
             summary["train_seconds"] = seconds
-            summaries.append(summary)
     for m, summary in zip(members, summaries):
         final_test.write(m.run.out, summary)
     return summaries

@@ -13,7 +13,7 @@ from flockrl.errors import BadInput
 from flockrl.keys import BETA, EXPERT_ACTED, HISTORY, REWARD
 from flockrl.learn.algorithm import Algorithm
 from flockrl.learn.imitation import ImitationLearner, non_finite
-from flockrl.learn.members import MemberUpdates
+from flockrl.learn.members import MemberUpdates, alike
 
 
 class DAgger(Algorithm):
@@ -74,17 +74,20 @@ class DAgger(Algorithm):
 
     @classmethod
     def learn_together(cls, algorithms: list[DAgger], batches: list[TensorDictBase]) -> list[dict[str, float]]:
-        """Each member adds its batch, then the updates of all of them run in one call
+        """Each member adds its batch, then the updates of the members whose learners are alike (one
+        architecture, batch size, loss) and make as many run in one call
         (:class:`~flockrl.learn.members.MemberUpdates`): each one's are the ones it makes alone."""
         if len(algorithms) == 1:
             return [algorithms[0].learn(batches[0])]
         for algorithm, batch in zip(algorithms, batches):
             algorithm._add(batch)
-        n_updates = {a.updates_per_episode * b.batch_size[0] for a, b in zip(algorithms, batches)}
-        if len(n_updates) > 1:
-            raise BadInput(f"DAgger members that learn together make as many updates, not {sorted(n_updates)}")
-        losses = MemberUpdates([a.learner for a in algorithms]).update(n_updates.pop())
-        return [a._figures(b, loss) for a, b, loss in zip(algorithms, batches, losses)]
+        n_updates = [a.updates_per_episode * b.batch_size[0] for a, b in zip(algorithms, batches)]
+        losses = {}
+        for part in alike([a.learner for a in algorithms]):
+            for n in dict.fromkeys(n_updates[k] for k in part):
+                same = [k for k in part if n_updates[k] == n]
+                losses |= dict(zip(same, MemberUpdates([algorithms[k].learner for k in same]).update(n)))
+        return [a._figures(b, losses[k]) for k, (a, b) in enumerate(zip(algorithms, batches))]
 
     def _add(self, batch: TensorDictBase) -> None:
         episode, B = self.collector.episodes, batch.batch_size[0]

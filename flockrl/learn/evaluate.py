@@ -21,7 +21,7 @@ from flockrl import rules
 from flockrl.errors import BadInput, check
 from flockrl.keys import Aggregation
 from flockrl.learn.env_rollout import EnvRollout
-from flockrl.learn.flock_rollout import FlockRollout
+from flockrl.learn.flock_rollout import FlockRollout, collect_together, steps_alike
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.measures import FlightMeasures
 
@@ -108,28 +108,35 @@ def measure(env: FlockingEnv, policy, steps: int, seed: int, snapshot_steps=None
             (rules.CALLABLE.or_none("nothing sees the batches"), "postproc", postproc),
         ],
     )
+    return measure_together([env], [policy], steps, seed, snapshot_steps, [postproc])[0]
+
+
+def measure_together(envs: list, policies: list, steps: int, seed: int, snapshot_steps=None, postprocs=None):
+    """Each policy's test on its env, from the same flocks of ``seed``, flown in lockstep: one transition
+    for the flocks of all of them where their envs step alike (:func:`~flockrl.learn.flock_rollout.collect_together`),
+    else one after another; a list of :class:`ControllerResult`, each the one :func:`measure` gives it
+    alone, its ``seconds`` its share of the flight's."""
     snapshot_steps = _checked_steps(steps, snapshot_steps)
-    if env.reward_mode != "flock":
-        raise BadInput(
-            f"measure() reads the cost from the flock's reward: give an env of reward='flock', not {env.reward_mode!r}"
-        )
-    env.set_seed(seed)
+    postprocs = postprocs or [None] * len(envs)
+    for env in envs:
+        if env.reward_mode != "flock":
+            raise BadInput(
+                f"measure() reads the cost from the flock's reward: give an env of reward='flock', not "
+                f"{env.reward_mode!r}"
+            )
+        env.set_seed(seed)
     start = time.perf_counter()
-    B = env.batch_size[0]
-    chunk = chunk_steps(B, env.n_agents, env.aggregation.K, steps)
-    fast = FlockRollout.unsupported(env, policy, chunk) is None and steps <= env.max_steps
-    rollout = FlockRollout(env, policy) if fast else EnvRollout(env, policy)
-    measures = FlightMeasures(B, snapshot_steps, env.radius)
+    chunk = min(chunk_steps(e.batch_size[0] * len(envs), e.n_agents, e.aggregation.K, steps) for e in envs)
+    fast = [FlockRollout.unsupported(e, p, chunk) is None and steps <= e.max_steps for e, p in zip(envs, policies)]
+    rollouts = [FlockRollout(e, p) if f else EnvRollout(e, p) for e, p, f in zip(envs, policies, fast)]
+    measures = [FlightMeasures(e.batch_size[0], snapshot_steps, e.radius) for e in envs]
+    together = len(envs) > 1 and all(fast) and steps_alike(envs)
     for _ in range(steps // chunk):
-        batch = rollout.collect(chunk)
-        measures.add(batch if postproc is None else postproc(batch))
-    return ControllerResult(
-        measures.costs,
-        measures.velocity_difference,
-        measures.min_distance,
-        measures.snapshots,
-        time.perf_counter() - start,
-    )
+        batches = collect_together(rollouts, chunk) if together else [r.collect(chunk) for r in rollouts]
+        for measured, batch, postproc in zip(measures, batches, postprocs):
+            measured.add(batch if postproc is None else postproc(batch))
+    seconds = (time.perf_counter() - start) / len(envs)
+    return [ControllerResult(m.costs, m.velocity_difference, m.min_distance, m.snapshots, seconds) for m in measures]
 
 
 def evaluate(
@@ -143,8 +150,8 @@ def evaluate(
 ) -> dict[str, ControllerResult]:
     """Evaluate every controller of ``{name: policy}`` on the same test flocks; returns ``{name: ControllerResult}``.
 
-    Each controller flies in an env of what it observes, ``make_env(policy.aggregation)`` (one env per distinct
-    aggregation), re-seeded with ``seed`` (see :func:`measure`).
+    Each controller flies in an env of what it observes, ``make_env(policy.aggregation)``, re-seeded with ``seed``;
+    the controllers of one aggregation fly in lockstep, each in its own env (:func:`measure_together`).
 
     Args:
         controllers (dict of str to TensorDictModule): the policies by name, each with its ``.aggregation``.
@@ -187,13 +194,13 @@ def evaluate(
         ],
     )
     snapshot_steps = _checked_steps(steps, snapshot_steps)
-    results = {}
-    envs: dict[Aggregation, FlockingEnv] = {}
+    flown: dict[Aggregation, list[str]] = {}  # the controllers of each aggregation fly together
     for name, policy in controllers.items():
-        aggregation = policy.aggregation
-        if aggregation not in envs:
-            envs[aggregation] = make_env(aggregation)
-            made = envs[aggregation]
+        flown.setdefault(policy.aggregation, []).append(name)
+    results = {}
+    for aggregation, names in flown.items():
+        envs = [make_env(aggregation) for _ in names]
+        for made in envs:
             if not isinstance(made, FlockingEnv) or made.aggregation != aggregation:
                 what = f"an env of {made.aggregation}" if isinstance(made, FlockingEnv) else f"{made!r}"
                 raise BadInput(
@@ -202,6 +209,7 @@ def evaluate(
                 )
         if hook is not None:
             hook()
-        post = postproc_for(name) if postproc_for is not None else None
-        results[name] = measure(envs[aggregation], policy, steps, seed, snapshot_steps, post)
-    return results
+        posts = [postproc_for(name) if postproc_for is not None else None for name in names]
+        policies = [controllers[name] for name in names]
+        results |= dict(zip(names, measure_together(envs, policies, steps, seed, snapshot_steps, posts)))
+    return {name: results[name] for name in controllers}

@@ -213,12 +213,17 @@ class _Lane:
 _STEP_ALIKE = ("n_agents", "max_steps", "aggregation", "backend", "action_scale", "observation_norm", "reward_mode")
 
 
+def steps_alike(envs: list) -> bool:
+    """Whether the flocks of ``envs`` (bare FlockingEnvs) can make their steps in one transition."""
+    return all(isinstance(e, FlockingEnv) for e in envs) and all(_alike(envs[0], e) for e in envs[1:])
+
+
 def _alike(a: FlockingEnv, b: FlockingEnv) -> bool:
     same = all(getattr(a, name) == getattr(b, name) for name in _STEP_ALIKE)
     channels = (a.channel is None) == (b.channel is None) and (
         a.channel is None or a.channel.config == b.channel.config
     )
-    scenarios = type(a.scenario) is type(b.scenario) and a.scenario.config == b.scenario.config
+    scenarios = type(a.scenario) is type(b.scenario) and a.scenario.step_config() == b.scenario.step_config()
     return same and channels and scenarios and a.device == b.device
 
 

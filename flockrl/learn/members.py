@@ -29,6 +29,16 @@ def _architecture(learner: ImitationLearner) -> tuple:
     return kinds, tuple((name, tuple(p.shape), p.dtype) for name, p in policy.named_parameters())
 
 
+def alike(learners: list[ImitationLearner]) -> list[list[int]]:
+    """The learners (their indices) that can update in one :class:`MemberUpdates` call, in order:
+    those of one policy architecture, ``batch_size``, loss, device and stored-step shape."""
+    found: dict[tuple, list[int]] = {}
+    for k, m in enumerate(learners):
+        key = (_architecture(m), m.batch_size, (m.loss.kind, m.loss.delta, m.loss.bounds), m.device, str(m._shapes))
+        found.setdefault(key, []).append(k)
+    return list(found.values())
+
+
 class MemberUpdates:
     """S imitation learners of one architecture updated in one call: the seeds of a sweep trained together.
 

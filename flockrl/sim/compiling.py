@@ -99,7 +99,7 @@ class CompiledTransition:
         caller's to add)."""
         described = {
             "scenario": self.scenario.name,
-            "config": dataclasses.asdict(self.scenario.config),
+            "config": self.scenario.step_config(),  # what only the resets read is no part of the step
             "num_envs": self.batch_size[0],
             "aggregation": self.aggregation.as_dict(),
             "backend": self.backend,

@@ -159,6 +159,13 @@ class Scenario:
     extra_state: dict[str, tuple[tuple[int, ...], torch.dtype]] = {}
     #: Whether :meth:`draw_dt` draws random step lengths (the env then carries a noise key per flock).
     random_steps: bool = False
+    #: The config fields only :meth:`initial_state` reads: flocks of configs that differ in nothing
+    #: else step alike, in one transition (flockrl's stacked launcher stacks a sweep over them).
+    reset_only: tuple[str, ...] = ()
+
+    def step_config(self) -> dict:
+        """The config's fields but :attr:`reset_only`: what the flocks' steps depend on."""
+        return {k: v for k, v in dataclasses.asdict(self.config).items() if k not in self.reset_only}
 
     @property
     def action_limit(self) -> float:

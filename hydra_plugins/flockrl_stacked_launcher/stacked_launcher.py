@@ -36,8 +36,10 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 log = logging.getLogger(__name__)
 
-#: The keys whose values may differ within a group: they change neither the flocks' steps nor the
-#: shapes of the updates, so members that differ in them still collect and learn in one call.
+#: The keys whose values may differ within a group. The seed, step sizes and beta schedule change
+#: neither the flocks' steps nor the updates' shapes: members collect and learn in one call. The
+#: initial velocities are read at resets only (the built-in scenarios' ``reset_only``): their
+#: members collect together. Members of other hidden layers collect together and update apart.
 STACKABLE = (
     "seed",
     "trainer.lr",
@@ -45,6 +47,9 @@ STACKABLE = (
     "collector.beta_start",
     "collector.beta_decay",
     "collector.beta_min",
+    "scenario.v_init",
+    "scenario.v_bias",
+    "policy.hidden",
 )
 
 

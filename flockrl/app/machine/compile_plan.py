@@ -210,6 +210,16 @@ class CompilePlan:
     def __init__(self, enabled: bool, out: Path | None = None, record: MachineRecord | None = None):
         self.enabled, self.out, self.record = enabled, out, record
         self._decisions: dict | None = None
+        self.members, self.outs = 1, [out]  # a stacked group's: its size and every member's directory
+
+    def lead(self, followers: list[CompilePlan]) -> None:
+        """Decide for a stacked group (this plan's run and the ``followers``' runs, alike but for their
+        seeds): their flocks step in one transition, so one decision per env, for the group's work, is
+        every member's, kept in every member's manifest."""
+        self.members += len(followers)
+        self.outs += [plan.out for plan in followers]
+        for plan in followers:
+            plan._decisions, plan.members, plan.outs = self.decisions, self.members, self.outs
 
     @property
     def decisions(self) -> dict:
@@ -228,7 +238,7 @@ class CompilePlan:
         taken = self.decisions.get(role)
         if taken is not None and taken["graph"] == digest:  # decided before in this run: its bits follow it
             return env.compile() if taken["compile"] and compile_here else env
-        steps = -(-flock_steps // env.batch_size[0])
+        steps = -(-flock_steps * self.members // env.batch_size[0])  # in steps of this env's shape
         if env.backend != "dense":
             why = "eager: the cell list does not compile"
             decision = {"graph": digest, "compile": False, "steps": steps, "why": why}
@@ -251,8 +261,9 @@ class CompilePlan:
             )
         self.decisions[role] = decision
         print(f"flockrl: compile plan, {role} env ({_shape(env)}): {decision['why']}")
-        if self.out is not None:
-            rundir.write_compile_plan(self.out, self.decisions)
+        for out in self.outs:
+            if out is not None:
+                rundir.write_compile_plan(out, self.decisions)
         return env
 
     def _record(self) -> MachineRecord:

@@ -33,32 +33,49 @@ def score(run, name: str, policy, archive=None, view=None) -> dict:
     ``name``) and the baselines on the same test flocks; results.json and plots written, the
     table printed. With an ``archive``, every test episode of every controller is recorded
     (source ``eval/<name>``); with a live ``view``, shown."""
+    return score_together([run], name, [policy], [archive], [view])[0]
+
+
+def score_together(runs: list, name: str, policies: list, archives: list, views: list) -> list[dict]:
+    """The final tests of ``runs`` whose tests are alike (a stacked group: members that differ in
+    their seeds), each of ``policies`` called ``name``: the baselines fly once for all of them, and
+    every controller of one aggregation flies in lockstep. Each run's results are the ones
+    :func:`score` gives it alone; each archive records its own episodes and the baselines'."""
     from flockrl.archive import Recorder
 
-    e = run.cfg.eval
-    controllers = {name: policy}
+    run, e = runs[0], runs[0].cfg.eval
+    if any(not _tested_alike(run, other) for other in runs[1:]):
+        return [score(*member) for member in zip(runs, [name] * len(runs), policies, archives, views)]
+    controllers = {(k, name): policy for k, policy in enumerate(policies)}
     for baseline in e.baselines:
         if baseline != name:
-            controllers[baseline] = EXPERTS[baseline]()
+            controllers[(None, baseline)] = EXPERTS[baseline]()
     steps = run.test_scenario.config.max_steps
     snapshot_steps = (0, steps) if e.snapshot_steps is None else tuple(sorted(set(e.snapshot_steps)))
 
-    def recorder(controller: str) -> Recorder | None:
-        if archive is None:
+    def recorder(k: int, controller: str, policy) -> Recorder | None:
+        if archives[k] is None:
             return None
         return Recorder(
-            archive,
-            run.test_scenario,
+            archives[k],
+            runs[k].test_scenario,
             source=f"eval/{controller}",
             policy=controller,
-            label_key=run.expert_cls.label_key,
-            aggregation=controllers[controller].aggregation,
+            label_key=runs[k].expert_cls.label_key,
+            aggregation=policy.aggregation,
             episode_steps=steps,
-            expert_acts=isinstance(controllers[controller], Expert),
+            expert_acts=isinstance(policy, Expert),
         )
 
+    def postproc(key: str):
+        k, controller = keys[key]
+        members = range(len(runs)) if k is None else [k]  # a baseline is every member's
+        policy = controllers[(k, controller)]
+        return chained(*(recorder(m, controller, policy) for m in members), *(views[m] for m in members))
+
+    keys = {f"{controller}#{k}": (k, controller) for k, controller in controllers}
     outcome = evaluate(
-        controllers,
+        {key: controllers[keys[key]] for key in keys},
         lambda aggregation: run.env(
             e.episodes,
             aggregation,
@@ -70,23 +87,33 @@ def score(run, name: str, policy, archive=None, view=None) -> dict:
         steps,
         e.seed,
         snapshot_steps,
-        lambda controller: chained(recorder(controller), view),
+        postproc,
         hook=threads.apply,  # the cores the machine has free now, where the policy is on
     )
-    for controller, result in outcome.items():
-        _check_costs(run, controller, result.costs)
-    made = summary(
-        outcome,
-        policy={"name": name, **policy.aggregation.as_dict()},
-        packet=bytes_per_packet(policy.aggregation.K, run.cfg.comms.message_dtype),
-        validation=_validation(run, name, policy) if e.validation_episodes else None,
-        **protocol_of(run),
-    )
-    if e.plots:  # before results.json: a run whose plots failed is not complete
-        draw(run.out, outcome, made, name)
-    write(run.out, made)
-    print_table(made)
+    made = []
+    for k, (member, policy) in enumerate(zip(runs, policies)):
+        results = {c: outcome[key] for key, (m, c) in keys.items() if m in (k, None)}
+        for controller, result in results.items():
+            _check_costs(member, controller, result.costs)
+        summarized = summary(
+            results,
+            policy={"name": name, **policy.aggregation.as_dict()},
+            packet=bytes_per_packet(policy.aggregation.K, member.cfg.comms.message_dtype),
+            validation=_validation(member, name, policy) if e.validation_episodes else None,
+            **protocol_of(member),
+        )
+        if e.plots:  # before results.json: a run whose plots failed is not complete
+            draw(member.out, results, summarized, name)
+        write(member.out, summarized)
+        print_table(summarized)
+        made.append(summarized)
     return made
+
+
+def _tested_alike(a, b) -> bool:
+    """Whether runs ``a`` and ``b`` test on the same flocks with the same baselines."""
+    same = a.cfg.eval == b.cfg.eval and a.cfg.comms == b.cfg.comms and a.cfg.device == b.cfg.device
+    return same and a.test_scenario.config == b.test_scenario.config and a.cfg.env == b.cfg.env
 
 
 def _validation(run, name: str, policy) -> dict:
