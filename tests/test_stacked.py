@@ -17,6 +17,7 @@ from flockrl.learn.flock_rollout import FlockRollout, collect_together, steps_al
 from hydra_plugins.flockrl_stacked_launcher.stacked_launcher import StackedLauncher, groups
 from tests.cli import BIN, run
 from tests.test_resume import RUN, assert_same_run, rows, wait_for_rows
+from tests.test_rl_app import PPO_RUN, RL
 
 #: Thirty rounds of a tiny DAgger run (tests/test_resume.py's), with an archive.
 SWEEP = [*RUN, "record.enabled=true"]
@@ -171,3 +172,17 @@ def test_members_of_other_initial_speeds_and_layers_train_together_as_they_do_ap
     assert "training (dagger, 4 runs together)" in done.stderr
     for k in range(4):
         assert_same_run(tmp_path / "apart" / str(k), tmp_path / "together" / str(k))
+
+
+def test_ppo_members_draw_their_own_samples_and_update_as_in_their_own_jobs(tmp_path):
+    # An actor samples from torch's global stream: a member keeps its own beside the others. Their
+    # updates run in one vmap (PPOMemberUpdates), whose sums round differently from one member's.
+    sweep = ["-m", "seed=0,1", *PPO_RUN, *RL]
+    train(*sweep, f"hydra.sweep.dir={tmp_path / 'apart'}")
+    train(*sweep, "hydra/launcher=stacked", f"hydra.sweep.dir={tmp_path / 'together'}")
+    for k in (0, 1):
+        a, b = tmp_path / "apart" / str(k), tmp_path / "together" / str(k)
+        wa, wb = (torch.load(d / "checkpoint.pt", weights_only=True)["policy"]["state_dict"] for d in (a, b))
+        assert all(torch.allclose(wa[n], wb[n], rtol=1e-4, atol=1e-5) for n in wa)
+        ra, rb = (json.loads((d / "results.json").read_text())["controllers"]["gnn"]["costs"] for d in (a, b))
+        assert ra == pytest.approx(rb, rel=1e-4)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import math
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import torch
@@ -44,7 +45,7 @@ from flockrl.errors import BadInput
 from flockrl.keys import Aggregation
 from flockrl.learn.algorithm import Algorithm
 from flockrl.learn.algorithms import algorithm_class
-from flockrl.learn.collector import collect_together
+from flockrl.learn.collector import collect_together, lockstep
 from flockrl.learn.evaluate import measure
 
 
@@ -114,12 +115,15 @@ def train(runs: list[Run], starts: list[resume.Continuation], stop: StopSignals)
     aggregation = Aggregation(K=cfg.policy.K, shift=cfg.policy.shift)
     runs[0].compile_plan.lead([run.compile_plan for run in runs[1:]])  # one transition steps all their flocks
     with contextlib.ExitStack() as held:
-        members = [enter(held, run, start, algorithm_cls, aggregation) for run, start in zip(runs, starts)]
+        members = [
+            enter(held, run, start, algorithm_cls, aggregation, len(runs) > 1) for run, start in zip(runs, starts)
+        ]
         collectors = [m.algorithm.collector for m in members]
         rounds(members, collectors, algorithm_cls, stop)
         for m in members:
             if m.saved_at != collectors[0].episodes:  # nothing was collected after the resumed checkpoint
-                m.state.save()
+                with m.algorithm.own_stream():
+                    m.state.save()
             m.algorithm.collector.shutdown()
         if stop.received:
             raise Stop(stop.received)
@@ -158,7 +162,7 @@ def _rounds(members, collectors, algorithm_cls, stop, held) -> None:
     stop.deferred = True
     clock = members[0].state
     round_start = clock.elapsed
-    for batches in collect_together(collectors):
+    for batches in batches_of(members):
         collect_s = clock.elapsed - round_start
         episode, B = first.episodes, batches[0].batch_size[0]
         update_start = clock.elapsed
@@ -171,16 +175,18 @@ def _rounds(members, collectors, algorithm_cls, stop, held) -> None:
                 m.replay.append(episode, m.algorithm.stored, checkpoint.last_checkpoint(m.run.out))
             row = {"episode": episode, **said, "collect_s": collect_s, "update_s": update_s}
             if episode % t.eval_every < B or last:
-                quick = measure(
-                    m.quick_env, m.algorithm.controller(), m.quick_env.max_steps, cfg.eval.seed, snapshot_steps=()
-                )
+                with m.algorithm.own_stream():
+                    quick = measure(
+                        m.quick_env, m.algorithm.controller(), m.quick_env.max_steps, cfg.eval.seed, snapshot_steps=()
+                    )
                 m.eval_cost = row["eval_cost"] = float(quick.costs.mean())
                 row["eval_s"] = quick.seconds
             row["elapsed_s"] = m.state.elapsed
             resume.write_row(m.run.out, m.metrics, row)
             loggers.log_round(m.tracker, row)
             if episode % t.checkpoint_every < B or last or stop.received:
-                m.state.save()
+                with m.algorithm.own_stream():  # the checkpoint keeps this run's stream
+                    m.state.save()
                 m.saved_at = episode
             m.figures = said
         bar.update(episode - bar.n)
@@ -192,9 +198,31 @@ def _rounds(members, collectors, algorithm_cls, stop, held) -> None:
     stop.deferred = False
 
 
-def enter(held: contextlib.ExitStack, run: Run, start: resume.Continuation, algorithm_cls, aggregation) -> Member:
+def batches_of(members: list[Member]) -> Iterator[list]:
+    """Each round's batches, one per member: in lockstep where the collectors can
+    (:func:`~flockrl.learn.collector.collect_together`), else in turns, each within its own stream."""
+    collectors = [m.algorithm.collector for m in members]
+    if len(members) == 1 or lockstep(collectors):
+        yield from collect_together(collectors)
+        return
+    iterators = [iter(c) for c in collectors]
+    while True:
+        batches = []
+        for m, batches_of_member in zip(members, iterators):
+            with m.algorithm.own_stream():
+                batch = next(batches_of_member, None)
+            if batch is None:
+                return
+            batches.append(batch)
+        yield batches
+
+
+def enter(
+    held: contextlib.ExitStack, run: Run, start: resume.Continuation, algorithm_cls, aggregation, group: bool
+) -> Member:
     """One run of the loop: its quick-evaluation env, archive, tracker and viewer (closed by
-    ``held``), its algorithm and state, restored from its checkpoint where it continues."""
+    ``held``), its algorithm and state, restored from its checkpoint where it continues; in a
+    ``group``, with its own draws from torch's global stream."""
     cfg, out, t = run.cfg, run.out, run.cfg.trainer
     memory.check_run(run, "train", aggregation.K)  # a size that cannot fit fails here, not in the OOM killer
     quick_env = run.env(
@@ -217,6 +245,8 @@ def enter(held: contextlib.ExitStack, run: Run, start: resume.Continuation, algo
     state = resume.TrainingState(out, run.config_dict(), algorithm, replay)
     if start.data is not None:
         state.restore(start)
+    if group:  # beside others, each run draws from torch's global stream as in its own job
+        algorithm.stream = torch.get_rng_state()
     return Member(run, algorithm, state, replay, quick_env, archive, view, tracker)
 
 

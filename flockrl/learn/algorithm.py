@@ -10,9 +10,12 @@ installed plugin (:mod:`flockrl.learn.algorithms`).
 
 from __future__ import annotations
 
+import contextlib
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from typing import ClassVar
 
+import torch
 from tensordict import TensorDictBase
 from torch import nn
 
@@ -63,6 +66,24 @@ class Algorithm(ABC):
         #: The steps the last :meth:`learn` added to the algorithm's replay buffer (None: it keeps none);
         #: flockrl-train writes them beside the checkpoint, and :meth:`replay` takes them back on resume.
         self.stored: TensorDictBase | None = None
+        #: Torch's global random stream as this algorithm's own job has it, where it trains beside others
+        #: in one process (a stacked group's member); None: the process's. See :meth:`own_stream`.
+        self.stream: torch.Tensor | None = None
+
+    @contextlib.contextmanager
+    def own_stream(self) -> Iterator[None]:
+        """Torch's global random stream is :attr:`stream` within (where there is one): what this
+        algorithm draws from it (an actor's samples, say) is what it draws in its own job."""
+        if self.stream is None:
+            yield
+            return
+        outer = torch.get_rng_state()
+        torch.set_rng_state(self.stream)
+        try:
+            yield
+        finally:
+            self.stream = torch.get_rng_state()
+            torch.set_rng_state(outer)
 
     @classmethod
     def from_run(cls, run, archive, view) -> Algorithm:
@@ -76,10 +97,15 @@ class Algorithm(ABC):
 
     @classmethod
     def learn_together(cls, algorithms: list[Algorithm], batches: list[TensorDictBase]) -> list[dict[str, float]]:
-        """Each of ``algorithms`` (runs of one group: alike but for their seeds) learns from its batch;
-        their figures. An algorithm that can do the work of several in one call (DAgger's updates)
-        overrides this; each one's result must be what :meth:`learn` gives it alone."""
-        return [algorithm.learn(batch) for algorithm, batch in zip(algorithms, batches)]
+        """Each of ``algorithms`` (runs of one group: alike but for their seeds) learns from its batch,
+        within its own stream (:meth:`own_stream`); their figures. An algorithm that can do the work of
+        several in one call (DAgger's updates) overrides this; each one's result must be what
+        :meth:`learn` gives it alone."""
+        figures = []
+        for algorithm, batch in zip(algorithms, batches):
+            with algorithm.own_stream():
+                figures.append(algorithm.learn(batch))
+        return figures
 
     @abstractmethod
     def controller(self) -> nn.Module:

@@ -349,10 +349,16 @@ def collect_together(collectors: list) -> Iterator[list[TensorDictBase]]:
         >>> [[batch.shape for batch in batches] for batches in collect_together([dagger(0), dagger(1)])]
         [[torch.Size([2, 5]), torch.Size([2, 5])], [torch.Size([2, 5]), torch.Size([2, 5])]]
     """
-    fast = [c.episode_length for c in collectors if isinstance(c, DAggerCollector) and not c.remote and c.fast]
-    if len(collectors) == 1 or len(fast) < len(collectors) or len(set(fast)) > 1:
+    if not lockstep(collectors):
         yield from (list(batches) for batches in zip(*collectors))
         return
     while all(c.total_episodes is None or c.episodes < c.total_episodes for c in collectors):
         batches = rollouts_together([c.source.rollout for c in collectors], collectors[0].episode_length)
         yield [c._took(batch) for c, batch in zip(collectors, batches)]
+
+
+def lockstep(collectors: list) -> bool:
+    """Whether :func:`collect_together` collects ``collectors`` in lockstep (drawing nothing from torch's
+    global stream), rather than in turns."""
+    fast = [c.episode_length for c in collectors if isinstance(c, DAggerCollector) and not c.remote and c.fast]
+    return len(collectors) > 1 and len(fast) == len(collectors) and len(set(fast)) == 1

@@ -10,6 +10,7 @@ from flockrl.keys import REWARD
 from flockrl.learn.algorithm import Algorithm
 from flockrl.learn.policy import AggregationGNN
 from flockrl.learn.ppo import PPOLearner
+from flockrl.learn.ppo_members import PPOMemberUpdates, alike
 
 
 class PPO(Algorithm):
@@ -50,8 +51,16 @@ class PPO(Algorithm):
         return cls(learner, run.policy_collector(learner))
 
     def learn(self, batch: TensorDictBase) -> dict[str, float]:
-        train_cost = float(-batch["next"][REWARD].mean(-2)[..., 0].sum(-1).mean())  # the flock's, per episode
-        return {**self.learner.update(batch), "train_cost": train_cost}
+        return {**self.learner.update(batch), "train_cost": _train_cost(batch)}
+
+    @classmethod
+    def learn_together(cls, algorithms: list[PPO], batches: list[TensorDictBase]) -> list[dict[str, float]]:
+        """Every member's PPO update in one call where their learners are alike
+        (:class:`~flockrl.learn.ppo_members.PPOMemberUpdates`): each one's is the one it makes alone."""
+        if len(algorithms) == 1 or not alike([a.learner for a in algorithms]):
+            return super().learn_together(algorithms, batches)
+        updated = PPOMemberUpdates([a.learner for a in algorithms]).update(batches)
+        return [{**said, "train_cost": _train_cost(batch)} for said, batch in zip(updated, batches)]
 
     def controller(self) -> AggregationGNN:
         return self.learner.controller()
@@ -61,3 +70,7 @@ class PPO(Algorithm):
 
     def load_state_dict(self, state: dict, policy: dict) -> None:
         self.learner.load_state_dict(state)  # the controller is the actor's mean: ``policy`` follows from it
+
+
+def _train_cost(batch: TensorDictBase) -> float:
+    return float(-batch["next"][REWARD].mean(-2)[..., 0].sum(-1).mean())  # the flock's, per episode

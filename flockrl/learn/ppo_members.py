@@ -84,6 +84,12 @@ def _architecture(learner: PPOLearner) -> tuple:
     )
 
 
+def alike(learners: list[PPOLearner]) -> bool:
+    """Whether ``learners`` can update in one :class:`PPOMemberUpdates` call: one actor and critic
+    architecture, ``epochs`` and ``minibatch_frames``."""
+    return len({(_architecture(m), m.epochs, m.minibatch_frames) for m in learners}) == 1
+
+
 class PPOMemberUpdates:
     """S PPO learners of one architecture updated in one call: the seeds of a sweep trained together.
 
