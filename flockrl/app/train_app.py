@@ -20,7 +20,7 @@ stops at once.
 Members of a sweep that differ only in their seeds train together (flockrl's stacked launcher,
 ``hydra/launcher=stacked``): :func:`train_together` runs the same loop over a group of runs, each
 with its own directory, files, algorithm and flocks, collected in one batch of flocks
-(:func:`~flockrl.learn.collector.collect_together`) and learned from in one call
+(:func:`~flockrl.learn.members.collect_together`) and learned from in one call
 (:meth:`~flockrl.learn.algorithm.Algorithm.learn_together`). A run alone is a group of one.
 """
 
@@ -45,8 +45,8 @@ from flockrl.errors import BadInput
 from flockrl.keys import Aggregation
 from flockrl.learn.algorithm import Algorithm
 from flockrl.learn.algorithms import algorithm_class
-from flockrl.learn.collector import collect_together, lockstep
 from flockrl.learn.evaluate import measure
+from flockrl.learn.members import collect_together, lockstep
 
 
 def main(run: Run) -> dict:
@@ -200,7 +200,7 @@ def _rounds(members, collectors, algorithm_cls, stop, held) -> None:
 
 def batches_of(members: list[Member]) -> Iterator[list]:
     """Each round's batches, one per member: in lockstep where the collectors can
-    (:func:`~flockrl.learn.collector.collect_together`), else in turns, each within its own stream."""
+    (:func:`~flockrl.learn.members.collect_together`), else in turns, each within its own stream."""
     collectors = [m.algorithm.collector for m in members]
     if len(members) == 1 or lockstep(collectors):
         yield from collect_together(collectors)

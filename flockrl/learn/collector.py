@@ -29,7 +29,6 @@ from flockrl.errors import BadInput, check
 from flockrl.keys import TRAJ_IDS
 from flockrl.learn.env_rollout import EnvRollout
 from flockrl.learn.flock_rollout import FlockRollout, episodes_begun
-from flockrl.learn.flock_rollout import collect_together as rollouts_together
 from flockrl.learn.mixture import BetaSchedule, MixturePolicy
 from flockrl.learn.workers import WorkerPool
 
@@ -329,36 +328,3 @@ class DAggerCollector(BaseCollector):
             raise BadInput(f"state={state!r} is not allowed: expected a DAggerCollector's state_dict()")
         self._episodes, self._trajectories = state["episodes"], state["trajectories"]
         self.source.load_state_dict(state["source"])
-
-
-def collect_together(collectors: list) -> Iterator[list[TensorDictBase]]:
-    """The batches of several collectors, a list per iteration, until the first one ends. DAggerCollectors on
-    bare FlockingEnvs in this process collect in lockstep, one transition for all their flocks, each batch and
-    state the one it gets alone (:func:`~flockrl.learn.flock_rollout.collect_together`); others take turns.
-
-    Args:
-        collectors (list): the collectors (any iterables of batches).
-
-    Examples:
-        >>> from flockrl import AggregationGNN, DAggerCollector, FlockingEnv, GlobalExpert
-        >>> from flockrl.learn.collector import collect_together
-        >>> def dagger(seed):
-        ...     gnn = AggregationGNN(K=3)
-        ...     env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, aggregation=gnn.aggregation, seed=seed)
-        ...     return DAggerCollector(env.eager(), GlobalExpert(), gnn, episode_length=5, total_episodes=4, seed=seed)
-        >>> [[batch.shape for batch in batches] for batches in collect_together([dagger(0), dagger(1)])]
-        [[torch.Size([2, 5]), torch.Size([2, 5])], [torch.Size([2, 5]), torch.Size([2, 5])]]
-    """
-    if not lockstep(collectors):
-        yield from (list(batches) for batches in zip(*collectors))
-        return
-    while all(c.total_episodes is None or c.episodes < c.total_episodes for c in collectors):
-        batches = rollouts_together([c.source.rollout for c in collectors], collectors[0].episode_length)
-        yield [c._took(batch) for c, batch in zip(collectors, batches)]
-
-
-def lockstep(collectors: list) -> bool:
-    """Whether :func:`collect_together` collects ``collectors`` in lockstep (drawing nothing from torch's
-    global stream), rather than in turns."""
-    fast = [c.episode_length for c in collectors if isinstance(c, DAggerCollector) and not c.remote and c.fast]
-    return len(collectors) > 1 and len(fast) == len(collectors) and len(set(fast)) == 1

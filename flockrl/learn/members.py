@@ -1,4 +1,5 @@
-"""Members trained together: S imitation learners of one architecture updated in one call.
+"""Members trained together: their collectors stepped in lockstep (:func:`collect_together`), and S
+imitation learners of one architecture updated in one call (:class:`MemberUpdates`).
 
 A sweep's seeds (or step sizes) are separate learners, each with its own parameters, Adam state,
 replay buffer and generator; :class:`MemberUpdates` makes each one's updates as it would alone,
@@ -9,10 +10,14 @@ loops of skinny ones.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+
+from tensordict import TensorDictBase
 
 from flockrl import rules
 from flockrl.errors import BadInput
+from flockrl.learn.collector import DAggerCollector
+from flockrl.learn.flock_rollout import collect_together as collect_rollouts_together
 from flockrl.learn.imitation import ImitationLearner, update_together
 from flockrl.learn.imitation_loss import FusedMLPUpdate
 
@@ -106,3 +111,36 @@ class MemberUpdates:
             if learner._shapes is not None and first._shapes is not None:
                 self._same(i, "stored-step shape", lambda m: m._shapes, learner, first)
         return update_together(self.learners, n_updates, self._together)
+
+
+def collect_together(collectors: list) -> Iterator[list[TensorDictBase]]:
+    """The batches of several collectors, a list per iteration, until the first one ends. DAggerCollectors on
+    bare FlockingEnvs in this process collect in lockstep, one transition for all their flocks, each batch and
+    state the one it gets alone (:func:`~flockrl.learn.flock_rollout.collect_together`); others take turns.
+
+    Args:
+        collectors (list): the collectors (any iterables of batches).
+
+    Examples:
+        >>> from flockrl import AggregationGNN, DAggerCollector, FlockingEnv, GlobalExpert
+        >>> from flockrl.learn.members import collect_together
+        >>> def dagger(seed):
+        ...     gnn = AggregationGNN(K=3)
+        ...     env = FlockingEnv(num_envs=2, n_agents=10, max_steps=5, aggregation=gnn.aggregation, seed=seed)
+        ...     return DAggerCollector(env.eager(), GlobalExpert(), gnn, episode_length=5, total_episodes=4, seed=seed)
+        >>> [[batch.shape for batch in batches] for batches in collect_together([dagger(0), dagger(1)])]
+        [[torch.Size([2, 5]), torch.Size([2, 5])], [torch.Size([2, 5]), torch.Size([2, 5])]]
+    """
+    if not lockstep(collectors):
+        yield from (list(batches) for batches in zip(*collectors))
+        return
+    while all(c.total_episodes is None or c.episodes < c.total_episodes for c in collectors):
+        batches = collect_rollouts_together([c.source.rollout for c in collectors], collectors[0].episode_length)
+        yield [c._took(batch) for c, batch in zip(collectors, batches)]
+
+
+def lockstep(collectors: list) -> bool:
+    """Whether :func:`collect_together` collects ``collectors`` in lockstep (drawing nothing from torch's
+    global stream), rather than in turns."""
+    fast = [c.episode_length for c in collectors if isinstance(c, DAggerCollector) and not c.remote and c.fast]
+    return len(collectors) > 1 and len(fast) == len(collectors) and len(set(fast)) == 1

@@ -1,14 +1,16 @@
 """flockrl-reproduce: every paper experiment, in order, with its wall time, report and figure.
 
-    flockrl-reproduce                         # everything (hours on 2 cores), jobs side by side
+    flockrl-reproduce                         # everything (hours on 2 cores), jobs stacked or side by side
     flockrl-reproduce velocity radius         # some experiments
     flockrl-reproduce collector.num_envs=8    # Hydra overrides (KEY=VALUE) go to every job that reads them
     flockrl-reproduce --report-only           # redo the reports and the summary from finished runs
 
 Each experiment is one Hydra multirun of a preset in ``conf/experiment/`` (the command is printed
-and recorded); its runs land in ``outputs/experiments/<name>/``, its report (``report.md``,
-``report.csv``, ``report.png``) beside them, and ``outputs/experiments/summary.md`` gathers every
-table, figure, command and wall time.
+and recorded); ``--launcher auto`` (the default) trains a sweep whose jobs stack as stacked groups
+(``hydra/launcher=stacked``: the velocity sweep's initial speeds, the network sweep's layers) and
+runs the others' jobs side by side (``parallel``). Its runs land in ``outputs/experiments/<name>/``,
+its report (``report.md``, ``report.csv``, ``report.png``) beside them, and
+``outputs/experiments/summary.md`` gathers every table, figure, command and wall time.
 """
 
 from __future__ import annotations
@@ -35,14 +37,23 @@ class Experiment:
     app: str  # flockrl-train or flockrl-eval
     x: str  # the swept parameter on the figure's x axis
     title: str
+    stack: tuple[str, ...] = ()  # swept keys whose jobs train as stacked groups (hydra/launcher=stacked)
 
 
 EXPERIMENTS = [
     Experiment("baseline", "flockrl-train", "policy.K", "Baseline: random flock, N = 100, R = 1, v_init = 3"),
-    Experiment("velocity", "flockrl-train", "scenario.v_init", "Fig. 3a: cost against the initial velocity"),
+    Experiment(
+        "velocity",
+        "flockrl-train",
+        "scenario.v_init",
+        "Fig. 3a: cost against the initial velocity",
+        ("scenario.v_init",),
+    ),
     Experiment("radius", "flockrl-train", "scenario.radius", "Fig. 3b: cost against the communication radius"),
     Experiment("agents", "flockrl-train", "scenario.n_agents", "Fig. 3c: cost against the flock size"),
-    Experiment("network", "flockrl-train", "policy.hidden", "Fig. 3d: cost against the network (K = 3)"),
+    Experiment(
+        "network", "flockrl-train", "policy.hidden", "Fig. 3d: cost against the network (K = 3)", ("policy.hidden",)
+    ),
     Experiment("transfer_leaders", "flockrl-eval", "scenario.v_init", "Fig. 4a: transfer to two leaders"),
     Experiment("transfer_grid", "flockrl-eval", "scenario.n_agents", "Fig. 4b: transfer to the radial grid"),
     Experiment(
@@ -62,13 +73,18 @@ VARIANTS = {  # the comms sweeps again, on the models trained under loss
 
 
 def command(name: str, launcher: str | None, overrides: list[str] = ()) -> list[str]:
-    """The multirun of experiment ``name``, run by ``launcher`` (a hydra/launcher preset), with
-    the extra Hydra ``overrides`` its app reads: options the app does not read (``trainer.*`` and
-    ``collector.*`` for an evaluation, ``checkpoint`` for a training) are left out, as the app
-    would refuse them."""
-    app = "flockrl-eval" if name in VARIANTS else next(e.app for e in EXPERIMENTS if e.name == name)
+    """The multirun of experiment ``name``, run by ``launcher`` (a hydra/launcher preset; ``auto``:
+    ``stacked`` where the experiment's jobs stack, else ``parallel``), with the extra Hydra
+    ``overrides`` its app reads: options the app does not read (``trainer.*`` and ``collector.*``
+    for an evaluation, ``checkpoint`` for a training) are left out, as the app would refuse them."""
+    experiment = next((e for e in EXPERIMENTS if e.name == name), None)
+    app = "flockrl-eval" if name in VARIANTS else experiment.app
     task = "evaluate" if app == "flockrl-eval" else "train"
-    launch = [f"hydra/launcher={launcher}"] if launcher else []
+    launch = [f"hydra/launcher={launcher}"] if launcher not in ("", "auto") else []
+    if launcher == "auto":
+        stack = experiment.stack if experiment is not None else ()
+        launch = [f"hydra/launcher={'stacked' if stack else 'parallel'}"]
+        launch += [f"hydra.launcher.stack=[seed,{','.join(stack)}]"] if stack else []
     launch += [o for o in overrides if all(is_read(task, key, value) for key, value in typed([o]))]
     if name in VARIANTS:
         preset = VARIANTS[name][0]
@@ -106,7 +122,11 @@ def main(argv: list[str] | None = None) -> None:
         metavar="NAME|KEY=VALUE",
         help=f"which experiments (default all): {', '.join(names)}; KEY=VALUE: a Hydra override for every job",
     )
-    parser.add_argument("--launcher", default="parallel", help="hydra/launcher preset ('' for one job at a time)")
+    parser.add_argument(
+        "--launcher",
+        default="auto",
+        help="hydra/launcher preset ('' for one job at a time; auto: stacked where jobs stack, else parallel)",
+    )
     parser.add_argument("--report-only", action="store_true", help="only redo the reports and the summary")
     args = parser.parse_intermixed_args(argv)  # names, overrides and options in any order
     overrides = [a for a in args.experiments if "=" in a]
