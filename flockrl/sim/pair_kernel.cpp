@@ -1,17 +1,18 @@
 // The dense pair pass of one env step, fused: what flockrl.sim.flocking.flock_terms gives for
-// DensePairs and the ideal channel, computed in one sweep over each flock's pairs (i, j).
+// DensePairs and the ideal channel, computed row by row over each flock's pairs (i, j).
 // flockrl/sim/pair_kernel.py builds this at first use and registers the op's shapes for
 // torch.compile; the torch path there is the reference. Only ATen and the op registry are
 // included (no pybind11): the op is reached through torch.ops.flockrl.pair_pass.
 //
 // Conventions as in flocking.py: d_ij = r_i - r_j, s_ij = |d_ij|^2, s_ii = the largest finite
-// value (so that i is never its own neighbour), cut-offs strict (s < R^2), the weights selected
-// (not multiplied) by their masks, so that s = 0 gives what torch.where gives.
+// value (so that i is never its own neighbour), cut-offs strict (s < R^2), the pairs outside a
+// cut-off left out (not multiplied by 0), so that s = 0 gives the NaN torch.where gives.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cstring>
 #include <limits>
 #include <type_traits>
@@ -25,9 +26,13 @@ inline T clamp_like_torch(T x, T limit) {  // NaN stays NaN, as Tensor.clamp
   return x < -limit ? -limit : (x > limit ? limit : x);
 }
 
-// The rows [begin, end) of F flocks x N agents, BYTES of T at a time (GCC/Clang vector types,
-// so that the masks select lane by lane as torch.where does). TWO_CUTS: rho != R, so the global
-// expert's and the local expert's sums of grad U need masks of their own.
+// The rows [begin, end) of F flocks x N agents, in two passes per row i. First every j, BYTES of T
+// at a time (GCC/Clang vector types): s_ij and whether j is within the larger cut-off, the
+// indices of those j kept in a list. Then the neighbours alone (a few of the N): each pair's
+// terms computed in T as the torch path computes them (the same IEEE operations as torch.where's
+// selects), summed in double, so the terms are as near the exact sums as the inputs allow
+// whatever order another implementation (the exported controller) sums in. TWO_CUTS: rho != R,
+// so the global expert's and the local expert's sums of grad U need masks of their own.
 template <typename T, int BYTES, bool TWO_CUTS>
 __attribute__((always_inline)) inline void pair_rows(const T* position, const T* velocity, const T* messages,
                                                      int64_t n, int64_t m, T r2, T rho2, T u_max, int64_t begin,
@@ -39,92 +44,94 @@ __attribute__((always_inline)) inline void pair_rows(const T* position, const T*
   constexpr int W = BYTES / sizeof(T);
   const int64_t padded = (n + W - 1) / W * W;
   const bool local_is_radius = rho2 >= r2;  // s < R^2 and s < rho^2: the smaller of the two cuts
-  const V zero{}, one = zero + T(1), far = zero + std::numeric_limits<T>::max(), r2v = zero + r2, rho2v = zero + rho2;
+  const T far = std::numeric_limits<T>::max(), cut2 = TWO_CUTS ? std::max(r2, rho2) : r2;
+  const V zero{}, farv = zero + far;
   I lane{};
   for (int l = 0; l < W; ++l) lane[l] = l;
   // This flock's agents as separate arrays, padded to whole vectors (lanes past N are masked).
-  std::vector<T> x(padded), y(padded), vx(padded), vy(padded);
-  std::vector<int64_t> neighbours(n);
+  std::vector<T> x(padded), y(padded), vx(padded), vy(padded), sq(padded);
+  std::vector<int64_t> near(n), linked(n);
+  std::vector<double> sum_received(m);
   int64_t loaded = -1;
-  T mean_vx = 0, mean_vy = 0;
+  double mean_vx = 0, mean_vy = 0;
   for (int64_t row = begin; row < end; ++row) {
     const int64_t f = row / n, i = row % n;
     if (f != loaded) {
-      T sum_vx = 0, sum_vy = 0;
+      double sum_vx = 0, sum_vy = 0;
       for (int64_t j = 0; j < n; ++j) {
         const int64_t k = (f * n + j) * 2;
         x[j] = position[k], y[j] = position[k + 1], vx[j] = velocity[k], vy[j] = velocity[k + 1];
         sum_vx += vx[j], sum_vy += vy[j];
       }
-      mean_vx = sum_vx / static_cast<T>(n), mean_vy = sum_vy / static_cast<T>(n);
+      mean_vx = sum_vx / static_cast<double>(n), mean_vy = sum_vy / static_cast<double>(n);
       loaded = f;
     }
-    const V xi = zero + x[i], yi = zero + y[i];
-    V a4x{}, a4y{}, a2x{}, a2y{};  // sum d/s^2, sum d/s within R
-    V g4x{}, g4y{}, g2x{}, g2y{};  // the same within rho (TWO_CUTS only)
-    V deg{}, nvx{}, nvy{};
-    int64_t count = 0;
+    const T xi = x[i], yi = y[i];
+    const V xiv = zero + xi, yiv = zero + yi;
     for (int64_t jb = 0; jb < padded; jb += W) {
-      V xj, yj, vxj, vyj;
+      V xj, yj;
       std::memcpy(&xj, &x[jb], sizeof(V)), std::memcpy(&yj, &y[jb], sizeof(V));
-      std::memcpy(&vxj, &vx[jb], sizeof(V)), std::memcpy(&vyj, &vy[jb], sizeof(V));
       const I j = lane + static_cast<Lane>(jb);
-      const I real = j < static_cast<Lane>(n);
-      const V dx = xi - xj, dy = yi - yj;
-      const V s = j == static_cast<Lane>(i) ? far : dx * dx + dy * dy;
-      const V inv = one / s;
-      const I near = (s < r2v) & real;
-      const V ia = near ? inv : zero;
-      const V wa = ia * ia;
-      a4x += wa * dx, a4y += wa * dy, a2x += ia * dx, a2y += ia * dy;
-      if constexpr (TWO_CUTS) {
-        const V ig = (s < rho2v) & real ? inv : zero;
-        const V wg = ig * ig;
-        g4x += wg * dx, g4y += wg * dy, g2x += ig * dx, g2y += ig * dy;
-      }
-      const V l = near ? one : zero;
-      deg += l, nvx += l * vxj, nvy += l * vyj;
-      if (m > 0) {  // the neighbours' indices, for the messages: a loop per neighbour, not per pair
-        unsigned bits = 0;
-        for (int k = 0; k < W; ++k) bits |= static_cast<unsigned>(near[k] != 0) << k;
-        for (; bits != 0; bits &= bits - 1) neighbours[count++] = jb + __builtin_ctz(bits);
-      }
+      const V dx = xiv - xj, dy = yiv - yj;
+      const V s = j == static_cast<Lane>(i) ? farv : dx * dx + dy * dy;
+      std::memcpy(&sq[jb], &s, sizeof(V));
     }
-    T sum[11] = {};
-    for (int l = 0; l < W; ++l) {
-      sum[0] += a4x[l], sum[1] += a4y[l], sum[2] += a2x[l], sum[3] += a2y[l];
-      sum[4] += g4x[l], sum[5] += g4y[l], sum[6] += g2x[l], sum[7] += g2y[l];
-      sum[8] += deg[l], sum[9] += nvx[l], sum[10] += nvy[l];
+    int64_t count = 0;
+    for (int64_t j = 0; j < n; ++j) {  // the indices within the cut-off, without a branch per pair
+      near[count] = j;
+      count += sq[j] < cut2;
+    }
+    double a4x = 0, a4y = 0, a2x = 0, a2y = 0;  // sum d/s^2, sum d/s within R
+    double g4x = 0, g4y = 0, g2x = 0, g2y = 0;  // the same within rho (TWO_CUTS only)
+    double deg = 0, nvx = 0, nvy = 0;
+    int64_t links = 0;
+    for (int64_t c = 0; c < count; ++c) {
+      const int64_t j = near[c];
+      const T dx = xi - x[j], dy = yi - y[j];
+      const T s = sq[j];
+      const T inv = T(1) / s;
+      if (s < r2) {
+        const T w = inv * inv;
+        a4x += w * dx, a4y += w * dy, a2x += inv * dx, a2y += inv * dy;
+        deg += 1, nvx += vx[j], nvy += vy[j];
+        linked[links++] = j;
+      }
+      if (TWO_CUTS && s < rho2) {
+        const T w = inv * inv;
+        g4x += w * dx, g4y += w * dy, g2x += inv * dx, g2y += inv * dy;
+      }
     }
     const int64_t o = row * 2;
-    const T dvx = sum[8] * vx[i] - sum[9], dvy = sum[8] * vy[i] - sum[10];
+    const double dvx = deg * vx[i] - nvx, dvy = deg * vy[i] - nvy;
     T* feat = features + row * 6;
-    feat[0] = dvx, feat[1] = dvy, feat[2] = sum[0], feat[3] = sum[1], feat[4] = sum[2], feat[5] = sum[3];
-    degree[row] = sum[8];
+    const double x6[6] = {dvx, dvy, a4x, a4y, a2x, a2y};
+    for (int k = 0; k < 6; ++k) feat[k] = static_cast<T>(x6[k]);
+    degree[row] = static_cast<T>(deg);
     // grad U summed over the pairs within rho: 2 sum d/s - 2 sum d/s^2.
-    const int within_rho = TWO_CUTS ? 4 : 0;
-    const T grad_gx = T(2) * sum[within_rho + 2] - T(2) * sum[within_rho];
-    const T grad_gy = T(2) * sum[within_rho + 3] - T(2) * sum[within_rho + 1];
-    const T grad_rx = T(2) * sum[2] - T(2) * sum[0], grad_ry = T(2) * sum[3] - T(2) * sum[1];
-    const T grad_lx = local_is_radius ? grad_rx : grad_gx, grad_ly = local_is_radius ? grad_ry : grad_gy;
-    local_action[o] = clamp_like_torch(-dvx - grad_lx, u_max);
-    local_action[o + 1] = clamp_like_torch(-dvy - grad_ly, u_max);
-    const T nf = static_cast<T>(n);  // sum_j (v_i - v_j) = N (v_i - mean v)
-    global_action[o] = clamp_like_torch(-(nf * (vx[i] - mean_vx)) - grad_gx, u_max);
-    global_action[o + 1] = clamp_like_torch(-(nf * (vy[i] - mean_vy)) - grad_gy, u_max);
+    const double grad_rx = 2 * a2x - 2 * a4x, grad_ry = 2 * a2y - 2 * a4y;
+    const double grad_gx = TWO_CUTS ? 2 * g2x - 2 * g4x : grad_rx, grad_gy = TWO_CUTS ? 2 * g2y - 2 * g4y : grad_ry;
+    const double grad_lx = local_is_radius ? grad_rx : grad_gx, grad_ly = local_is_radius ? grad_ry : grad_gy;
+    const double limit = u_max;
+    local_action[o] = static_cast<T>(clamp_like_torch(-dvx - grad_lx, limit));
+    local_action[o + 1] = static_cast<T>(clamp_like_torch(-dvy - grad_ly, limit));
+    const double nf = static_cast<double>(n);  // sum_j (v_i - v_j) = N (v_i - mean v)
+    global_action[o] = static_cast<T>(clamp_like_torch(-(nf * (vx[i] - mean_vx)) - grad_gx, limit));
+    global_action[o + 1] = static_cast<T>(clamp_like_torch(-(nf * (vy[i] - mean_vy)) - grad_gy, limit));
     if (m > 0) {  // sum_{j in N_i} m_j
-      T* out = received + row * m;
-      for (int64_t k = 0; k < m; ++k) out[k] = 0;
+      std::fill(sum_received.begin(), sum_received.end(), 0.0);
       const T* sent = messages + f * n * m;
-      for (int64_t c = 0; c < count; ++c) {
-        const T* mj = sent + neighbours[c] * m;
-        for (int64_t k = 0; k < m; ++k) out[k] += mj[k];
+      for (int64_t c = 0; c < links; ++c) {
+        const T* mj = sent + linked[c] * m;
+        for (int64_t k = 0; k < m; ++k) sum_received[k] += mj[k];
       }
+      T* out = received + row * m;
+      for (int64_t k = 0; k < m; ++k) out[k] = static_cast<T>(sum_received[k]);
     }
   }
 }
 
-// One build runs on any x86-64: AVX2's 32-byte vectors where the CPU has them, else 16 bytes.
+// One build runs on any x86-64: AVX2's 32-byte vectors for the first pass where the CPU has them,
+// else 16 bytes.
 #define FLOCKRL_ROWS_ARGS                                                                                     \
   const T *position, const T *velocity, const T *messages, int64_t n, int64_t m, T r2, T rho2, T u_max,       \
       int64_t begin, int64_t end, T *features, T *degree, T *global_action, T *local_action, T *received
