@@ -23,22 +23,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import statistics
-import subprocess
 import sys
 import time
+
+from machine_load import busy_process, others_cores, run_counting_others
 
 from flockrl.app.machine import threads
 
 STEPS, UPDATES, EPISODES, EVAL_EPISODES = 1000, 200, 400, 20
 SETTINGS = {"threads=2": "2", "threads=1": "1", "policy": "policy"}  # name -> the worker's --threads
-BUSY = "while True: pass"
-
-
-def process_cpu_seconds(pid: int) -> float:
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def worker(setting: str, B: int, n_agents: int, K: int, rounds: int, with_eval: bool) -> dict:
@@ -98,15 +92,6 @@ def worker(setting: str, B: int, n_agents: int, K: int, rounds: int, with_eval: 
     return out
 
 
-def others_cores(busy_pid: int | None, seconds: float = 2.0) -> float:
-    """Cores the machine used over ``seconds``, besides the benchmark's busy process."""
-    busy0 = process_cpu_seconds(busy_pid) if busy_pid else 0.0
-    machine0, t0 = threads.machine_busy_seconds(), time.perf_counter()
-    time.sleep(seconds)
-    busy = process_cpu_seconds(busy_pid) - busy0 if busy_pid else 0.0
-    return max(0.0, threads.machine_busy_seconds() - machine0 - busy) / (time.perf_counter() - t0)
-
-
 def run_worker(setting: str, B: int, a, with_eval: bool, busy_pid: int | None) -> dict:
     """The measurement in a fresh process, with the CPU every other process used meanwhile."""
     command = [sys.executable, __file__, "--worker", SETTINGS[setting], "--B", str(B), "--agents", str(a.agents)]
@@ -114,20 +99,11 @@ def run_worker(setting: str, B: int, a, with_eval: bool, busy_pid: int | None) -
     env = dict(os.environ)
     if setting != "policy":  # today's settings: compiled kernels keep their thread count
         env.pop(threads.DYNAMIC_THREADS, None)
-    busy0 = process_cpu_seconds(busy_pid) if busy_pid else 0.0
-    machine0, children0, t0 = (
-        threads.machine_busy_seconds(),
-        resource.getrusage(resource.RUSAGE_CHILDREN),
-        time.perf_counter(),
-    )
-    done = subprocess.run(command, env=env, capture_output=True, text=True)
+    done, _, others = run_counting_others(command, env, busy_pid)
     if done.returncode:
         raise SystemExit(f"worker {setting} B={B} failed:\n{done.stderr[-3000:]}")
-    wall, children1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
-    own = children1.ru_utime + children1.ru_stime - children0.ru_utime - children0.ru_stime
-    busy = process_cpu_seconds(busy_pid) - busy0 if busy_pid else 0.0
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    result["others"] = max(0.0, threads.machine_busy_seconds() - machine0 - own - busy) / wall
+    result["others"] = others
     return result
 
 
@@ -173,19 +149,14 @@ def main():
     print(f"policy: {threads.ThreadPolicy(None).describe()}")
     results = {}
     for load in loads:
-        busy = subprocess.Popen([sys.executable, "-c", BUSY]) if load == "loaded" else None
-        try:
+        with busy_process(load == "loaded") as busy_pid:
             for B in (1, 8):
                 for r in range(a.repeats):
                     order = list(SETTINGS) if r % 2 == 0 else list(reversed(SETTINGS))
                     for setting in order:
-                        run = measure(setting, B, a, B == 8, busy.pid if busy else None)
+                        run = measure(setting, B, a, B == 8, busy_pid)
                         results.setdefault((load, B, setting), []).append(run)
                         print(f"  ran {load} B={B} {setting}: others {run['others']:.2f} cores", flush=True)
-        finally:
-            if busy is not None:
-                busy.kill()
-                busy.wait()
     evaluation = {
         (load, s): statistics.median(run["eval"] for run in results[load, 8, s]) for load in loads for s in SETTINGS
     }
