@@ -41,7 +41,7 @@ def worker(setting: str, B: int, n_agents: int, K: int, rounds: int, with_eval: 
 
     import torch
 
-    from flockrl.app.factory import COMPILE_PAYS_AFTER
+    from flockrl.app.machine.compile_plan import CompilePlan
     from flockrl.keys import ACTION, EXPERT_ACTION, Aggregation
     from flockrl.learn.collector import DAggerCollector
     from flockrl.learn.evaluate import evaluate
@@ -76,12 +76,13 @@ def worker(setting: str, B: int, n_agents: int, K: int, rounds: int, with_eval: 
     collector.shutdown()
     out["fused"] = learner.fused
     if with_eval:
+        plan = CompilePlan(True)  # decides as flockrl-train's final test does
 
         def make_env(aggregation: Aggregation):
             env = FlockingEnv(
                 num_envs=EVAL_EPISODES, n_agents=n_agents, aggregation=aggregation, max_steps=STEPS, seed=11
             )
-            return env.compile() if EVAL_EPISODES * STEPS * 3 >= COMPILE_PAYS_AFTER else env  # as flockrl-train
+            return plan.apply(env, f"final test K={aggregation.K}", flock_steps=EVAL_EPISODES * STEPS * 3)
 
         controllers = {"gnn": policy, "local_expert": LocalExpert(), "global_expert": GlobalExpert()}
         evaluate(controllers, make_env, 100, 1)  # compiles the test shapes

@@ -317,20 +317,30 @@ def main():
                     each = " ".join(f"{s:.3f}" for s in run["episodes"])
                     print(f"  ran {load} {name}: s/episode {each}, others {run['others']:.2f} cores", flush=True)
     print(f"end: {uptime()}")
-    print(f"\n{'load':<7}{'run':<13}{'threads':>8}{'s/episode':>10}{'original /':>11}{'vs quiet':>9}{'others':>7}")
-    medians = {key: statistics.median(s for run in runs_ for s in run["episodes"]) for key, runs_ in results.items()}
+    print(
+        f"\n{'load':<7}{'run':<13}{'threads':>8}{'median s':>9}{'best s':>8}{'original / (median, best)':>27}"
+        f"{'vs quiet':>9}{'others':>7}"
+    )
+    episodes = {key: [s for run in runs_ for s in run["episodes"]] for key, runs_ in results.items()}
+    median = {key: statistics.median(each) for key, each in episodes.items()}
+    best = {key: min(each) for key, each in episodes.items()}
     for (load, name), runs_ in results.items():
-        median = medians[load, name]
-        ratio = f"{medians[load, 'original'] / median:10.1f}x" if name != "original" else f"{'':>11}"
-        vs_quiet = f"{median / medians['quiet', name]:8.2f}x" if load != "quiet" else f"{'':>9}"
+        key, original = (load, name), (load, "original")
+        ratio = (
+            f"{median[original] / median[key]:.1f}x, {best[original] / best[key]:.1f}x" if name != "original" else ""
+        )
+        vs_quiet = f"{median[key] / median['quiet', name]:.2f}x" if load != "quiet" else ""
         counts = ",".join(sorted({run["threads"] for run in runs_}))
         others = max(run["others"] for run in runs_)
-        print(f"{load:<7}{name:<13}{counts:>8}{median:10.3f}{ratio}{vs_quiet}{others:7.2f}")
+        print(f"{load:<7}{name:<13}{counts:>8}{median[key]:9.3f}{best[key]:8.3f}{ratio:>27}{vs_quiet:>9}{others:7.2f}")
     split = [run["split"] for run in results["quiet", "original"]]
     collect = statistics.median(s for run in split for s in run["collect"])
     update = statistics.median(s for run in split for s in run["update"])
     print(f"\noriginal, quiet: {collect:.2f} s collecting + {update:.2f} s updating per episode (medians)")
-    print("s/episode: median over runs and episodes; original /: the original's s/episode over this one's, same load")
+    print(
+        "median s, best s: seconds per episode over all runs and episodes; original /: the original's over this "
+        "one's, same load; vs quiet: loaded / quiet median; others: the most any run saw"
+    )
 
 
 if __name__ == "__main__":
