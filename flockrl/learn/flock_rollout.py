@@ -247,13 +247,18 @@ def collect_together(rollouts: list[FlockRollout], steps: int) -> list[TensorDic
             "only envs that step alike collect together"
         )
     lanes = [rollout._begin(steps) for rollout in rollouts]
+    sizes = [lane.B for lane in lanes]
+    stacked = None  # the last step of every flock: the lanes' last frames are views of it
     for t in range(steps):
         actions = [lane.act() for lane in lanes]
-        frames = [lane.frames[-1] for lane in lanes]
         if len(lanes) == 1:
-            carried, flock, action = frames[0][0], frames[0][2], actions[0]
+            carried, flock, action = lanes[0].frames[-1][0], lanes[0].frames[-1][2], actions[0]
         else:
-            carried, flock = ({k: torch.cat([f[i][k] for f in frames]) for k in frames[0][i]} for i in (0, 2))
+            if stacked is None:
+                frames = [lane.frames[-1] for lane in lanes]
+                carried, flock = ({k: torch.cat([f[i][k] for f in frames]) for k in frames[0][i]} for i in (0, 2))
+            else:
+                carried, flock = stacked[0], stacked[2]
             action = torch.cat(actions)
             for lane in lanes[1:]:  # their compile warm-up counts the steps they made
                 lane.rollout.env.transitions += 1
@@ -264,25 +269,23 @@ def collect_together(rollouts: list[FlockRollout], steps: int) -> list[TensorDic
         if len(lanes) == 1:
             lanes[0].frames.append(step)
             continue
-        start = 0
-        for lane in lanes:
-            lane.frames.append(_narrow(step, start, lane.B))
-            start += lane.B
+        stacked = step
+        for lane, part in zip(lanes, _split(step, sizes)):
+            lane.frames.append(part)
     return [lane.rollout._finish(lane) for lane in lanes]
 
 
-def _narrow(step: tuple, start: int, length: int) -> tuple:
-    """Flocks ``start .. start + length`` of a transition's output, as views; a tensor that two
-    entries share (the carried history the agents observe) stays one tensor."""
-    views = {}
-
-    def part(x: torch.Tensor) -> torch.Tensor:
-        if id(x) not in views:
-            views[id(x)] = x.narrow(0, start, length)
-        return views[id(x)]
-
-    carried, observed, flock, dt, truncated = step
-    return (*({k: part(v) for k, v in d.items()} for d in (carried, observed, flock)), part(dt), part(truncated))
+def _split(step: tuple, sizes: list[int]) -> list[tuple]:
+    """Each lane's flocks (``sizes`` of them, in order) of a transition's output, as views; a tensor
+    that two entries share (the carried history the agents observe) stays one tensor."""
+    parts = {}
+    for x in (*step[0].values(), *step[1].values(), *step[2].values(), step[3], step[4]):
+        if id(x) not in parts:
+            parts[id(x)] = x.split(sizes)
+    return [
+        (*({k: parts[id(v)][i] for k, v in d.items()} for d in step[:3]), parts[id(step[3])][i], parts[id(step[4])][i])
+        for i in range(len(sizes))
+    ]
 
 
 class _Stacker:
