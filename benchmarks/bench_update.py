@@ -1,8 +1,9 @@
 """One imitation update (the reference protocol's: 20 steps x 100 agents = 2,000 rows, the
 18-32-32-2 tanh GNN, Adam): the plain path (policy + autograd + fused Adam) against the fused
-path, and S members updated together (MemberUpdates: their layers as batched products) against
-the same S members updated one after another on the fused path, at 1 and 2 torch threads,
-alternated in one process.
+path, with flockrl's C++ tanh (flockrl.kernels.tanh_, where it builds) and with torch's, and S
+members updated together (MemberUpdates: their layers as batched products) against the same S
+members updated one after another on the fused path, at 1 and 2 torch threads, alternated in one
+process.
 
     python benchmarks/bench_update.py [--updates 200] [--repeats 5] [--agents 100] [--K 3] [--members 1 3 8]
         [--member-updates 200] [--member-repeats 5] [--threads 1 2]
@@ -23,9 +24,11 @@ import time
 
 import torch
 from tensordict import TensorDict
+from torch import Tensor, nn
 
 from flockrl.app.machine import threads
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
+from flockrl.learn import imitation_loss
 from flockrl.learn.imitation import ImitationLearner
 from flockrl.learn.members import MemberUpdates
 from flockrl.learn.policy import AggregationGNN
@@ -51,6 +54,20 @@ def alternated(runs: dict, repeats: int, per_run: int, counts: list[int]) -> dic
             times[name, n].append((time.perf_counter() - start) / per_run * 1e3)
     threads.configure(None)
     return times
+
+
+def with_torchs_tanh(run):
+    """``run`` with the fused update's tanh forward taken by torch (what it is where the C++ kernels do not build)."""
+
+    def timed():
+        fast = imitation_loss.FUSED_ACTIVATIONS[nn.Tanh]
+        imitation_loss.FUSED_ACTIVATIONS[nn.Tanh] = (Tensor.tanh_, fast[1])
+        try:
+            run()
+        finally:
+            imitation_loss.FUSED_ACTIVATIONS[nn.Tanh] = fast
+
+    return timed
 
 
 def main():
@@ -88,6 +105,8 @@ def main():
     for fused in (False, True):
         made = learner(fused)
         learners["fused" if made.fused else "plain"] = made
+    if made.fused:
+        learners["fused-torch-tanh"] = learner(True)
     policy = made.policy
     rows = made.batch_size * a.agents
     work = mflop(rows, [a.K * 6, *policy.hidden, 2])
@@ -96,10 +115,12 @@ def main():
         f"{a.K * 6}-{'-'.join(map(str, policy.hidden))}-2 MLP: {work:.1f} MFLOP"
     )
     runs = {name: lambda m=m: m.update(a.updates) for name, m in learners.items()}
+    if "fused-torch-tanh" in runs:
+        runs["fused-torch-tanh"] = with_torchs_tanh(runs["fused-torch-tanh"])
     times = alternated(runs, a.repeats, a.updates, a.threads)
-    print(f"{'path':<6} {'threads':>7} {'ms/update median':>17} {'best':>7} {'GFLOP/s (best)':>15}")
+    print(f"{'path':<16} {'threads':>7} {'ms/update median':>17} {'best':>7} {'GFLOP/s (best)':>15}")
     for (name, n), ms in times.items():
-        print(f"{name:<6} {n:>7} {statistics.median(ms):17.3f} {min(ms):7.3f} {work / min(ms):15.1f}")
+        print(f"{name:<16} {n:>7} {statistics.median(ms):17.3f} {min(ms):7.3f} {work / min(ms):15.1f}")
 
     print(
         f"\nS members, {a.member_updates} updates each, ms per member-update: together (MemberUpdates), alone (in turn)"

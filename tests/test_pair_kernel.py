@@ -10,7 +10,7 @@ import warnings
 import pytest
 import torch
 
-from flockrl import BadInput, CommsConfig, FlockingEnv, GlobalExpert
+from flockrl import BadInput, CommsConfig, FlockingEnv, GlobalExpert, kernels
 from flockrl.sim import pair_kernel
 from flockrl.sim.flocking import flock_terms
 from flockrl.sim.neighbours import DensePairs
@@ -103,9 +103,9 @@ def test_a_failed_build_warns_once_and_the_torch_path_steps(monkeypatch):
     def no_compiler():
         raise FileNotFoundError("no C++ compiler 'c++' on PATH")
 
-    monkeypatch.setattr(pair_kernel, "_build", no_compiler)
-    monkeypatch.setattr(pair_kernel, "_loaded", None)
-    with pytest.warns(UserWarning, match="pair kernel could not be built .*no C\\+\\+ compiler"):
+    monkeypatch.setattr(kernels, "_build", no_compiler)
+    monkeypatch.setattr(kernels, "_loaded", None)
+    with pytest.warns(UserWarning, match="C\\+\\+ kernels could not be built .*no C\\+\\+ compiler"):
         env = FlockingEnv(n_agents=10, seed=0)
     assert not env.dynamics.fused_pairs
     with warnings.catch_warnings():
@@ -128,5 +128,5 @@ def test_no_compiler_in_a_fresh_process(tmp_path):
     env = {**os.environ, "CXX": str(tmp_path / "no-such-c++"), "TORCH_EXTENSIONS_DIR": str(tmp_path / "ext")}
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    lines = [line for line in done.stderr.splitlines() if "pair kernel" in line]
+    lines = [line for line in done.stderr.splitlines() if "kernels could not be built" in line]
     assert len(lines) == 1 and "no C++ compiler" in lines[0], done.stderr

@@ -16,12 +16,14 @@ import math
 import torch
 from torch import Tensor, nn
 
-from flockrl import rules
+from flockrl import kernels, rules
 from flockrl.errors import check, number
 
-#: Activations the fused path differentiates by hand: (in-place forward, backward into a buffer).
+#: Activations the fused path differentiates by hand: (in-place forward, backward into a buffer). Tanh's forward is
+#: flockrl's C++ one where it builds (:func:`flockrl.kernels.tanh_`, within 1.5e-7 of torch's); its backward,
+#: 1 - y^2 on the stored output, is the gradient of what the forward computed either way.
 FUSED_ACTIVATIONS = {
-    nn.Tanh: (Tensor.tanh_, lambda grad, out: torch.ops.aten.tanh_backward.grad_input(grad, out, grad_input=grad)),
+    nn.Tanh: (kernels.tanh_, lambda grad, out: torch.ops.aten.tanh_backward.grad_input(grad, out, grad_input=grad)),
     nn.ReLU: (
         Tensor.relu_,
         lambda grad, out: torch.ops.aten.threshold_backward.grad_input(grad, out, 0.0, grad_input=grad),

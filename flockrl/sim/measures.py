@@ -6,7 +6,8 @@
 * minimum neighbour distance: the mean over agents of the exact distance to the nearest agent (m).
 
 The nearest-neighbour distance has two paths that give the same numbers bit for bit: up to
-:data:`~flockrl.sim.neighbours.DENSE_MAX_AGENTS` agents every pair of a flock is compared; above, a
+:data:`~flockrl.sim.neighbours.DENSE_MAX_AGENTS` agents every pair of a flock is compared (in one pass by
+flockrl's C++ kernel, :mod:`flockrl.kernels`, where it builds, else by torch); above, a
 cell-list search whose radius doubles only for the agents it has not resolved yet, so memory
 grows with the candidates, not N^2. :class:`FlightMeasures` takes an evaluation's collector
 batches one after another and keeps only these per-step numbers and the few wanted snapshots.
@@ -20,6 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
+from flockrl import kernels
 from flockrl.keys import POSITION, REWARD, VELOCITY
 from flockrl.sim.cell_list import CellStructure
 from flockrl.sim.neighbours import DENSE_MAX_AGENTS
@@ -55,6 +57,10 @@ def _squared(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _dense_nearest(flat: Tensor) -> Tensor:
+    """Every pair of each flock: by flockrl's C++ kernel where it takes ``flat`` (the same numbers, one pass), else
+    by torch, a block of flocks at a time."""
+    if flat.device.type == "cpu" and flat.dtype in (torch.float32, torch.float64) and kernels.load():
+        return torch.ops.flockrl.nearest_squared(flat).sqrt()
     n = flat.shape[1]
     block = max(1, _DENSE_BLOCK // (n * n))
     eye = torch.eye(n, dtype=torch.bool, device=flat.device)

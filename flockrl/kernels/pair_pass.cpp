@@ -1,8 +1,8 @@
 // The dense pair pass of one env step, fused: what flockrl.sim.flocking.flock_terms gives for
 // DensePairs and the ideal channel, computed row by row over each flock's pairs (i, j).
-// flockrl/sim/pair_kernel.py builds this at first use and registers the op's shapes for
-// torch.compile; the torch path there is the reference. Only ATen and the op registry are
-// included (no pybind11): the op is reached through torch.ops.flockrl.pair_pass.
+// flockrl/kernels builds this at first use and registers the op's shapes for torch.compile;
+// flockrl/sim/pair_kernel.py calls it, and the torch path there is the reference. Only ATen and
+// the op registry are included (no pybind11): the op is reached through torch.ops.flockrl.pair_pass.
 //
 // Conventions as in flocking.py: d_ij = r_i - r_j, s_ij = |d_ij|^2, s_ii = the largest finite
 // value (so that i is never its own neighbour), cut-offs strict (s < R^2), the pairs outside a
@@ -199,7 +199,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> pair_pass
 
 }  // namespace
 
-TORCH_LIBRARY(flockrl, lib) {
+TORCH_LIBRARY_FRAGMENT(flockrl, lib) {
   lib.def(
       "pair_pass(Tensor position, Tensor velocity, Tensor? messages, float radius, float rho, float u_max) -> "
       "(Tensor, Tensor, Tensor, Tensor, Tensor)");
