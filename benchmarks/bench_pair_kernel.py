@@ -1,4 +1,5 @@
-"""The pair kernel against the torch path: the dense pair pass alone, and the whole env step.
+"""The pair kernel against the torch path: the dense pair pass alone, and the whole env step; and the final
+test's nearest-neighbour measure (flockrl.kernels' nearest_squared against measures' torch path).
 
 The pass is what one step computes from its pairs with the ideal channel (features, degrees, both
 experts, the K - 1 = 2 slots of received messages), :func:`flockrl.sim.pair_kernel.flock_terms`
@@ -12,7 +13,9 @@ the best of the rounds is kept.
     python benchmarks/bench_pair_kernel.py --compile     # the env steps torch.compile'd too
     python benchmarks/bench_pair_kernel.py --threads 1
 
-Prints ms per pass or step, the ratio, and agent-steps per second (flocks x agents x steps / s).
+Prints ms per pass or step, the ratio, and agent-steps per second (flocks x agents x steps / s). The
+nearest-neighbour rows time one chunk of a final test's steps ([20 episodes x 50 steps, N, 2], as
+FlightMeasures gets them), ms per chunk.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import time
 import torch
 
 from flockrl.learn.experts import GlobalExpert
-from flockrl.sim import pair_kernel
+from flockrl.sim import measures, pair_kernel
 from flockrl.sim.env import FlockingEnv
 from flockrl.sim.flocking import flock_terms
 from flockrl.sim.neighbours import DensePairs
@@ -99,6 +102,18 @@ def time_env(flocks: int, n: int, rounds: int, compile: bool, steps: int = 100) 
     return best["on"], best["off"]
 
 
+def time_nearest(flocks: int, n: int, rounds: int) -> tuple[float, float]:
+    """Seconds per nearest-neighbour pass over ``flocks`` flocks (episodes x steps) of ``n`` agents, kernel and
+    torch path (the same numbers, checked)."""
+    position = torch.rand(flocks, n, 2, generator=torch.Generator().manual_seed(0)) * n**0.5
+    assert torch.equal(measures._dense_nearest(position), measures._torch_dense_nearest(position))
+    kernel = torch_path = float("inf")
+    for _ in range(rounds):  # alternated
+        kernel = min(kernel, best_of(1, 3, lambda: measures._dense_nearest(position)))
+        torch_path = min(torch_path, best_of(1, 3, lambda: measures._torch_dense_nearest(position)))
+    return kernel, torch_path
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--compile", action="store_true", help="torch.compile the env steps")
@@ -116,10 +131,12 @@ def main():
     print(f"{'':<22}{'kernel ms':>10}{'torch ms':>10}{'ratio':>7}{'kernel agent-steps/s':>22}{'torch':>10}")
 
     def row(what: str, flocks: int, n: int, kernel: float, torch_path: float, rate: bool) -> str:
-        line = f"{what:<8} B={flocks:<2} N={n:<4}   {kernel * 1e3:>10.3f}{torch_path * 1e3:>10.3f}"
+        line = f"{what:<8} B={flocks:<4} N={n:<4} {kernel * 1e3:>10.3f}{torch_path * 1e3:>10.3f}"
         line += f"{torch_path / kernel:>7.2f}"
         return line + (f"{flocks * n / kernel:>22.3g}{flocks * n / torch_path:>10.3g}" if rate else "")
 
+    for n in (100, 256):  # a final test's chunk: 20 episodes x 50 steps
+        print(row("nearest", 1000, n, *time_nearest(1000, n, args.rounds), rate=False), flush=True)
     for flocks, n in SHAPES:
         print(row("pass", flocks, n, *time_pass(flocks, n, args.rounds), rate=False), flush=True)
     for flocks, n in SHAPES:

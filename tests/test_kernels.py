@@ -120,8 +120,8 @@ def test_members_together_take_the_fast_tanh_as_each_alone():
             torch.testing.assert_close(member.policy.state_dict()[name], weight, rtol=1e-5, atol=1e-6)
 
 
-def torch_nearest(position):
-    """The torch formula of measures' dense path, the kernel's reference (squared)."""
+def torch_squared(position):
+    """The torch formula of measures' dense path before its square root: the kernel's reference."""
     flat = position.reshape(-1, *position.shape[-2:])
     return (
         measures._squared(flat.unsqueeze(-2), flat.unsqueeze(-3))
@@ -138,7 +138,7 @@ def test_nearest_kernel_is_the_torch_formula_bit_for_bit(shape, dtype):
     g = torch.Generator().manual_seed(sum(shape))
     position = (torch.rand(*shape, 2, generator=g, dtype=dtype) - 0.5) * shape[1] ** 0.5 * 3
     got = torch.ops.flockrl.nearest_squared(position)
-    assert got.dtype == dtype and torch.equal(got, torch_nearest(position))
+    assert got.dtype == dtype and torch.equal(got, torch_squared(position))
 
 
 @built
@@ -147,12 +147,12 @@ def test_nearest_kernel_at_one_place_on_a_line_and_with_nan():
     position = torch.tensor(
         [[[0.0, 0.0], [0.0, 0.0], [0.1, 0.3], [1e30, 0.0]], [[1.0, 2.0], [1.0, 2.0], [1.0, 2.0], [1.0, 2.0]]]
     )
-    assert torch.equal(torch.ops.flockrl.nearest_squared(position), torch_nearest(position))
+    assert torch.equal(torch.ops.flockrl.nearest_squared(position), torch_squared(position))
     line = torch.stack([torch.linspace(-1, 1, 50), torch.zeros(50)], -1)[None]
-    assert torch.equal(torch.ops.flockrl.nearest_squared(line), torch_nearest(line))
+    assert torch.equal(torch.ops.flockrl.nearest_squared(line), torch_squared(line))
     position[0, 2, 1] = float("nan")  # NaN anywhere in a flock: every row of it NaN, as amin gives
     got = torch.ops.flockrl.nearest_squared(position)
-    assert got[0].isnan().all() and torch.equal(got[1], torch_nearest(position)[1])
+    assert got[0].isnan().all() and torch.equal(got[1], torch_squared(position)[1])
 
 
 @pytest.mark.fast
@@ -163,4 +163,4 @@ def test_dense_and_sparse_nearest_agree_bit_for_bit_either_way(kernel, monkeypat
     position = torch.rand(6, 80, 2, generator=torch.Generator().manual_seed(2)) * 9
     dense = measures.nearest_neighbour_distance(position, dense=True)
     assert torch.equal(dense, measures.nearest_neighbour_distance(position, dense=False))
-    assert torch.equal(dense, torch_nearest(position).sqrt().reshape(6, 80))
+    assert torch.equal(dense, measures._torch_dense_nearest(position))

@@ -58,9 +58,14 @@ def _squared(a: Tensor, b: Tensor) -> Tensor:
 
 def _dense_nearest(flat: Tensor) -> Tensor:
     """Every pair of each flock: by flockrl's C++ kernel where it takes ``flat`` (the same numbers, one pass), else
-    by torch, a block of flocks at a time."""
+    by :func:`_torch_dense_nearest`."""
     if flat.device.type == "cpu" and flat.dtype in (torch.float32, torch.float64) and kernels.load():
         return torch.ops.flockrl.nearest_squared(flat).sqrt()
+    return _torch_dense_nearest(flat)
+
+
+def _torch_dense_nearest(flat: Tensor) -> Tensor:
+    """Every pair of each flock by torch's operations, a block of flocks at a time (the kernel's reference)."""
     n = flat.shape[1]
     block = max(1, _DENSE_BLOCK // (n * n))
     eye = torch.eye(n, dtype=torch.bool, device=flat.device)
