@@ -23,6 +23,8 @@ COLLECTOR_BACKENDS = ("direct", "process", "ray")
 NEIGHBOUR_BACKENDS = ("auto", "dense", "cell_list")
 #: Where FlockingEnv's dense pair pass runs as the C++ kernel (flockrl.sim.pair_kernel): if it builds, always, never.
 PAIR_KERNEL_MODES = ("auto", "on", "off")
+#: The environment's FLOCKRL_KERNELS (flockrl.kernels): flockrl's C++ kernels where they build, or the torch paths.
+KERNELS_SWITCH = ("on", "off")
 #: How the random flock places its agents (flockrl.sim.sampling).
 INIT_METHODS = ("auto", "flock", "agent")
 #: What failed agents do (flockrl.sim.comms): stop transmitting, or also stop obeying.

@@ -8,12 +8,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flockrl import kernels
+from flockrl import BadInput, kernels
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.learn.imitation import ImitationLearner
 from flockrl.learn.members import MemberUpdates
 from flockrl.learn.policy import AggregationGNN
-from flockrl.sim import measures
+from flockrl.sim import measures, pair_kernel
 
 built = pytest.mark.skipif(not kernels.load(), reason="the C++ kernels cannot be built here")
 #: The fast tanh's largest distance from torch's, over every float32 (kernels.tanh_'s docstring says it).
@@ -164,3 +164,16 @@ def test_dense_and_sparse_nearest_agree_bit_for_bit_either_way(kernel, monkeypat
     dense = measures.nearest_neighbour_distance(position, dense=True)
     assert torch.equal(dense, measures.nearest_neighbour_distance(position, dense=False))
     assert torch.equal(dense, measures._torch_dense_nearest(position))
+
+
+@pytest.mark.fast
+def test_flockrl_kernels_off_gives_the_torch_paths(monkeypatch):
+    monkeypatch.setenv("FLOCKRL_KERNELS", "off")
+    assert not kernels.load() and kernels.failure() == "FLOCKRL_KERNELS=off"
+    x = torch.randn(100)
+    assert torch.equal(kernels.tanh_(x.clone()), torch.tanh(x))
+    with pytest.raises(BadInput, match=r"pair_kernel='on' is not allowed here: .*\(FLOCKRL_KERNELS=off\)"):
+        pair_kernel.load(required=True)
+    monkeypatch.setenv("FLOCKRL_KERNELS", "no")
+    with pytest.raises(BadInput, match=r"FLOCKRL_KERNELS='no' is not allowed: expected one of \('on', 'off'\)"):
+        kernels.load()

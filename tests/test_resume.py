@@ -356,6 +356,8 @@ def test_a_damaged_checkpoint_gets_a_clear_error(tmp_path):
     assert "Traceback" not in outcome.stderr
 
 
+#: The fused update's tanh those runs' first episodes had: torch's (flockrl.kernels' switch), bit for bit.
+TORCH_PATHS = {"FLOCKRL_KERNELS": "off"}
 #: A run the flockrl before the app-layer redesign wrote (checkpoint format 3: its collector's
 #: state in TorchRL's layout), 4 episodes of this small setting.
 FORMAT_3_RUN = Path(__file__).parent / "data" / "format3_run"
@@ -380,10 +382,10 @@ def test_a_run_of_the_previous_checkpoint_format_continues_exactly(tmp_path):
     continued = tmp_path / "continued"
     shutil.copytree(FORMAT_3_RUN, continued)
     assert torch.load(continued / rundir.CHECKPOINT, weights_only=True)["flockrl_checkpoint"] == 3
-    proc = run("flockrl-train", *SMALL, "trainer.episodes=6", f"hydra.run.dir={continued}")
+    proc = run("flockrl-train", *SMALL, "trainer.episodes=6", f"hydra.run.dir={continued}", env=TORCH_PATHS)
     assert "continuing" in proc.stdout and "from episode 4 of 6" in proc.stdout
     uninterrupted = tmp_path / "uninterrupted"
-    run("flockrl-train", *SMALL, "trainer.episodes=6", f"hydra.run.dir={uninterrupted}")
+    run("flockrl-train", *SMALL, "trainer.episodes=6", f"hydra.run.dir={uninterrupted}", env=TORCH_PATHS)
     wa, wb = (
         torch.load(d / rundir.CHECKPOINT, weights_only=True)["policy"]["state_dict"] for d in (uninterrupted, continued)
     )
@@ -401,10 +403,10 @@ def test_a_run_and_an_archive_written_before_the_privileged_group_continue_read_
     shutil.copytree(FORMAT_4_RUN, continued)
     assert torch.load(continued / rundir.CHECKPOINT, weights_only=True)["flockrl_checkpoint"] == 4
     args = [*SMALL[:-1], "record.topics=training", "trainer.episodes=6"]
-    proc = run("flockrl-train", *args, f"hydra.run.dir={continued}")
+    proc = run("flockrl-train", *args, f"hydra.run.dir={continued}", env=TORCH_PATHS)
     assert "continuing" in proc.stdout and "from episode 4 of 6" in proc.stdout
     uninterrupted = tmp_path / "uninterrupted"
-    run("flockrl-train", *args, f"hydra.run.dir={uninterrupted}")
+    run("flockrl-train", *args, f"hydra.run.dir={uninterrupted}", env=TORCH_PATHS)
     wa, wb = (
         torch.load(d / rundir.CHECKPOINT, weights_only=True)["policy"]["state_dict"] for d in (uninterrupted, continued)
     )

@@ -11,6 +11,8 @@ torch.compile already needs) into torch's extension directory, in a folder named
 where later processes load it in a fraction of a second; cpp_extension's lock keeps two processes from
 building at once. Each op has its shapes registered, so a ``torch.compile``'d step calls it too. Where no
 compiler is found or the build fails, :func:`load` warns once and each op's torch path does its work.
+``FLOCKRL_KERNELS=off`` in the environment gives the torch paths too, without building (for runs that must
+repeat, bit for bit, ones made before a kernel existed); ``on``, the default, the kernels where they build.
 """
 
 from __future__ import annotations
@@ -24,12 +26,15 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from flockrl import rules
+
 SOURCES = tuple(Path(__file__).with_name(name) for name in ("pair_pass.cpp", "tanh.cpp", "nearest.cpp"))
 #: No contraction of a * b + c into an FMA: nearest_squared's sums must be the torch formula's.
 FLAGS = ("-O3", "-fopenmp", "-ffp-contract=off")
 
 _loaded: bool | None = None  # None: not tried yet in this process
 _failure = ""  # why it could not be built, once tried
+SWITCH = "FLOCKRL_KERNELS"
 
 
 def _build() -> None:
@@ -82,6 +87,8 @@ def load() -> bool:
         True
     """
     global _loaded, _failure
+    if _switched_off():
+        return False
     if _loaded is None:
         try:
             _build()
@@ -95,9 +102,16 @@ def load() -> bool:
     return _loaded
 
 
+def _switched_off() -> bool:
+    """Whether the environment asks for the torch paths (read at each call: an in-process run may set it)."""
+    value = os.environ.get(SWITCH, "on")
+    rules.KERNELS(SWITCH, value)
+    return value == "off"
+
+
 def failure() -> str:
-    """Why the kernels could not be built (empty where they were, or were not tried yet)."""
-    return _failure
+    """Why the kernels are not used (empty where they are, or were not tried yet)."""
+    return f"{SWITCH}=off" if _switched_off() else _failure
 
 
 def tanh_(x: Tensor) -> Tensor:
