@@ -14,7 +14,7 @@ from flockrl import AggregationGNN, BetaSchedule, CommsConfig, FlockingEnv, Glob
 from flockrl.errors import BadInput
 from flockrl.keys import ACTION, EXPERT_ACTION
 from flockrl.learn.flock_rollout import FlockRollout, collect_together, steps_alike
-from hydra_plugins.flockrl_stacked_launcher.stacked_launcher import StackedLauncher, groups
+from hydra_plugins.flockrl_stacked_launcher.stacked_launcher import groups, settings
 from tests.cli import BIN, run
 from tests.test_resume import RUN, assert_same_run, rows, wait_for_rows
 from tests.test_rl_app import PPO_RUN, RL
@@ -58,6 +58,7 @@ def test_jobs_are_grouped_by_everything_but_the_stacked_keys():
     jobs = [["seed=0", "policy.K=3"], ["seed=1", "policy.K=3"], ["seed=0", "policy.K=4"], ["policy.K=3", "seed=2"]]
     assert groups(jobs, ["seed"], None) == [[0, 1, 3], [2]]
     assert groups(jobs, ["seed"], 2) == [[0, 1], [3], [2]]
+    assert settings("seed", None, None)[0] == ["seed"]  # one key, as hydra.launcher.stack=seed gives it
     assert groups([["seed=0", "trainer.lr=1e-3"], ["seed=0", "trainer.lr=1e-4"]], ["seed", "trainer.lr"], None) == [
         [0, 1]
     ]
@@ -65,17 +66,19 @@ def test_jobs_are_grouped_by_everything_but_the_stacked_keys():
 
 @pytest.mark.fast
 @pytest.mark.parametrize(
-    "settings, said",
+    "given, said",
     [
-        ({"stack": ["policy.K"]}, r"hydra.launcher.stack=\['policy.K'\] is not allowed: expected keys among"),
+        ({"stack": ["policy.K"]}, r"hydra.launcher.stack=\['policy.K'\] is not allowed: expected a list of keys among"),
         ({"stack": []}, r"hydra.launcher.stack=\[\] is not allowed"),
+        ({"stack": "policy.K"}, r"hydra.launcher.stack='policy.K' is not allowed: expected a list of keys among"),
+        ({"stack": 3}, r"hydra.launcher.stack=3 is not allowed"),
         ({"group_size": 0}, r"hydra.launcher.group_size=0 is not allowed"),
         ({"submitit": {"cluster": "pbs"}}, r"hydra.launcher.submitit=\{'cluster': 'pbs'\} is not allowed"),
     ],
 )
-def test_bad_launcher_settings_are_refused_in_one_line(settings, said):
+def test_bad_launcher_settings_are_refused_in_one_line(given, said):
     with pytest.raises(BadInput, match=said):
-        StackedLauncher(**settings)
+        settings(**{"stack": ["seed"], "group_size": None, "submitit": None, **given})
 
 
 def train(*args, **kwargs):
@@ -126,6 +129,13 @@ def test_a_stacked_group_stopped_by_sigterm_continues_exactly(apart, tmp_path):
     train("-m", "seed=0,1", "hydra/launcher=stacked", *SWEEP, f"hydra.sweep.dir={tmp_path}")
     for k in (0, 1):
         assert_same_run(apart / str(k), tmp_path / str(k))
+
+
+def test_a_bad_launcher_setting_on_the_command_line_is_one_line(tmp_path):
+    done = train("-m", "seed=0,1", "hydra/launcher=stacked", "hydra.launcher.stack=policy.K", *SWEEP,
+                 f"hydra.sweep.dir={tmp_path}", ok=False)  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1].startswith("flockrl: error: hydra.launcher.stack='policy.K' is not")
 
 
 def test_the_stacked_launcher_runs_flockrl_train_only(tmp_path: Path):

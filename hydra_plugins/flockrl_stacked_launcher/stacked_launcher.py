@@ -72,6 +72,30 @@ def groups(job_overrides: Sequence[Sequence[str]], stack: Sequence[str], size: i
     return [jobs[i : i + limit] for jobs in found.values() for i in range(0, len(jobs), limit)]
 
 
+def settings(stack, group_size, submitit) -> tuple[list[str], int | None, dict | None]:
+    """The launcher's settings, checked: ``stack`` (one key or a list, among :data:`STACKABLE`),
+    ``group_size`` (a count or None) and ``submitit`` (None, or executor settings with a ``cluster``)."""
+    from flockrl import rules
+    from flockrl.errors import BadInput
+
+    given = stack
+    stack = [stack] if isinstance(stack, str) else list(stack) if isinstance(stack, Sequence) else None
+    if not stack or any(key not in STACKABLE for key in stack):
+        raise BadInput(
+            f"hydra.launcher.stack={given!r} is not allowed: expected a list of keys among {list(STACKABLE)} "
+            "(members of a group must step the same flocks and make updates of the same shapes)"
+        )
+    rules.COUNT.or_none("no limit")("hydra.launcher.group_size", group_size)
+    if OmegaConf.is_config(submitit):
+        submitit = OmegaConf.to_container(submitit, resolve=True)
+    if submitit is not None and (not isinstance(submitit, dict) or submitit.get("cluster") not in CLUSTERS):
+        raise BadInput(
+            f"hydra.launcher.submitit={submitit!r} is not allowed: expected null (the groups run here) or a "
+            f"dict of submitit executor settings with cluster one of {list(CLUSTERS)}"
+        )
+    return stack, group_size, submitit
+
+
 class StackedLauncher(Launcher):
     """A Hydra launcher that trains a flockrl-train sweep's jobs that differ only in ``stack`` as one job.
 
@@ -94,25 +118,10 @@ class StackedLauncher(Launcher):
     def __init__(
         self, stack: Sequence[str] = ("seed",), group_size: int | None = None, submitit: dict | None = None
     ) -> None:
-        from flockrl import rules
-        from flockrl.errors import BadInput
+        from flockrl.app import cli
 
-        stack = list(stack)
-        unknown = [key for key in stack if key not in STACKABLE]
-        if unknown or not stack:
-            raise BadInput(
-                f"hydra.launcher.stack={stack!r} is not allowed: expected keys among {list(STACKABLE)} (members "
-                "of a group must step the same flocks and make updates of the same shapes)"
-            )
-        rules.COUNT.or_none("no limit")("hydra.launcher.group_size", group_size)
-        if OmegaConf.is_config(submitit):
-            submitit = OmegaConf.to_container(submitit, resolve=True)
-        if submitit is not None and (not isinstance(submitit, dict) or submitit.get("cluster") not in CLUSTERS):
-            raise BadInput(
-                f"hydra.launcher.submitit={submitit!r} is not allowed: expected null (the groups run here) or a "
-                f"dict of submitit executor settings with cluster one of {list(CLUSTERS)}"
-            )
-        self.stack, self.group_size, self.submitit = stack, group_size, submitit
+        with cli.said_as_errors():  # a bad setting ends the app in one line, as any bad option does
+            self.stack, self.group_size, self.submitit = settings(stack, group_size, submitit)
         self.config: DictConfig | None = None
         self.hydra_context: HydraContext | None = None
         self.task_function: TaskFunction | None = None
