@@ -14,12 +14,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import statistics
-import time
 
 import torch
+from alternation import alternated, members_header, members_row
 
-from flockrl.app.machine import threads
 from flockrl.learn.onpolicy import PolicyCollector
 from flockrl.learn.policy import AggregationGNN
 from flockrl.learn.ppo import LOC, PPOLearner, make_critic
@@ -50,8 +48,7 @@ def main():
     print(
         f"torch {torch.__version__}; {a.agents} agents, {a.steps} frames per batch, {steps} minibatch steps per update"
     )
-    columns = ("S", "threads", "together", "alone", "ratio", "best together", "best alone", "ratio")
-    print(" ".join(f"{name:>{width}}" for name, width in zip(columns, (3, 7, 9, 9, 6, 14, 11, 6))))
+    members_header()
     for S in a.members:
         together, alone = [learner(s) for s in range(S)], [learner(s) for s in range(S)]
         batches = [batch(m, s) for s, m in enumerate(together)]
@@ -63,22 +60,7 @@ def main():
             "together": lambda joint=joint, batches=batches: joint.update(batches),
             "alone": lambda alone=alone, batches=batches: [m.update(b) for m, b in zip(alone, batches)],
         }
-        times = {(name, n): [] for name in runs for n in a.threads}
-        for r in range(a.repeats):
-            for name, n in times if r % 2 == 0 else reversed(list(times)):
-                threads.configure(n)
-                start = time.perf_counter()
-                runs[name]()
-                times[name, n].append((time.perf_counter() - start) / (S * steps) * 1e3)
-        threads.configure(None)
-        for n in a.threads:
-            (joint, lone), (best_joint, best_lone) = (
-                [pick(times[name, n]) for name in ("together", "alone")] for pick in (statistics.median, min)
-            )
-            print(
-                f"{S:>3} {n:>7} {joint:9.2f} {lone:9.2f} {lone / joint:6.2f} {best_joint:14.2f} "
-                f"{best_lone:11.2f} {best_lone / best_joint:6.2f}"
-            )
+        members_row(S, alternated(runs, a.repeats, S * steps, a.threads), a.threads, 2)
 
 
 if __name__ == "__main__":

@@ -20,13 +20,12 @@ from __future__ import annotations
 import argparse
 import logging
 import statistics
-import time
 
 import torch
+from alternation import alternated, members_header, members_row
 from tensordict import TensorDict
 from torch import Tensor, nn
 
-from flockrl.app.machine import threads
 from flockrl.keys import ACTION, EXPERT_ACTION, HISTORY
 from flockrl.learn import imitation_loss
 from flockrl.learn.imitation import ImitationLearner
@@ -41,19 +40,6 @@ def mflop(rows: int, widths: list[int]) -> float:
     forward = sum(a * b for a, b in pairs)
     backward = forward + sum(a * b for a, b in pairs[1:])
     return 2 * rows * (forward + backward) / 1e6
-
-
-def alternated(runs: dict, repeats: int, per_run: int, counts: list[int]) -> dict:
-    """Milliseconds per unit of each ``runs[name]()`` at each thread count, the order reversed every other repeat."""
-    times = {(name, n): [] for name in runs for n in counts}
-    for r in range(repeats):
-        for name, n in times if r % 2 == 0 else reversed(list(times)):
-            threads.configure(n)
-            start = time.perf_counter()
-            runs[name]()
-            times[name, n].append((time.perf_counter() - start) / per_run * 1e3)
-    threads.configure(None)
-    return times
 
 
 def with_torchs_tanh(run):
@@ -125,8 +111,7 @@ def main():
     print(
         f"\nS members, {a.member_updates} updates each, ms per member-update: together (MemberUpdates), alone (in turn)"
     )
-    columns = ("S", "threads", "together", "alone", "ratio", "best together", "best alone", "ratio")
-    print(" ".join(f"{name:>{width}}" for name, width in zip(columns, (3, 7, 9, 9, 6, 14, 11, 6))))
+    members_header()
     for S in a.members:
         together = MemberUpdates([learner(seed=s) for s in range(S)])
         alone = [learner(seed=s) for s in range(S)]
@@ -134,15 +119,7 @@ def main():
             "together": lambda together=together: together.update(a.member_updates),
             "alone": lambda alone=alone: [member.update(a.member_updates) for member in alone],
         }
-        times = alternated(runs, a.member_repeats, S * a.member_updates, a.threads)
-        for n in a.threads:
-            (joint, lone), (best_joint, best_lone) = (
-                [pick(times[name, n]) for name in ("together", "alone")] for pick in (statistics.median, min)
-            )
-            print(
-                f"{S:>3} {n:>7} {joint:9.3f} {lone:9.3f} {lone / joint:6.2f} {best_joint:14.3f} "
-                f"{best_lone:11.3f} {best_lone / best_joint:6.2f}"
-            )
+        members_row(S, alternated(runs, a.member_repeats, S * a.member_updates, a.threads), a.threads, 3)
 
 
 if __name__ == "__main__":
