@@ -34,13 +34,21 @@ def _architecture(learner: ImitationLearner) -> tuple:
     return kinds, tuple((name, tuple(p.shape), p.dtype) for name, p in policy.named_parameters())
 
 
+#: What members share, each as (what an error calls it, its value of a learner, whether the error shows it).
+SHARED = (
+    ("policy's architecture (modules, parameter shapes)", _architecture, False),
+    ("batch_size", lambda m: m.batch_size, True),
+    ("loss", lambda m: (m.loss.kind, m.loss.delta, m.loss.bounds), True),
+    ("device", lambda m: m.device, True),
+)
+
+
 def alike(learners: list[ImitationLearner]) -> list[list[int]]:
     """The learners (their indices) that can update in one :class:`MemberUpdates` call, in order:
-    those of one policy architecture, ``batch_size``, loss, device and stored-step shape."""
+    those that share :data:`SHARED` and the stored-step shape."""
     found: dict[tuple, list[int]] = {}
     for k, m in enumerate(learners):
-        key = (_architecture(m), m.batch_size, (m.loss.kind, m.loss.delta, m.loss.bounds), m.device, str(m._shapes))
-        found.setdefault(key, []).append(k)
+        found.setdefault((*(value(m) for _, value, _ in SHARED), str(m._shapes)), []).append(k)
     return list(found.values())
 
 
@@ -80,10 +88,8 @@ class MemberUpdates:
             raise BadInput("learners is not allowed: a learner appears twice in it (each member is its own learner)")
         first = learners[0]
         for i, learner in enumerate(learners[1:], 1):
-            self._same(i, "policy's architecture (modules, parameter shapes)", _architecture, learner, first, False)
-            self._same(i, "batch_size", lambda m: m.batch_size, learner, first)
-            self._same(i, "loss", lambda m: (m.loss.kind, m.loss.delta, m.loss.bounds), learner, first)
-            self._same(i, "device", lambda m: m.device, learner, first)
+            for what, value, shown in SHARED:
+                self._same(i, what, value, learner, first, shown)
         self.learners = list(learners)
         fused = [learner._fused for learner in learners]
         self._together = FusedMLPUpdate.stack(fused) if all(u is not None for u in fused) else None

@@ -84,10 +84,17 @@ def _architecture(learner: PPOLearner) -> tuple:
     )
 
 
+#: What members share, each as (what an error calls it, its value of a learner).
+SHARED = (
+    ("actor's and critic's architecture (modules, parameter shapes)", _architecture),
+    ("epochs", lambda m: m.epochs),
+    ("minibatch_frames", lambda m: m.minibatch_frames),
+)
+
+
 def alike(learners: list[PPOLearner]) -> bool:
-    """Whether ``learners`` can update in one :class:`PPOMemberUpdates` call: one actor and critic
-    architecture, ``epochs`` and ``minibatch_frames``."""
-    return len({(_architecture(m), m.epochs, m.minibatch_frames) for m in learners}) == 1
+    """Whether ``learners`` can update in one :class:`PPOMemberUpdates` call: they share :data:`SHARED`."""
+    return len({tuple(value(m) for _, value in SHARED) for m in learners}) == 1
 
 
 class PPOMemberUpdates:
@@ -123,11 +130,7 @@ class PPOMemberUpdates:
             raise BadInput("learners is not allowed: a learner appears twice in it (each member is its own learner)")
         first = learners[0]
         for i, learner in enumerate(learners[1:], 1):
-            for what, value in [
-                ("actor's and critic's architecture (modules, parameter shapes)", _architecture),
-                ("epochs", lambda m: m.epochs),
-                ("minibatch_frames", lambda m: m.minibatch_frames),
-            ]:
+            for what, value in SHARED:
                 if value(learner) != value(first):
                     differs = "differs from" if what.startswith("actor") else f"is {value(learner)}, not"
                     raise BadInput(
